@@ -1,4 +1,4 @@
-"""onnxruntime variants of each export: graph optimisation levels, dynamic INT8, FP16.
+"""onnxruntime variants of each export: graph optimisation levels, ORT's own fusions, dynamic INT8, FP16.
 
 For one arch every variant is timed interleaved (batch 1, one thread count), and
 each runs on the fixture inputs; the camera it gives (pitch, roll, vertical FoV,
@@ -19,8 +19,12 @@ REFERENCE = "decomposed/all"
 ANGLES: tuple[str, ...] = ("pitch", "roll", "vfov")
 
 
+ORT_FUSIONS = "all-ort-fusions"     # level "all" with every onnxruntime fusion, the CPU-slow ones too
+
+
 def variant_models(models: dict[str, Path], log=print) -> dict[str, tuple[Path, str]]:
-    """Variant name → (ONNX file, optimisation level): every level of each mode, INT8/FP16 of the fastest mode.
+    """Variant name → (ONNX file, optimisation level): every level of each mode, then for the fastest mode
+    onnxruntime's full fusion set, INT8 and FP16.
 
     ``models``: mode (``decomposed``, ``custom``) → fp32 file. INT8 and FP16 are
     made from the custom-op export where there is one (the mode a user runs).
@@ -28,9 +32,16 @@ def variant_models(models: dict[str, Path], log=print) -> dict[str, tuple[Path, 
     out = {f"{mode}/{level}": (path, level) for mode, path in models.items() for level in OPT_LEVELS}
     base_mode = "custom" if "custom" in models else "decomposed"
     base = models[base_mode]
+    out[f"{base_mode}/{ORT_FUSIONS}"] = (base, ORT_FUSIONS)
     out[f"{base_mode}/int8"] = (ensure_int8(base, log), "all")
     out[f"{base_mode}/fp16"] = (ensure_fp16(base, log), "all")
     return out
+
+
+def variant_session(path: Path, threads: int, level: str):
+    if level == ORT_FUSIONS:
+        return ort_session(path, threads, "all", ort_fusions=True)
+    return ort_session(path, threads, level)
 
 
 def cameras(sess, arch: str, cases) -> list[dict[str, float]]:
@@ -56,7 +67,7 @@ def bench_variants(arch: str, models: dict[str, Path], cases, threads: int, budg
     from .inputs import batch_feeds
 
     variants = variant_models(models, log)
-    sessions = {name: ort_session(path, threads, level) for name, (path, level) in variants.items()}
+    sessions = {name: variant_session(path, threads, level) for name, (path, level) in variants.items()}
     feeds = batch_feeds(cases, 1)
     stats = measure_interleaved({name: session_runner(s, feeds) for name, s in sessions.items()}, budget)
     reference = cameras(sessions[REFERENCE], arch, cases)

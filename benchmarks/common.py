@@ -106,9 +106,11 @@ def custom_op_library() -> str | None:
 
 
 def ort_session(path: str | Path, threads: int, level: str = "all", *, custom: bool | None = None,
-                profile_prefix: str | None = None):
+                profile_prefix: str | None = None, ort_fusions: bool = False):
     """A CPU ``InferenceSession`` with ``threads`` intra-op threads (one inter-op), optimisation ``level``.
 
+    The fusions the runtime turns off on CPU stay off, as in ``Calibrator``, unless
+    ``ort_fusions`` asks for onnxruntime's own full set.
     ``custom`` None registers the MSDeformAttn library whenever it is built (as the runtime
     does: a model without the node does not mind), True requires it, False leaves it out.
     """
@@ -129,7 +131,12 @@ def ort_session(path: str | Path, threads: int, level: str = "all", *, custom: b
     if profile_prefix:
         so.enable_profiling = True
         so.profile_file_prefix = str(profile_prefix)
-    return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+    from runtime.session import disabled_optimizers
+
+    providers = ["CPUExecutionProvider"]
+    # The fusions exist from level "extended" on.
+    disabled = disabled_optimizers(providers) if level in ("extended", "all") and not ort_fusions else []
+    return ort.InferenceSession(str(path), so, providers=providers, disabled_optimizers=disabled)
 
 
 def session_runner(sess, feeds: dict[str, np.ndarray]) -> Callable[[], object]:

@@ -40,7 +40,8 @@ def register(session_options: "onnxruntime.SessionOptions") -> None:
 
 def inference_session(model: str | Path | bytes, sess_options: "onnxruntime.SessionOptions | None" = None,
                       providers: list[Any] | None = None) -> "onnxruntime.InferenceSession":
-    """An ``InferenceSession`` with the MSDeformAttn library registered when it is built.
+    """An ``InferenceSession`` with the MSDeformAttn library registered when it is built, and the
+    runtime's CPU choice of onnxruntime fusions (``runtime.session.disabled_optimizers``).
 
     A model without the custom op loads either way; one that needs it while
     the library is missing raises ``CustomOpLibraryError`` saying how to build it.
@@ -53,9 +54,14 @@ def inference_session(model: str | Path | bytes, sess_options: "onnxruntime.Sess
         register(options)
     except CustomOpLibraryError as exc:
         missing = exc
+    from runtime.session import disabled_optimizers
+
     source = str(model) if isinstance(model, Path) else model
+    wanted = providers or ["CPUExecutionProvider"]
+    names = [p if isinstance(p, str) else p[0] for p in wanted]       # entries may be (name, options)
     try:
-        return onnxruntime.InferenceSession(source, options, providers=providers or ["CPUExecutionProvider"])
+        return onnxruntime.InferenceSession(source, options, providers=wanted,
+                                            disabled_optimizers=disabled_optimizers(names))
     except Exception as exc:  # onnxruntime raises its own pybind exception types
         if missing is not None and MSDA_OP in str(exc):
             raise CustomOpLibraryError(f"this model uses {MSDA_DOMAIN}::{MSDA_OP}, but {missing}") from exc

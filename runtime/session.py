@@ -20,6 +20,17 @@ CPU, CUDA = "CPUExecutionProvider", "CUDAExecutionProvider"
 PROVIDER_CHOICES: tuple[str, ...] = ("auto", "cpu", "cuda")
 _BUILD_COMMAND = "python -m custom_ops.build"
 
+# onnxruntime graph fusions that make a CPU session slower. SkipLayerNormFusion turns each residual
+# Add + LayerNormalization into one SkipLayerNormalization, whose CPU kernel (onnxruntime 1.32) takes
+# 2.3-2.8x as long as the two ops it replaces at SOFI's encoder size (benchmarks/bench_fusions.py);
+# SOFI runs 25 of them. CUDA's fused kernel is the fast one, so sessions that may use CUDA keep it.
+CPU_SLOW_FUSIONS: tuple[str, ...] = ("SkipLayerNormFusion",)
+
+
+def disabled_optimizers(providers: list[str]) -> list[str]:
+    """The onnxruntime optimizers to turn off for a session on ``providers`` (ORT names, in order)."""
+    return [] if CUDA in providers else list(CPU_SLOW_FUSIONS)
+
 
 @dataclass
 class LoadedModel:
@@ -119,7 +130,8 @@ def open_model(model_path: str | Path, providers: str | list[str] | None = None,
         raise CustomOpLibraryError(f"cannot load the custom-op library {library}: {exc}. Rebuild it with "
                                    f"`{build_command()}`.") from exc
     try:
-        session = ort.InferenceSession(str(path), options, providers=wanted)
+        session = ort.InferenceSession(str(path), options, providers=wanted,
+                                       disabled_optimizers=disabled_optimizers(wanted))
     except Exception as exc:
         if _needs_custom_op(exc):
             found = "is not registered" if library is None else f"did not load from {library}"

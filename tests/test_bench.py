@@ -168,9 +168,10 @@ def test_bench_writes_every_part(bench_run):
                                                               / stages["model"]["median_ms"], rel=1e-3)
     variants = {v["variant"]: v for v in res["variants"]}
     assert set(variants) == {"decomposed/disable", "decomposed/basic", "decomposed/extended", "decomposed/all",
-                             "decomposed/int8", "decomposed/fp16"}
+                             "decomposed/all-ort-fusions", "decomposed/int8", "decomposed/fp16"}
     assert variants["decomposed/all"]["max_abs_deviation_deg"] == {"pitch": 0.0, "roll": 0.0, "vfov": 0.0}
     assert variants["decomposed/disable"]["max_abs_deviation_deg"]["pitch"] < 1e-3
+    assert variants["decomposed/all-ort-fusions"]["max_abs_deviation_deg"]["pitch"] < 1e-3
     assert {g["id"] for g in res["goals"]} == {"ort_faster_than_pytorch.ctrlc"}
     text = (out / "bench.md").read_text()
     assert "| CTRL-C | PyTorch eager |" in text and "| CTRL-C | onnxruntime |" in text and "CTRL-C 22.6" in text

@@ -1,15 +1,24 @@
 """Opening models: metadata, providers, threads, the custom-op library and clear errors."""
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import numpy as np
+import onnx
 import onnxruntime as ort
 import pytest
+from onnx import numpy_helper
 
 from runtime.errors import CustomOpLibraryError, ModelLoadError, ModelMetadataError, ProviderError
 from runtime.metadata import read_spec
-from runtime.session import CPU, CUDA, open_model, resolve_providers
+from runtime.session import CPU, CUDA, disabled_optimizers, open_model, resolve_providers
 
 from runtime_models import toy_model
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))          # benchmarks/ is a source-tree folder, not an installed package
+from benchmarks.bench_fusions import optimized_op_types, residual_norm_model, session  # noqa: E402
 
 
 def test_spec_is_read_from_the_session(tmp_path):
@@ -72,3 +81,19 @@ def test_read_spec_of_a_custom_node_model_without_library(tmp_path, monkeypatch)
     monkeypatch.setenv("SOFI_EDGE_CACHE", str(tmp_path / "empty_cache"))
     spec = read_spec(path)
     assert spec.arch == "sofi" and spec.msda == "custom" and spec.needs_custom_op
+
+
+def test_cpu_sessions_leave_out_the_slow_skip_layer_norm_fusion():
+    """The disabled name is one this onnxruntime knows: without it the residual Add + LayerNorm is fused."""
+    assert disabled_optimizers([CPU]) == ["SkipLayerNormFusion"]
+    assert disabled_optimizers([CUDA, CPU]) == []             # CUDA's fused kernel is the fast one
+    model = residual_norm_model(16)
+    assert optimized_op_types(model, []) == ["SkipLayerNormalization"]
+    assert optimized_op_types(model, disabled_optimizers([CPU])) == ["Add", "LayerNormalization"]
+    rng = np.random.default_rng(0)
+    feed = {k: rng.standard_normal((2, 7, 16)).astype(np.float32) for k in ("x", "skip")}
+    fused, unfused = (session(model, 1, d).run(None, feed)[0] for d in ([], disabled_optimizers([CPU])))
+    gain, bias = (numpy_helper.to_array(t) for t in onnx.load_from_string(model).graph.initializer)
+    x = (feed["x"] + feed["skip"]).astype(np.float64)
+    by_hand = (x - x.mean(-1, keepdims=True)) / np.sqrt(x.var(-1, keepdims=True) + 1e-5) * gain + bias
+    assert np.abs(unfused - by_hand).max() <= 1e-5 and np.abs(fused - by_hand).max() <= 1e-5
