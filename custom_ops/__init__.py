@@ -58,10 +58,9 @@ def inference_session(model: str | Path | bytes, sess_options: "onnxruntime.Sess
 
     source = str(model) if isinstance(model, Path) else model
     wanted = providers or ["CPUExecutionProvider"]
-    names = [p if isinstance(p, str) else p[0] for p in wanted]       # entries may be (name, options)
     try:
         return onnxruntime.InferenceSession(source, options, providers=wanted,
-                                            disabled_optimizers=disabled_optimizers(names))
+                                            disabled_optimizers=disabled_optimizers(wanted))
     except Exception as exc:  # onnxruntime raises its own pybind exception types
         if missing is not None and MSDA_OP in str(exc):
             raise CustomOpLibraryError(f"this model uses {MSDA_DOMAIN}::{MSDA_OP}, but {missing}") from exc

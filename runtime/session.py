@@ -27,9 +27,10 @@ _BUILD_COMMAND = "python -m custom_ops.build"
 CPU_SLOW_FUSIONS: tuple[str, ...] = ("SkipLayerNormFusion",)
 
 
-def disabled_optimizers(providers: list[str]) -> list[str]:
-    """The onnxruntime optimizers to turn off for a session on ``providers`` (ORT names, in order)."""
-    return [] if CUDA in providers else list(CPU_SLOW_FUSIONS)
+def disabled_optimizers(providers: list) -> list[str]:
+    """The onnxruntime optimizers to turn off for a session on ``providers`` (ORT names or (name, options))."""
+    names = [p if isinstance(p, str) else p[0] for p in providers]
+    return [] if CUDA in names else list(CPU_SLOW_FUSIONS)
 
 
 @dataclass

@@ -87,6 +87,7 @@ def test_cpu_sessions_leave_out_the_slow_skip_layer_norm_fusion():
     """The disabled name is one this onnxruntime knows: without it the residual Add + LayerNorm is fused."""
     assert disabled_optimizers([CPU]) == ["SkipLayerNormFusion"]
     assert disabled_optimizers([CUDA, CPU]) == []             # CUDA's fused kernel is the fast one
+    assert disabled_optimizers([(CUDA, {"device_id": 0}), CPU]) == []
     model = residual_norm_model(16)
     assert optimized_op_types(model, []) == ["SkipLayerNormalization"]
     assert optimized_op_types(model, disabled_optimizers([CPU])) == ["Add", "LayerNormalization"]
