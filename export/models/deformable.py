@@ -5,12 +5,14 @@ import torch
 from torch import nn
 
 from .attention import MultiheadAttention
+from .bias_fold import linears
 from .msda import MSDeformAttn
 
 
 def ffn(x: torch.Tensor, linear1: nn.Linear, linear2: nn.Linear) -> torch.Tensor:
     """The post-norm layers' feed-forward branch (dropout is a no-op at inference)."""
-    return linear2(torch.relu(linear1(x)))
+    (hidden,) = linears(x, (linear1.weight, linear1.bias))
+    return linear2(torch.relu(hidden))
 
 
 class DeformableEncoderLayer(nn.Module):

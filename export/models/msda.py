@@ -13,6 +13,8 @@ from torch import nn
 
 from runtime.constants import MSDA_DOMAIN, MSDA_OP
 
+from .bias_fold import linears
+
 CORES = ("grid_sample", "custom")
 
 
@@ -75,9 +77,11 @@ class MSDeformAttn(nn.Module):
         # spares onnxruntime a slow 6-D broadcast Div; with power-of-two level sizes it is bit-identical.
         inv = torch.tensor([[1.0 / w, 1.0 / h] for h, w in spatial_shapes], dtype=query.dtype, device=query.device)
         scale = inv[None, :, None, :].expand(m, n_levels, p, 2).reshape(-1)
-        offsets = F.linear(query, self.sampling_offsets.weight * scale[:, None], self.sampling_offsets.bias * scale)
+        offsets, weights = linears(query,
+                                   (self.sampling_offsets.weight * scale[:, None], self.sampling_offsets.bias * scale),
+                                   (self.attention_weights.weight, self.attention_weights.bias))
         offsets = offsets.view(n, lq, m, n_levels, p, 2)
-        weights = self.attention_weights(query).view(n, lq, m, n_levels * p).softmax(-1)
+        weights = weights.view(n, lq, m, n_levels * p).softmax(-1)
         weights = weights.view(n, lq, m, n_levels, p)
         # Repeating the reference over the points first makes the add broadcast over the heads only, a
         # contiguous L·P·2 run (onnxruntime's broadcasting is slow when the repeated run is 2 floats long).
