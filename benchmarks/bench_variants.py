@@ -39,6 +39,7 @@ def variant_models(models: dict[str, Path], log=print) -> dict[str, tuple[Path, 
 
 
 def variant_session(path: Path, threads: int, level: str):
+    """The session of one variant: an optimisation level, or ``ORT_FUSIONS`` (``all`` with every fusion)."""
     if level == ORT_FUSIONS:
         return ort_session(path, threads, "all", ort_fusions=True)
     return ort_session(path, threads, level)

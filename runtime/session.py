@@ -22,8 +22,9 @@ _BUILD_COMMAND = "python -m custom_ops.build"
 
 # onnxruntime graph fusions that make a CPU session slower. SkipLayerNormFusion turns each residual
 # Add + LayerNormalization into one SkipLayerNormalization, whose CPU kernel (onnxruntime 1.32) takes
-# 2.3-2.8x as long as the two ops it replaces at SOFI's encoder size (benchmarks/bench_fusions.py);
-# SOFI runs 25 of them. CUDA's fused kernel is the fast one, so sessions that may use CUDA keep it.
+# 2.3-4.4x as long as the two ops it replaces at SOFI's encoder size (benchmarks/bench_fusions.py),
+# and every encoder and decoder layer has two or three of them. CUDA's fused kernel is the fast one,
+# so sessions that may use CUDA keep it.
 CPU_SLOW_FUSIONS: tuple[str, ...] = ("SkipLayerNormFusion",)
 
 
