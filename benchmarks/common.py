@@ -95,16 +95,6 @@ def graph_level(name: str):
     return levels[name]
 
 
-def custom_op_library() -> str | None:
-    """Path of the built MSDeformAttn library, or None (not built, or custom_ops not importable)."""
-    try:
-        import custom_ops
-
-        return str(custom_ops.library_path())
-    except Exception:        # missing library or package: sessions are made without it
-        return None
-
-
 def ort_session(path: str | Path, threads: int, level: str = "all", *, custom: bool | None = None,
                 profile_prefix: str | None = None, ort_fusions: bool = False):
     """A CPU ``InferenceSession`` with ``threads`` intra-op threads (one inter-op), optimisation ``level``.
@@ -115,6 +105,8 @@ def ort_session(path: str | Path, threads: int, level: str = "all", *, custom: b
     does: a model without the node does not mind), True requires it, False leaves it out.
     """
     import onnxruntime as ort
+
+    from runtime.session import custom_op_library, disabled_optimizers
 
     so = ort.SessionOptions()
     so.log_severity_level = 3
@@ -127,12 +119,10 @@ def ort_session(path: str | Path, threads: int, level: str = "all", *, custom: b
 
         custom_ops.register(so)
     elif custom is None and (library := custom_op_library()) is not None:
-        so.register_custom_ops_library(library)
+        so.register_custom_ops_library(str(library))
     if profile_prefix:
         so.enable_profiling = True
         so.profile_file_prefix = str(profile_prefix)
-    from runtime.session import disabled_optimizers
-
     providers = ["CPUExecutionProvider"]
     # The fusions exist from level "extended" on.
     disabled = disabled_optimizers(providers) if level in ("extended", "all") and not ort_fusions else []

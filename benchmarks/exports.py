@@ -11,6 +11,8 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from importlib import metadata as importlib_metadata
 from pathlib import Path
 
@@ -61,6 +63,17 @@ def weights_tag(checkpoint: str | Path | None) -> str:
     return "random" if checkpoint is None else "ckpt" + _file_digest(Path(checkpoint))
 
 
+@contextmanager
+def written_atomically(out: Path) -> Iterator[Path]:
+    """A temporary path beside ``out`` to write to; renamed to ``out`` when the block succeeds, else removed."""
+    tmp = out.with_name(f".{out.stem}.{os.getpid()}.onnx")
+    try:
+        yield tmp
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
 def export_path(folder: Path, arch: str, mode: str, opset: int, checkpoint: str | Path | None) -> Path:
     return folder / f"{arch}-{mode}-op{opset}-{weights_tag(checkpoint)}-{source_digest()}.onnx"
 
@@ -75,13 +88,9 @@ def ensure_export(folder: Path, arch: str, mode: str = "grid_sample", opset: int
         from export import export_onnx
     except ImportError as exc:          # torch, onnx or onnxscript missing (or failing to load)
         raise BenchError(NEEDS_TORCH.format(what=f"{arch} ({mode})", folder=folder) + f" ({exc})") from None
-    tmp = out.with_name(f".{out.stem}.{os.getpid()}.onnx")
-    try:
+    with written_atomically(out) as tmp:
         result = export_onnx(arch, tmp, checkpoint=checkpoint, random_init=checkpoint is None, msda=mode,
                              opset=opset, verify=True)
-        os.replace(tmp, out)
-    finally:
-        tmp.unlink(missing_ok=True)
     log(f"  exported {arch} ({mode}) in {result.seconds:.0f} s, max abs diff vs torch {result.max_abs_diff:.1e}")
     _prune(out)
     return out
@@ -117,17 +126,15 @@ def ensure_int8(source: Path, log=print) -> Path:
     model = onnx.load(str(source))
     producers = {out: n for n in model.graph.node for out in n.output}
     exclude = [n.name for n in model.graph.node if n.op_type == "MatMul" and _feeds_sampling(n, producers)]
-    tmp = out.with_name(f".{out.stem}.{os.getpid()}.onnx")
     root = logging.getLogger()
     level = root.level
     root.setLevel(logging.ERROR)          # the quantiser logs a pre-processing hint at WARNING
     try:
-        quantize_dynamic(str(source), str(tmp), weight_type=QuantType.QInt8, op_types_to_quantize=["MatMul"],
-                         nodes_to_exclude=exclude, extra_options={"DefaultTensorType": onnx.TensorProto.FLOAT})
-        os.replace(tmp, out)
+        with written_atomically(out) as tmp:
+            quantize_dynamic(str(source), str(tmp), weight_type=QuantType.QInt8, op_types_to_quantize=["MatMul"],
+                             nodes_to_exclude=exclude, extra_options={"DefaultTensorType": onnx.TensorProto.FLOAT})
     finally:
         root.setLevel(level)
-        tmp.unlink(missing_ok=True)
     log(f"  quantised {source.name} (INT8, {len(exclude)} sampling MatMuls kept fp32)")
     return out
 
@@ -161,11 +168,7 @@ def ensure_fp16(source: Path, log=print) -> Path:
     model = onnx.load(str(source))
     block = sorted(set(DEFAULT_OP_BLOCK_LIST) | {"GridSample", "Softmax", MSDA_OP})
     half = convert_float_to_float16(model, keep_io_types=True, op_block_list=block, disable_shape_infer=False)
-    tmp = out.with_name(f".{out.stem}.{os.getpid()}.onnx")
-    try:
+    with written_atomically(out) as tmp:
         onnx.save_model(half, str(tmp))
-        os.replace(tmp, out)
-    finally:
-        tmp.unlink(missing_ok=True)
     log(f"  converted {source.name} to FP16")
     return out

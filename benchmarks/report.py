@@ -19,7 +19,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-BACKEND_ORDER = ("pytorch", "ort-decomposed", "ort-custom")
+from .bench_models import BACKENDS as BACKEND_ORDER
+
 ARCH_NAMES = {"sofi": "SOFI", "ctrlc": "CTRL-C", "mscc": "MSCC"}
 STAGE_COLORS = {"decode": (180, 119, 31), "lsd": (14, 127, 255), "queries": (44, 160, 44),
                 "preprocess": (40, 39, 214), "model": (189, 103, 148), "postprocess": (75, 86, 140)}  # BGR
@@ -209,7 +210,7 @@ def _stage_panel(img, res: dict, x0: int, y0: int, w: int, h: int) -> None:
     _text(img, "End-to-end calibrate, stage breakdown (ms, median)", (x0, y0 - 12), 0.6, thick=2)
     if not rows:
         return
-    tmax = max(sum(r["stages"][s]["median_ms"] for s in STAGES) for r in rows) * 1.12
+    tmax = max(r["stage_sum_ms"] for r in rows) * 1.12
     label_w = 190
     bar_h = max(10, min(30, (h - 60) // max(len(rows), 1) - 8))
     y = y0 + 6
@@ -220,8 +221,7 @@ def _stage_panel(img, res: dict, x0: int, y0: int, w: int, h: int) -> None:
             seg = (w - label_w - 90) * r["stages"][s]["median_ms"] / tmax
             cv2.rectangle(img, (int(x), y), (int(x + max(seg, 1)), y + bar_h), STAGE_COLORS[s], -1)
             x += seg
-        total = sum(r["stages"][s]["median_ms"] for s in STAGES)
-        _text(img, f"{total:.0f} ({100 * r['outside_fraction']:.0f}% outside)", (x + 5, y + bar_h - 8), 0.42)
+        _text(img, f"{r['stage_sum_ms']:.0f} ({100 * r['outside_fraction']:.0f}% outside)", (x + 5, y + bar_h - 8), 0.42)
         y += bar_h + 8
     ly = y0 + h - 10
     for i, s in enumerate(STAGES):

@@ -13,6 +13,7 @@ from pathlib import Path
 
 from runtime.cmd_bench import PARTS           # the CLI's --only choices: one list
 from runtime.constants import ARCHS, DEFAULT_OPSET
+from runtime.metadata import read_spec
 
 from . import gemm
 from .bench_e2e import bench_e2e
@@ -64,12 +65,6 @@ def custom_op_status() -> tuple[bool, str]:
     return True, ""
 
 
-def _model_spec(path: Path):
-    from runtime.session import open_model
-
-    return open_model(path, "cpu", 1, custom_ops=None, optimize=False).spec
-
-
 def prepare_models(opts: Options, log) -> tuple[dict[str, dict[str, Path]], dict]:
     """arch → {backend: ONNX file}, and notes (weights, custom-op availability) for the JSON."""
     folder = cache_dir(opts.cache)
@@ -82,7 +77,7 @@ def prepare_models(opts: Options, log) -> tuple[dict[str, dict[str, Path]], dict
         log(f"{arch}: export (cache {folder})")
         decomposed = ensure_export(folder, arch, "grid_sample", opts.opset, ckpt, log)
         models[arch] = {DECOMPOSED: decomposed}
-        if _model_spec(decomposed).msda != "none" and custom_ok:
+        if read_spec(decomposed).msda != "none" and custom_ok:
             models[arch][CUSTOM] = ensure_export(folder, arch, "custom", opts.opset, ckpt, log)
     return models, notes
 
