@@ -6,7 +6,7 @@ refinement and the Calibration: everything after LSD) are timed back to back, so
 load from other processes hits both alike. Per image the median of ``--repeats``
 rounds is kept; the table gives the median, p90 and max over the images.
 
-Images: ``--n`` synthetic street scenes (``runtime.synth``, JPEG-compressed as
+Images: ``--n`` synthetic street scenes (``runtime.evaluation.synth``, JPEG-compressed as
 ``sofi-edge synth`` writes them) and scikit-image's photos resized to 640×480.
 
     python benchmarks/bench_classical.py [--n 40] [--repeats 5]
@@ -30,9 +30,9 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from runtime.classical import ClassicalCalibrator  # noqa: E402
-from runtime.lines import detect_segments, resolve_backend  # noqa: E402
-from runtime.synth import JPEG_QUALITY, sample  # noqa: E402
+from runtime.classical.calibrator import ClassicalCalibrator  # noqa: E402
+from runtime.pipeline.lines import detect_segments, resolve_backend  # noqa: E402
+from runtime.evaluation.synth import JPEG_QUALITY, sample  # noqa: E402
 
 SIZE = (640, 480)
 GOAL_MS = 50.0

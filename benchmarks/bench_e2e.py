@@ -15,11 +15,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from runtime.calibrator import Calibrator
-from runtime.decode import decode_outputs
-from runtime.image import load_bgr, network_input
-from runtime.lines import detect_segments
-from runtime.queries import build_queries, stack_queries
+from runtime.pipeline.calibrator import Calibrator
+from runtime.pipeline.decode import decode_outputs
+from runtime.pipeline.image import load_bgr, network_input
+from runtime.pipeline.lines import detect_segments
+from runtime.pipeline.queries import build_queries, stack_queries
 
 from .common import Budget, Stats
 

@@ -1,6 +1,6 @@
 """onnxruntime's SkipLayerNormalization fusion on CPU: fused vs the Add + LayerNormalization it replaces.
 
-Why the runtime turns ``runtime.session.CPU_SLOW_FUSIONS`` off for CPU sessions: this
+Why the runtime turns ``runtime.pipeline.session.CPU_SLOW_FUSIONS`` off for CPU sessions: this
 script times one residual Add + LayerNormalization at SOFI's encoder and decoder
 sizes, once as onnxruntime fuses it (SkipLayerNormalization) and once with the
 fusion disabled, interleaved, for 1 and 2 threads, and prints both times, the
@@ -25,7 +25,7 @@ from onnx import TensorProto, helper, numpy_helper
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from runtime.session import CPU, disabled_optimizers  # noqa: E402
+from runtime.pipeline.session import CPU, disabled_optimizers  # noqa: E402
 
 SIZES = {"SOFI encoder": (5120, 256), "SOFI decoder": (515, 256)}     # name: (tokens, channels)
 

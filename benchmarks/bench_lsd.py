@@ -1,7 +1,7 @@
 """Native LSD vs pylsd-nova's ``lsd(gray, scale=0.5)``, side by side on scikit-image's photos.
 
 For each photo (gray as a user gets it: RGB -> BGR -> COLOR_BGR2GRAY) it runs
-pylsd-nova and ``runtime.lsd_native.detect`` alternately, on one thread, and
+pylsd-nova and ``custom_ops.lsd.detect`` alternately, on one thread, and
 prints the median time per image of each, the speed-up, the count ratio and
 the fraction of pylsd's segments that the native detector finds with both
 endpoints within 1 px (and within 1e-5 px: pylsd's output has 6 decimals).
@@ -32,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from custom_ops.build import LSD_DIR, build_library  # noqa: E402
 from runtime import constants as C  # noqa: E402
-from runtime import lsd_native  # noqa: E402
+from custom_ops import lsd as lsd_native  # noqa: E402
 
 PHOTOS = ("rocket", "motorcycle_left", "brick", "camera", "coffee")
 GOAL_SPEEDUP = 3.0

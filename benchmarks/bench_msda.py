@@ -21,9 +21,9 @@ import onnxruntime as ort
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import custom_ops  # noqa: E402
+from custom_ops import msda as custom_ops  # noqa: E402
 from custom_ops.build import build_msda  # noqa: E402
-from custom_ops.graphs import grid_sample_model, level_table, msda_model  # noqa: E402
+from custom_ops.msda.graphs import grid_sample_model, level_table, msda_model  # noqa: E402
 
 LEVELS = [(64, 64), (32, 32)]     # SOFI at 512x512: strides 8 and 16
 M, D = 8, 32

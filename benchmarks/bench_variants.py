@@ -9,8 +9,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from runtime.decode import decode_outputs
-from runtime.metadata import OUTPUT_SEMANTICS
+from runtime.pipeline.decode import decode_outputs
+from runtime.pipeline.metadata import OUTPUT_SEMANTICS
 
 from .common import OPT_LEVELS, Budget, fps, measure_interleaved, ort_session, session_runner
 from .exports import ensure_fp16, ensure_int8

@@ -106,7 +106,7 @@ def ort_session(path: str | Path, threads: int, level: str = "all", *, custom: b
     """
     import onnxruntime as ort
 
-    from runtime.session import custom_op_library, disabled_optimizers
+    from runtime.pipeline.session import custom_op_library, disabled_optimizers
 
     so = ort.SessionOptions()
     so.log_severity_level = 3
@@ -115,7 +115,7 @@ def ort_session(path: str | Path, threads: int, level: str = "all", *, custom: b
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     so.graph_optimization_level = graph_level(level)
     if custom is True:
-        import custom_ops
+        from custom_ops import msda as custom_ops
 
         custom_ops.register(so)
     elif custom is None and (library := custom_op_library()) is not None:

@@ -2,7 +2,7 @@
 
 The fixtures (``../shared/fixtures/official``: a 640×480 street and a 1200×900
 mosaic) give realistic line counts and the reference inputs that the variant
-deviations are measured on. Where they are absent, two ``runtime.synth`` street scenes go
+deviations are measured on. Where they are absent, two ``runtime.evaluation.synth`` street scenes go
 through the runtime's own preprocessing instead, so the benchmark still runs.
 """
 from __future__ import annotations
@@ -12,12 +12,12 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime import synth
-from runtime.image import network_input
-from runtime.lines import detect_segments
-from runtime.queries import build_queries, stack_queries
+from runtime.evaluation import synth
+from runtime.pipeline.image import network_input
+from runtime.pipeline.lines import detect_segments
+from runtime.pipeline.queries import build_queries, stack_queries
 
-FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "official"
+FIXTURES = Path(__file__).resolve().parents[1] / "tests" / "fixtures" / "official"
 CASES: tuple[str, ...] = ("street", "mosaic")
 _TENSORS = {"image": "input_image", "lines": "input_lines", "line_mask": "input_line_mask", "segs": "input_segs"}
 

@@ -11,9 +11,9 @@ import statistics
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from runtime.cmd_bench import PARTS           # the CLI's --only choices: one list
+from benchmarks.cli import PARTS           # the CLI's --only choices: one list
 from runtime.constants import ARCHS, DEFAULT_OPSET
-from runtime.metadata import read_spec
+from runtime.pipeline.metadata import read_spec
 
 from . import gemm
 from .bench_e2e import bench_e2e
@@ -57,7 +57,7 @@ def custom_op_status() -> tuple[bool, str]:
         from custom_ops.build import build_msda
 
         build_msda()
-        import custom_ops
+        from custom_ops import msda as custom_ops
 
         custom_ops.library_path()
     except Exception as exc:          # no compiler, no headers, no package: the column is just absent

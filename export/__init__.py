@@ -1,32 +1,25 @@
-"""Torch side of sofi-edge: exact PyTorch models of SOFI, CTRL-C and MSCC, checkpoints, ONNX export."""
+"""Torch side of sofi-edge: exact PyTorch models of SOFI, CTRL-C and MSCC, checkpoints, ONNX export.
+
+Names are imported on first use, so ``export.cli_export`` (the ``sofi-edge export`` command's
+parser) loads without torch, and the exporter's onnx/onnxscript only when asked for.
+"""
 from __future__ import annotations
 
-from torch import nn
+import importlib
+from typing import Any
 
-from .archs import ARCH_CONFIGS, get_arch
-from .checkpoint import CheckpointError, convert_checkpoint, load_checkpoint, load_state_dict_file
-from .models.ctrlc import CTRLC
-from .models.mscc import MSCC
-from .models.sofi import SOFI
-
-_CLASSES = {"sofi": SOFI, "ctrlc": CTRLC, "mscc": MSCC}
-
-
-def build_model(arch: str) -> nn.Module:
-    """The architecture ``arch`` (``sofi``, ``ctrlc``, ``mscc``) with the official configuration, in eval mode."""
-    get_arch(arch)
-    model = _CLASSES[arch]()
-    model.arch = arch
-    return model.eval()
+_EXPORTS = {
+    "ARCH_CONFIGS": ".archs", "get_arch": ".archs",
+    "CheckpointError": ".checkpoint", "convert_checkpoint": ".checkpoint", "load_checkpoint": ".checkpoint",
+    "load_state_dict_file": ".checkpoint",
+    "build_model": ".build", "export_onnx": ".onnx_export",
+}
 
 
-def __getattr__(name: str):
-    # The exporter pulls in onnx/onnxscript; import it only when asked for.
-    if name in ("export_onnx",):
-        from .onnx_export import export_onnx
-        return export_onnx
-    raise AttributeError(name)
+def __getattr__(name: str) -> Any:
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(_EXPORTS[name], __name__), name)
+    raise AttributeError(f"module 'export' has no attribute {name!r}")
 
 
-__all__ = ["ARCH_CONFIGS", "build_model", "load_checkpoint", "convert_checkpoint", "load_state_dict_file",
-           "CheckpointError", "export_onnx", "get_arch"]
+__all__ = list(_EXPORTS)

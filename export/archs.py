@@ -1,13 +1,13 @@
 """One declared config per architecture: model class, inputs, outputs, output semantics.
 
 Read by ``build_model``, the checkpoint loader and the exporter; the exporter writes
-the relevant part into the ONNX metadata (``runtime.metadata.ModelSpec``).
+the relevant part into the ONNX metadata (``runtime.pipeline.metadata.ModelSpec``).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-from runtime.metadata import OUTPUT_SEMANTICS
+from runtime.pipeline.metadata import OUTPUT_SEMANTICS
 
 
 @dataclass(frozen=True)

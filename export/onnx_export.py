@@ -17,9 +17,9 @@ from torch import nn
 
 from runtime.constants import DEFAULT_OPSET, IMAGENET_MEAN, IMAGENET_STD, INPUT_SIZE, MSDA_DOMAIN, NUM_LINES
 from runtime.errors import SofiEdgeError
-from runtime.metadata import ModelSpec
+from runtime.pipeline.metadata import ModelSpec
 
-from . import build_model
+from .build import build_model
 from .archs import ArchConfig, get_arch
 from .checkpoint import file_sha256, load_checkpoint
 from .models.msda import CORES, MSDeformAttn
@@ -184,7 +184,7 @@ def verify_export(path: Path, model: nn.Module, cfg: ArchConfig, aux: bool, seed
     so = ort.SessionOptions()
     spec_needs_op = any(n.domain == MSDA_DOMAIN for n in onnx.load(str(path), load_external_data=False).graph.node)
     if spec_needs_op:
-        import custom_ops
+        from custom_ops import msda as custom_ops
         custom_ops.register(so)
     sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
     feeds = sample_inputs(cfg.inputs, batch=1, seed=seed)

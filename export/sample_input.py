@@ -10,8 +10,8 @@ import cv2
 import numpy as np
 
 from runtime.constants import INPUT_SIZE
-from runtime.image import network_input
-from runtime.queries import build_queries, stack_queries
+from runtime.pipeline.image import network_input
+from runtime.pipeline.queries import build_queries, stack_queries
 
 
 def _scene(seed: int) -> tuple[np.ndarray, np.ndarray]:

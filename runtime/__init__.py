@@ -6,11 +6,11 @@ imported on first use, so ``import runtime.constants`` (the exporter does) stays
 from __future__ import annotations
 
 _EXPORTS = {
-    "Calibrator": ".calibrator",
-    "Calibration": ".calibration",
-    "detect_segments": ".lines",
-    "decode_outputs": ".decode",
-    "ClassicalCalibrator": ".classical",
+    "Calibrator": ".pipeline.calibrator",
+    "Calibration": ".pipeline.calibration",
+    "detect_segments": ".pipeline.lines",
+    "decode_outputs": ".pipeline.decode",
+    "ClassicalCalibrator": ".classical.calibrator",
 }
 
 

@@ -1,7 +1,7 @@
 """Constants shared by the exporter and the runtime.
 
 The exporter writes these into every ONNX model's metadata; the runtime reads
-them back from the model (``runtime.metadata``), so a model is self-describing.
+them back from the model (``runtime.pipeline.metadata``), so a model is self-describing.
 They are defined once, here, because this module is importable without torch.
 """
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Access to ../shared/fixtures/official: cases, weights made by weights_rule.py, official-format files."""
+"""Access to tests/fixtures/official (the official code's outputs, copied from ../shared/fixtures/official): cases, weights made by weights_rule.py, official-format files."""
 from __future__ import annotations
 
 import importlib.util
@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-FIXTURES = Path(__file__).resolve().parents[1].parent / "shared" / "fixtures" / "official"
+FIXTURES = Path(__file__).resolve().parent / "fixtures" / "official"  # a copy of ../shared/fixtures/official
 ARCHS = ("sofi", "ctrlc", "mscc")
 CASES = ("street", "mosaic")
 

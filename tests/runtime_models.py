@@ -16,7 +16,7 @@ import onnx
 from onnx import TensorProto, helper, numpy_helper
 
 from runtime import constants as C
-from runtime.metadata import OUTPUT_SEMANTICS, ModelSpec
+from runtime.pipeline.metadata import OUTPUT_SEMANTICS, ModelSpec
 
 INPUTS = {"sofi": ("image", "lines", "line_mask", "segs"), "ctrlc": ("image", "lines", "line_mask"),
           "mscc": ("image", "lines", "line_mask")}

@@ -26,7 +26,7 @@ from benchmarks.common import Budget, Stats, measure_interleaved  # noqa: E402
 from benchmarks.flops import count_flops  # noqa: E402
 from benchmarks.profile import summarise_trace  # noqa: E402
 from benchmarks.report import chart, markdown  # noqa: E402
-from runtime import cli  # noqa: E402
+from runtime.cli import main as cli  # noqa: E402
 from runtime.constants import MSDA_DOMAIN, MSDA_OP  # noqa: E402
 
 TINY = ["--runs", "1", "--warmup", "0", "--min-time", "0", "--batches", "1", "--threads", "1"]
@@ -195,7 +195,7 @@ def test_bench_without_torch_reuses_the_cache(bench_run, tmp_path):
     (blocked / "torch" / "__init__.py").write_text(
         f"open({str(marker)!r}, 'a').write('x')\nraise ImportError('torch is blocked in this test')\n")
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(blocked), str(REPO)]))
-    probe = "import sys, runtime.cli as c; c.build_parser(); import runtime.cmd_bench"
+    probe = "import sys, runtime.cli.main as c; c.build_parser(); import benchmarks.cli"
     subprocess.run([sys.executable, "-c", probe], env=env, check=True, cwd=tmp_path)
     assert not marker.exists()
     out = tmp_path / "out"

@@ -8,11 +8,11 @@ import cv2
 import numpy as np
 import pytest
 
-from runtime import metrics
-from runtime.classical import UNRELIABLE, ClassicalCalibration, ClassicalCalibrator
+from runtime.evaluation import metrics
+from runtime.classical.calibrator import UNRELIABLE, ClassicalCalibration, ClassicalCalibrator
 from runtime.errors import NoVanishingPointsError
-from runtime.synth import JPEG_QUALITY, sample
-from runtime.vanishing import VPParams, fit_manhattan, log10_binomial_tail, segment_geometry, sin2_to_points
+from runtime.evaluation.synth import JPEG_QUALITY, sample
+from runtime.classical.vanishing import VPParams, fit_manhattan, log10_binomial_tail, segment_geometry, sin2_to_points
 
 from runtime_models import csv_up
 
@@ -162,7 +162,7 @@ def test_zenith_and_one_horizontal_vp_fix_the_focal():
 
 
 def test_rendered_street_scenes():
-    # runtime.synth's exact ground truth; images JPEG-compressed as `sofi-edge synth` writes them, LSD on them.
+    # runtime.evaluation.synth's exact ground truth; images JPEG-compressed as `sofi-edge synth` writes them, LSD on them.
     cal = ClassicalCalibrator()
     up_err, fov_err, hl_err = [], [], []
     for i in range(8):

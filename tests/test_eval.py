@@ -14,11 +14,15 @@ import onnx
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-from runtime import cli, decode_outputs, synth
+from runtime import decode_outputs
+
+from runtime.cli import main as cli
+
+from runtime.evaluation import synth
 from runtime import constants as C
-from runtime.datasets import read_dataset
-from runtime.evaluate import CSV_COLUMNS, evaluate, summarize, write_outputs
-from runtime.metadata import OUTPUT_SEMANTICS, ModelSpec
+from runtime.evaluation.datasets import read_dataset
+from runtime.evaluation.evaluate import CSV_COLUMNS, evaluate, summarize, write_outputs
+from runtime.pipeline.metadata import OUTPUT_SEMANTICS, ModelSpec
 
 
 # --------------------------------------------------------------------------- the oracle

@@ -6,14 +6,14 @@ import onnx
 import onnxruntime as ort
 import pytest
 
-import custom_ops
+from custom_ops import msda as custom_ops
 from export import export_onnx
 from export.checkpoint import CheckpointError
 from export.onnx_export import ExportError
 from official_fixtures import ARCHS, CASES, expected_outputs, load_case, model_inputs, save_official_checkpoint
-from runtime import cli
+from runtime.cli import main as cli
 from runtime.constants import MSDA_DOMAIN
-from runtime.metadata import ModelSpec
+from runtime.pipeline.metadata import ModelSpec
 
 TOL = 1e-4
 MODES = ("grid_sample", "custom")

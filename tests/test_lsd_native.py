@@ -1,4 +1,4 @@
-"""The native LSD (custom_ops/lsd + runtime.lsd_native) against pylsd-nova, known geometry and degenerate input."""
+"""The native LSD (custom_ops/lsd + custom_ops.lsd) against pylsd-nova, known geometry and degenerate input."""
 from __future__ import annotations
 
 import subprocess
@@ -13,7 +13,7 @@ from skimage import data
 
 from custom_ops.build import LSD_DIR, build_library
 from runtime import constants as C
-from runtime import lsd_native
+from custom_ops import lsd as lsd_native
 from runtime.errors import LineDetectorError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -24,7 +24,7 @@ PYLSD_ROUNDING = 1e-6
 
 @pytest.fixture(scope="session", autouse=True)
 def native_lsd() -> Path:
-    """Build the library where runtime.lsd_native looks for it."""
+    """Build the library where custom_ops.lsd looks for it."""
     path = build_library("lsd", sorted(LSD_DIR.glob("*.cc")), ort_headers=False)
     assert lsd_native.available()
     return path
@@ -241,7 +241,7 @@ def test_unusable_arrays_are_errors(img):
 
 
 def test_binding_imports_neither_torch_nor_onnxruntime():
-    code = ("import sys, numpy as np; from runtime import lsd_native; "
+    code = ("import sys, numpy as np; from custom_ops import lsd as lsd_native; "
             "assert lsd_native.available(); lsd_native.detect(np.zeros((8, 8))); "
             "bad = {'torch', 'onnxruntime'} & set(sys.modules); assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True)

@@ -6,8 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from runtime import metrics as M
-from runtime.datasets import GroundTruth
+from runtime.evaluation import metrics as M
+from runtime.evaluation.datasets import GroundTruth
 
 
 def test_ground_truth_up_vector():

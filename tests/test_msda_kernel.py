@@ -16,11 +16,11 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-import custom_ops
+from custom_ops import msda as custom_ops
 from custom_ops.build import build_library, build_msda, nvcc_path
-from custom_ops.graphs import level_table, msda_model
+from custom_ops.msda.graphs import level_table, msda_model
 from custom_ops.headers import REQUIRED_HEADERS, debian_archive, fetch_debian_headers, ort_include_dir
-from custom_ops.reference import ms_deform_attn
+from custom_ops.msda.reference import ms_deform_attn
 from runtime.errors import CustomOpBuildError, CustomOpLibraryError
 
 TOL = 1e-5
@@ -196,7 +196,7 @@ def test_missing_library_error_names_build_command(msda_library, tmp_path, monke
 
 
 def test_importing_custom_ops_does_not_import_torch():
-    code = ("import sys, custom_ops, custom_ops.build, custom_ops.reference, custom_ops.headers;"
+    code = ("import sys, custom_ops, custom_ops.build, custom_ops.msda.reference, custom_ops.headers;"
             "assert 'torch' not in sys.modules and 'onnxruntime' not in sys.modules")
     subprocess.run([sys.executable, "-c", code], cwd=REPO, check=True)
 

@@ -53,7 +53,7 @@ def inputs(tmp_path_factory) -> dict[str, Path]:
 
 
 def sofi_edge(args: list, no_torch: Path) -> subprocess.CompletedProcess:
-    """``python -m runtime.cli`` (what the ``sofi-edge`` console script runs) with torch blocked."""
+    """``python -m runtime.cli.main`` (what the ``sofi-edge`` console script runs) with torch blocked."""
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(no_torch), str(REPO)])}
     return subprocess.run([sys.executable, "-m", "runtime.cli", *map(str, args)], capture_output=True,
                           text=True, env=env, cwd=REPO, timeout=120)
@@ -116,7 +116,7 @@ def test_model_errors_are_clear(inputs, no_torch, tmp_path):
 
 def test_calibrate_without_a_model_uses_vanishing_points(inputs, no_torch, tmp_path):
     """No --model: the weight-free calibrator, without torch; a structureless image is skipped, exit 1."""
-    from runtime.synth import sample
+    from runtime.evaluation.synth import sample
 
     scene = sample(3, 0, 640, 480)
     street = tmp_path / "street.png"

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from runtime import decode_outputs
-from runtime.decode import horizon_border_points, up_from_zvp
+from runtime.pipeline.decode import horizon_border_points, up_from_zvp
 
 from runtime_models import csv_up, perfect_outputs
 

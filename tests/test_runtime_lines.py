@@ -12,7 +12,7 @@ from skimage import data
 from runtime import constants as C
 from runtime import detect_segments
 from runtime.errors import ImageReadError, LineDetectorError
-from runtime.lines import available_backends, gaussian_subsample, lsd_opencv, resolve_backend
+from runtime.pipeline.lines import available_backends, gaussian_subsample, lsd_opencv, resolve_backend
 
 PHOTOS = ("rocket", "motorcycle_left", "brick", "camera", "coffee")
 # Measured (see README "Runtime and CLI"): the fraction of pylsd's segments that the opencv

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from runtime import constants as C
-from runtime.image import center_crop, load_bgr, network_input
-from runtime.queries import build_queries, homogeneous_lines, normalise_segments, select_segments, stack_queries
+from runtime.pipeline.image import center_crop, load_bgr, network_input
+from runtime.pipeline.queries import build_queries, homogeneous_lines, normalise_segments, select_segments, stack_queries
 
 from official_fixtures import ARCHS, CASES, load_case
 

@@ -8,10 +8,10 @@ import cv2
 import numpy as np
 import pytest
 
-from runtime import metrics as M
-from runtime import synth
-from runtime.datasets import GroundTruth, read_dataset, read_segments
-from runtime.lines import detect_segments
+from runtime.evaluation import metrics as M
+from runtime.evaluation import synth
+from runtime.evaluation.datasets import GroundTruth, read_dataset, read_segments
+from runtime.pipeline.lines import detect_segments
 
 SEED = 11
 

@@ -10,8 +10,8 @@ import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from . import constants as C
-from .errors import ModelMetadataError
+from runtime import constants as C
+from runtime.errors import ModelMetadataError
 
 PREFIX = "sofi_edge."
 SCHEMA_VERSION = 1
@@ -97,13 +97,13 @@ def read_spec(model_path: str | Path) -> ModelSpec:
     The session is created as the runtime creates it (custom-op library registered
     when built), without graph optimisations. A model with the custom node and no
     library falls back to the onnx package when installed, else raises
-    ``CustomOpLibraryError``. To run the model too, use ``runtime.session.open_model``
+    ``CustomOpLibraryError``. To run the model too, use ``runtime.pipeline.session.open_model``
     (one session for both).
     """
     import importlib.util
 
-    from .errors import CustomOpLibraryError
-    from .session import open_model
+    from runtime.errors import CustomOpLibraryError
+    from runtime.pipeline.session import open_model
 
     try:
         return open_model(model_path, providers="cpu", optimize=False).spec

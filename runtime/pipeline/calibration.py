@@ -82,7 +82,7 @@ class Calibration:
     def draw(self, image: np.ndarray | str | Path) -> np.ndarray:
         """A BGR copy of ``image`` with the segments (grey other, green vertical, orange horizontal),
         the horizon (red), the zenith direction from the centre (yellow) and the angles."""
-        from .image import load_bgr
+        from runtime.pipeline.image import load_bgr
 
         out = load_bgr(image).copy()
         h, w = out.shape[:2]

@@ -12,8 +12,8 @@ import ctypes
 
 import numpy as np
 
-from . import constants as C
-from .errors import CustomOpLibraryError, LineDetectorError
+from runtime import constants as C
+from runtime.errors import CustomOpLibraryError, LineDetectorError
 
 _LIB_NAME = "lsd"
 _ERR_INVALID, _ERR_MEMORY, _ERR_TOO_LARGE = 1, 2, 3
@@ -36,7 +36,7 @@ def _library() -> ctypes.CDLL | None:
     if _lib is not None:
         return _lib
     try:
-        from custom_ops import library_path
+        from custom_ops.msda import library_path
 
         lib = ctypes.CDLL(str(library_path(_LIB_NAME)))
     except (ImportError, OSError, CustomOpLibraryError):

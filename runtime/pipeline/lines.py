@@ -4,7 +4,7 @@ The networks were trained on ``pylsd-nova`` (LSD) ``lsd(gray, scale=0.5)`` segme
 computed on the full-resolution ``COLOR_BGR2GRAY`` image, longer than 10 px. Backends,
 most faithful first:
 
-* ``native``: the project's own LSD (``runtime.lsd_native``), when built;
+* ``native``: the project's own LSD (``custom_ops.lsd``), when built;
 * ``pylsd``: pylsd-nova's bundled C library, called directly on a float64 buffer
   (pylsd's Python wrapper copies the image through a list; same numbers, faster);
 * ``opencv``: the approximate fallback. OpenCV's LSD takes 8-bit images only, so the
@@ -29,9 +29,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from . import constants as C
-from .errors import ImageReadError, LineDetectorError
-from .image import load_bgr, to_gray
+from runtime import constants as C
+from runtime.errors import ImageReadError, LineDetectorError
+from runtime.pipeline.image import load_bgr, to_gray
 
 BACKENDS: tuple[str, ...] = ("native", "pylsd", "opencv")
 
@@ -50,7 +50,7 @@ def _pylsd_lib():
 
 def _native_module():
     try:
-        from . import lsd_native
+        from custom_ops import lsd as lsd_native
     except ImportError:
         return None
     return lsd_native if lsd_native.available() else None
@@ -156,7 +156,7 @@ def lsd_opencv(gray: np.ndarray, scale: float = C.LSD_SCALE) -> np.ndarray:
 
 
 def lsd_native(gray: np.ndarray, scale: float = C.LSD_SCALE) -> np.ndarray:
-    """The project's own LSD (``runtime.lsd_native``) → ``[N, 5]`` float64, original pixels."""
+    """The project's own LSD (``custom_ops.lsd``) → ``[N, 5]`` float64, original pixels."""
     module = _native_module()
     if module is None:
         raise LineDetectorError("the native LSD is not built; run `python -m custom_ops.build`.")

@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from .errors import SofiEdgeError
+from runtime.errors import SofiEdgeError
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -19,8 +19,8 @@ def parse_size(text: str) -> tuple[int, int]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .cmd_calibrate import Progress
-    from .synth import write_dataset
+    from runtime.cli.calibrate import Progress
+    from runtime.evaluation.synth import write_dataset
 
     prog = "sofi-edge synth"
     if args.n < 1:
@@ -42,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def register(subparsers) -> None:
-    from .lines import BACKENDS
+    from runtime.pipeline.lines import BACKENDS
 
     p = subparsers.add_parser(
         "synth", help="render synthetic street scenes with exact camera ground truth",

@@ -4,8 +4,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from .cmd_export import import_export
-from .errors import SofiEdgeError
+from export.cli_export import import_export
+from runtime.errors import SofiEdgeError
 
 
 def register(sub: argparse._SubParsersAction) -> None:

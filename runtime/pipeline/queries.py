@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import constants as C
+from runtime import constants as C
 
 SELECTIONS: tuple[str, ...] = ("longest", "official")
 

@@ -1,10 +1,10 @@
 """Evaluate a calibrator on a dataset: per-image official errors, summary, cumulative-error plot.
 
 A predictor is anything with ``calibrate(image_bgr, segments=None) -> Calibration``
-(``runtime.Calibrator``, ``LayerCalibrator``, ``runtime.classical.ClassicalCalibrator``).
+(``runtime.Calibrator``, ``LayerCalibrator``, ``runtime.classical.calibrator.ClassicalCalibrator``).
 The errors come from the Calibration — ``up`` (up direction, pitch, roll), ``vfov``
 (FoV of the full image height, the official ``fovy`` ground truth) and ``horizon``
-(the network's horizon head) — with the official formulas of ``runtime.metrics``.
+(the network's horizon head) — with the official formulas of ``runtime.evaluation.metrics``.
 
 Image protocol: the official loaders resize the whole image for GSV and Holicity
 (``resize``) and centre-crop HLW (``crop``); ``DEFAULT_PROTOCOL`` follows them and
@@ -24,12 +24,12 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from . import metrics as M
-from .calibration import Calibration
-from .datasets import Item, read_segments
-from .decode import decode_outputs
-from .errors import EvaluationError, SofiEdgeError
-from .image import load_bgr
+from runtime.evaluation import metrics as M
+from runtime.pipeline.calibration import Calibration
+from runtime.evaluation.datasets import Item, read_segments
+from runtime.pipeline.decode import decode_outputs
+from runtime.errors import EvaluationError, SofiEdgeError
+from runtime.pipeline.image import load_bgr
 
 LAYERS: dict[str, int | None] = {"final": None, "aux4": 4}
 DEFAULT_PROTOCOL: dict[str, str] = {"gsv": "resize", "holicity": "resize", "hlw": "crop", "synthetic": "crop"}
@@ -74,12 +74,12 @@ def load_predictor(model: str, layer: str = "final", *, lines: str = "auto", **c
         if layer != "final":
             raise EvaluationError("the classical calibrator has no decoder layers; use --layer final.")
         try:
-            from .classical import ClassicalCalibrator
+            from runtime.classical.calibrator import ClassicalCalibrator
         except ImportError as exc:
             raise EvaluationError(f"the classical calibrator (runtime/classical.py) is not available ({exc}); "
                                   "pass an exported model with --model MODEL.onnx.") from None
         return ClassicalCalibrator(lines=lines)
-    from .calibrator import Calibrator
+    from runtime.pipeline.calibrator import Calibrator
 
     calibrator = Calibrator(model, lines=lines, **calibrator_args)
     return calibrator if LAYERS[layer] is None else LayerCalibrator(calibrator, LAYERS[layer])

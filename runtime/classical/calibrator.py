@@ -5,7 +5,7 @@
 
 The same interface and result as ``runtime.Calibrator`` (``calibrate``,
 ``calibrate_batch``, a ``Calibration``), with no model file: the vanishing points
-come from ``runtime.vanishing.fit_manhattan``, and the camera is built by
+come from ``runtime.classical.vanishing.fit_manhattan``, and the camera is built by
 ``decode_outputs`` from the equivalent "network outputs" (zenith VP, FoV across the
 short side, horizon), so every sign convention is the one of ``calibration.py``.
 
@@ -36,13 +36,13 @@ from pathlib import Path
 
 import numpy as np
 
-from . import constants as C
-from .calibration import Calibration, check_batch_args
-from .decode import decode_outputs
-from .errors import NoVanishingPointsError, SofiEdgeError
-from .image import load_bgr
-from .lines import detect_segments, filter_segments, resolve_backend
-from .vanishing import ManhattanFit, VPParams, fit_manhattan, vps_of
+from runtime import constants as C
+from runtime.pipeline.calibration import Calibration, check_batch_args
+from runtime.pipeline.decode import decode_outputs
+from runtime.errors import NoVanishingPointsError, SofiEdgeError
+from runtime.pipeline.image import load_bgr
+from runtime.pipeline.lines import detect_segments, filter_segments, resolve_backend
+from runtime.classical.vanishing import ManhattanFit, VPParams, fit_manhattan, vps_of
 
 ARCH = "classical"
 PROTOCOL = "none"                  # no network input: the whole image, principal point at its centre

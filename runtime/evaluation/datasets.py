@@ -25,8 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from . import metrics as M
-from .errors import DatasetError
+from runtime.evaluation import metrics as M
+from runtime.errors import DatasetError
 
 DATASETS: tuple[str, ...] = ("gsv", "hlw", "holicity", "synthetic")
 DEFAULT_SPLITS: dict[str, tuple[str, ...]] = {

@@ -5,7 +5,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from .errors import SofiEdgeError
+from runtime.errors import SofiEdgeError
 
 
 def _print_summary(summary: dict, paths: dict) -> None:
@@ -22,9 +22,9 @@ def _print_summary(summary: dict, paths: dict) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .cmd_calibrate import Progress
-    from .datasets import read_dataset
-    from .evaluate import DEFAULT_PROTOCOL, evaluate, load_predictor, summarize, write_outputs
+    from runtime.cli.calibrate import Progress
+    from runtime.evaluation.datasets import read_dataset
+    from runtime.evaluation.evaluate import DEFAULT_PROTOCOL, evaluate, load_predictor, summarize, write_outputs
 
     prog = "sofi-edge eval"
     protocol = args.protocol or DEFAULT_PROTOCOL[args.dataset]
@@ -60,12 +60,12 @@ def run(args: argparse.Namespace) -> int:
 
 
 def register(subparsers) -> None:
-    from .datasets import DATASETS
-    from .evaluate import LAYERS
-    from .image import PROTOCOLS
-    from .lines import BACKENDS
-    from .queries import SELECTIONS
-    from .session import PROVIDER_CHOICES
+    from runtime.evaluation.datasets import DATASETS
+    from runtime.evaluation.evaluate import LAYERS
+    from runtime.pipeline.image import PROTOCOLS
+    from runtime.pipeline.lines import BACKENDS
+    from runtime.pipeline.queries import SELECTIONS
+    from runtime.pipeline.session import PROVIDER_CHOICES
 
     p = subparsers.add_parser(
         "eval", help="evaluate a model on GSV, HLW, Holicity or a synthetic set (official metrics)",

@@ -11,7 +11,7 @@ from typing import Iterator
 import cv2
 import numpy as np
 
-from .errors import ImageReadError, SofiEdgeError
+from runtime.errors import ImageReadError, SofiEdgeError
 
 IMAGE_EXTS = frozenset({".jpg", ".jpeg", ".jpe", ".png", ".bmp", ".tif", ".tiff", ".webp", ".jp2",
                         ".pgm", ".ppm", ".pbm", ".pnm"})
@@ -128,8 +128,8 @@ class DrawWriter:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .calibrator import Calibrator
-    from .image import load_bgr
+    from runtime.pipeline.calibrator import Calibrator
+    from runtime.pipeline.image import load_bgr
 
     prog = "sofi-edge calibrate"
     if args.every < 1:
@@ -137,7 +137,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         if args.model in (None, "classical"):
-            from .classical import ClassicalCalibrator
+            from runtime.classical.calibrator import ClassicalCalibrator
             # Per image, "no reliable vanishing points" is then reported and skipped like any failure.
             calibrator = ClassicalCalibrator(lines=args.lines, on_unreliable="raise")
         else:
@@ -198,10 +198,10 @@ def run(args: argparse.Namespace) -> int:
 
 
 def register(subparsers) -> None:
-    from .image import PROTOCOLS
-    from .lines import BACKENDS
-    from .queries import SELECTIONS
-    from .session import PROVIDER_CHOICES
+    from runtime.pipeline.image import PROTOCOLS
+    from runtime.pipeline.lines import BACKENDS
+    from runtime.pipeline.queries import SELECTIONS
+    from runtime.pipeline.session import PROVIDER_CHOICES
 
     p = subparsers.add_parser(
         "calibrate", help="estimate pitch, roll, FoV and horizon of images and videos",

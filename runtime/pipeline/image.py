@@ -19,8 +19,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from . import constants as C
-from .errors import ImageReadError
+from runtime import constants as C
+from runtime.errors import ImageReadError
 
 PROTOCOLS: tuple[str, ...] = ("crop", "resize")
 

@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from . import constants as C
-from .errors import CustomOpLibraryError, ModelLoadError, ProviderError
-from .metadata import ModelSpec
+from runtime import constants as C
+from runtime.errors import CustomOpLibraryError, ModelLoadError, ProviderError
+from runtime.pipeline.metadata import ModelSpec
 
 CPU, CUDA = "CPUExecutionProvider", "CUDAExecutionProvider"
 PROVIDER_CHOICES: tuple[str, ...] = ("auto", "cpu", "cuda")
@@ -59,7 +59,7 @@ class LoadedModel:
 def custom_op_library() -> Path | None:
     """The built MSDeformAttn library, or None where it is not built (or custom_ops is absent)."""
     try:
-        import custom_ops
+        from custom_ops import msda as custom_ops
         path = custom_ops.library_path()
     except Exception:     # not built, not installed or failing to import: all mean "no library"
         return None

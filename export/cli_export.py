@@ -4,8 +4,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from .constants import ARCHS, DEFAULT_OPSET
-from .errors import SofiEdgeError
+from runtime.constants import ARCHS, DEFAULT_OPSET
+from runtime.errors import SofiEdgeError
 
 NEEDS_TORCH = ("sofi-edge {cmd} needs PyTorch and onnx: install the export extra, "
                "pip install 'sofi-edge[export]' (torch==2.13.0).")
@@ -15,6 +15,7 @@ def import_export(cmd: str):
     """The torch-side package, or a clear error if this is a runtime-only install."""
     try:
         import export
+        import export.build  # noqa: F401 - the torch import, which a runtime-only install lacks
     except ImportError as exc:
         if exc.name in ("torch", "onnx", "onnxscript"):
             raise SofiEdgeError(NEEDS_TORCH.format(cmd=cmd)) from None

@@ -32,9 +32,9 @@ import math
 
 import numpy as np
 
-from .calibration import Calibration
-from .image import PROTOCOLS
-from .metadata import OUTPUT_SEMANTICS
+from runtime.pipeline.calibration import Calibration
+from runtime.pipeline.image import PROTOCOLS
+from runtime.pipeline.metadata import OUTPUT_SEMANTICS
 
 _HOMOGENEOUS = ("raw_homogeneous", "unit_homogeneous")
 _FOVY = ("radians", "radians_sigmoid_pi")       # both are radians at the graph output

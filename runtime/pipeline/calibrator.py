@@ -9,13 +9,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .calibration import Calibration, check_batch_args
-from .decode import decode_outputs
-from .errors import NoSegmentsError, SofiEdgeError
-from .image import PROTOCOLS, load_bgr, network_input
-from .lines import detect_segments, filter_segments, resolve_backend
-from .queries import SELECTIONS, LineQueries, build_queries, stack_queries
-from .session import LoadedModel, open_model
+from runtime.pipeline.calibration import Calibration, check_batch_args
+from runtime.pipeline.decode import decode_outputs
+from runtime.errors import NoSegmentsError, SofiEdgeError
+from runtime.pipeline.image import PROTOCOLS, load_bgr, network_input
+from runtime.pipeline.lines import detect_segments, filter_segments, resolve_backend
+from runtime.pipeline.queries import SELECTIONS, LineQueries, build_queries, stack_queries
+from runtime.pipeline.session import LoadedModel, open_model
 
 
 class Calibrator:

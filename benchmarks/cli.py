@@ -10,8 +10,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from .constants import ARCHS, DEFAULT_OPSET
-from .errors import SofiEdgeError
+from runtime.constants import ARCHS, DEFAULT_OPSET
+from runtime.errors import SofiEdgeError
 
 _REPO = Path(__file__).resolve().parents[1]
 PARTS: tuple[str, ...] = ("models", "profile", "e2e", "variants")   # in the order they run

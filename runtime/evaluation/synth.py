@@ -5,7 +5,7 @@ ground truth is estimated from the image.
 
 World frame: x across the street, y **down**, z along the street; the ground is
 the plane y = 0 and the camera stands at ``(x, −height, z)``. The Manhattan
-directions are the world axes. Camera frame and pixels follow ``runtime.calibration``
+directions are the world axes. Camera frame and pixels follow ``runtime.pipeline.calibration``
 (x right, y down, z forward; the image spans [0, W] × [0, H], pixel centres at +0.5).
 
 Camera: ``R = Rz(−roll)·Rx(−pitch)·Ry(yaw)`` (world → camera) with the Google Street
@@ -516,7 +516,7 @@ def write_dataset(out: str | Path, n: int, seed: int = 0, width: int = 640, heig
     and, per image, ``sample_index`` — ``sample(seed, sample_index, W, H, ranges)``
     rebuilds it — yaw and camera position). ``progress``: called with each image name.
     """
-    from .lines import detect_segments
+    from runtime.pipeline.lines import detect_segments
 
     root = Path(out)
     (root / "images").mkdir(parents=True, exist_ok=True)
