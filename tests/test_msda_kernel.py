@@ -283,3 +283,119 @@ def test_cuda_variant_compiles_and_loads_for_cpu(tmp_path):
     so.register_custom_ops_library(str(path))
     sess = ort.InferenceSession(msda_model(2, 8, 1, 2), so, providers=["CPUExecutionProvider"])
     assert np.abs(sess.run(None, inputs)[0] - ms_deform_attn(**inputs)).max() <= TOL
+
+
+# --------------------------------------------------------------------------- crafted files (issue 13)
+INT64_MAX = 2**63 - 1
+
+# Level tables a crafted .onnx can carry as initializers: (shapes, starts, S of value). Each
+# product or sum on them wraps in int64 (H*W = 2^64 -> 0, 2^64 -> 0, start + 64 < 0), or is
+# negative, or simply lies past S; the op must refuse every one of them.
+CRAFTED_TABLES = {
+    "hw_2^32_squared_wraps_to_0": ([(2**32, 2**32)], None, 16),
+    "hw_2^62_times_4_wraps": ([(2**62, 4)], None, 16),
+    "start_int64_max_minus_63": ([(1, 64)], [INT64_MAX - 63], 64),
+    "start_int64_max": ([(1, 1)], [INT64_MAX], 64),
+    "negative_h": ([(-4, 4)], None, 16),
+    "negative_w": ([(4, -4)], None, 16),
+    "negative_start": ([(4, 4)], [-1], 16),
+    "second_level_wraps": ([(4, 4), (2**33, 2**31)], [0, 16], 32),
+    "one_past_s": ([(4, 4)], [1], 16),
+}
+
+
+def _crafted_feed(S: int, Lq: int = 64, L: int = 1) -> dict:
+    return {"value": np.ones((1, S, 1, 1), np.float32),
+            "sampling_locations": np.full((1, Lq, 1, L, 1, 2), 0.5, np.float32),
+            "attention_weights": np.ones((1, Lq, 1, L, 1), np.float32)}
+
+
+def _session(model: bytes) -> ort.InferenceSession:
+    so = ort.SessionOptions()
+    so.log_severity_level = 4
+    custom_ops.register(so)
+    return ort.InferenceSession(model, so, providers=["CPUExecutionProvider"])
+
+
+@pytest.mark.parametrize("name", sorted(CRAFTED_TABLES))
+def test_crafted_level_tables_baked_as_initializers_are_refused(name, msda_library):
+    shapes, starts, S = CRAFTED_TABLES[name]
+    sess = _session(msda_model(1, 1, len(shapes), 1, shapes, starts=starts))
+    bad_level = 1 if name == "second_level_wraps" else 0
+    with pytest.raises(Exception, match=rf"INVALID_ARGUMENT.*MSDeformAttn: level {bad_level} .*does not fit in "
+                                        rf"value's S = {S}"):
+        sess.run(None, _crafted_feed(S, L=len(shapes)))
+
+
+def test_largest_fitting_level_table_still_runs(msda_library):
+    # The bounds are exact: a level ending on S's last row is valid, sampled like any other.
+    shapes, starts = [(4, 4), (1, 1)], [0, 15]          # level 1 overlaps level 0's last pixel
+    inputs = make_case(9, 1, 6, 1, 2, [(4, 4), (1, 1)], 2)
+    inputs["level_start_index"] = np.array(starts, np.int64)
+    got = _session(msda_model(1, 2, 2, 2, shapes, starts=starts)).run(None, {
+        k: inputs[k] for k in ("value", "sampling_locations", "attention_weights")})[0]
+    assert np.abs(got - ms_deform_attn(**inputs)).max() <= TOL
+
+
+def _crafted_graph(table: np.ndarray, starts: np.ndarray, n_inputs: int = 5) -> bytes:
+    """One MSDeformAttn node with exactly these initializers (any shape) and undeclared input shapes."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    from runtime.constants import DEFAULT_OPSET, MSDA_DOMAIN, MSDA_OP
+
+    f = TensorProto.FLOAT
+    # No declared shapes at all (not even ranks): onnxruntime then leaves every check to the op.
+    inputs = [helper.make_tensor_value_info(name, f, None)
+              for name in ("value", "sampling_locations", "attention_weights")]
+    inits = [numpy_helper.from_array(np.asarray(table, np.int64), "spatial_shapes"),
+             numpy_helper.from_array(np.asarray(starts, np.int64), "level_start_index")]
+    names = ["value", "spatial_shapes", "level_start_index", "sampling_locations", "attention_weights"][:n_inputs]
+    node = helper.make_node(MSDA_OP, names, ["output"], domain=MSDA_DOMAIN)
+    graph = helper.make_graph([node], "crafted", inputs, [helper.make_tensor_value_info("output", f, None)],
+                              initializer=inits)
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", DEFAULT_OPSET),
+                                                   helper.make_opsetid(MSDA_DOMAIN, 1)]).SerializeToString()
+
+
+@pytest.mark.parametrize("table, starts, feed, message", [
+    (np.array([4, 4]), np.array([0]), {}, r"spatial_shapes must be \[L, 2\], got \[2\]"),
+    (np.array([[4, 4, 1]]), np.array([0]), {}, r"spatial_shapes must be \[L, 2\], got \[1, 3\]"),
+    (np.array([[4, 4]]), np.array([0, 0]), {}, r"level_start_index must be \[L\] with L = 1, got \[2\]"),
+    (np.array([[4, 4]]), np.array([[0]]), {}, r"level_start_index must be \[L\] with L = 1, got \[1, 1\]"),
+    (np.array([[4, 4], [2, 2]]), np.array([0, 16]), {}, r"sampling_locations .* does not match value .* in N, M or L"),
+    (np.array([[4, 4]]), np.array([0]), {"value": np.ones((16, 1, 1), np.float32)},
+     r"value must be \[N, S, M, D\], got \[16, 1, 1\]"),
+    (np.array([[4, 4]]), np.array([0]), {"sampling_locations": np.ones((1, 3, 1, 1, 1, 3), np.float32)},
+     r"sampling_locations must be \[N, Lq, M, L, P, 2\], got \[1, 3, 1, 1, 1, 3\]"),
+    (np.array([[4, 4]]), np.array([0]), {"attention_weights": np.ones((1, 3, 1, 1), np.float32)},
+     r"attention_weights must be \[N, Lq, M, L, P\], got \[1, 3, 1, 1\]"),
+    (np.array([[4, 4]]), np.array([0]), {"value": np.ones((1, 16, 1, 4097), np.float32)},
+     r"channels per head D = 4097 exceeds the supported 4096"),
+])
+def test_crafted_shape_mismatches_are_refused(table, starts, feed, message, msda_library):
+    sess = _session(_crafted_graph(table, starts))
+    base = {"value": np.ones((1, 16, 1, 1), np.float32),
+            "sampling_locations": np.full((1, 3, 1, 1, 1, 2), 0.5, np.float32),
+            "attention_weights": np.ones((1, 3, 1, 1, 1), np.float32)}
+    with pytest.raises(Exception, match="INVALID_ARGUMENT.*MSDeformAttn: " + message):
+        sess.run(None, base | feed)
+
+
+def test_zero_sized_axis_cannot_make_the_output_size_overflow(msda_library):
+    # With L = 0 sampling_locations holds no element whatever Lq is; an output [1, 2^59, 4]
+    # has 2^61 elements, 2^63 bytes: the op refuses it before allocating anything.
+    sess = _session(_crafted_graph(np.zeros((0, 2)), np.zeros(0)))
+    feed = {"value": np.ones((1, 16, 1, 4), np.float32),
+            "sampling_locations": np.zeros((1, 2**59, 1, 0, 1, 2), np.float32),
+            "attention_weights": np.zeros((1, 2**59, 1, 0, 1), np.float32)}
+    with pytest.raises(Exception, match="MSDeformAttn: sizes too large"):
+        sess.run(None, feed)
+    # No level at all with a sane Lq is valid: nothing to sample, zeros.
+    feed = {k: v[:, :5] if k != "value" else v for k, v in feed.items()}
+    assert np.array_equal(sess.run(None, feed)[0], np.zeros((1, 5, 4), np.float32))
+
+
+@pytest.mark.parametrize("n_inputs", [0, 3, 4])
+def test_node_with_too_few_inputs_is_refused_at_load(n_inputs, msda_library):
+    with pytest.raises(Exception, match=f"MSDeformAttn: the node must have 5 inputs .* it has {n_inputs}"):
+        _session(_crafted_graph(np.array([[4, 4]]), np.array([0]), n_inputs=n_inputs))

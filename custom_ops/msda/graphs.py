@@ -40,11 +40,13 @@ def _io(M: int | str, D: int | str, L: int | str, P: int | str):
 
 
 def msda_model(M: int, D: int, L: int, P: int, shapes: Sequence[tuple[int, int]] | None = None,
-               *, symbolic: bool = False) -> bytes:
+               *, symbolic: bool = False, starts: Sequence[int] | None = None) -> bytes:
     """Serialized model with one MSDeformAttn node.
 
     With ``shapes`` the level table is baked in as initializers (as an exported
     model has it); otherwise spatial_shapes and level_start_index are inputs.
+    ``starts`` overrides the baked level_start_index (default: contiguous levels),
+    e.g. to write the crafted tables a hostile file may carry.
     ``symbolic`` declares M, D, L and P as named dims, so that onnxruntime
     leaves every shape check to the kernel.
     """
@@ -53,7 +55,8 @@ def msda_model(M: int, D: int, L: int, P: int, shapes: Sequence[tuple[int, int]]
     inputs, output = _io(*(("M", "D", "L", "P") if symbolic else (M, D, L, P)))
     initializers = []
     if shapes is not None:
-        table, starts = level_table(shapes)
+        table, contiguous = level_table(shapes)
+        starts = contiguous if starts is None else np.asarray(starts, np.int64).reshape(-1)
         initializers = [numpy_helper.from_array(table, "spatial_shapes"),
                         numpy_helper.from_array(starts, "level_start_index")]
         inputs = [inputs[0], inputs[3], inputs[4]]

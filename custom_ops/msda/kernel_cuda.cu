@@ -67,6 +67,8 @@ int msda_cuda_launch(const MsdaDims& dims, const MsdaTensors& t, void* stream) {
     lv.w[l] = t.spatial_shapes[2 * l + 1];
     lv.start[l] = t.level_start_index[l];
   }
+  // items * D <= kMaxElements (validate.h): the block count and the kernel's
+  // grid-stride index (total + gridDim * blockDim) cannot overflow.
   const int64_t total = dims.items() * dims.D;
   constexpr int threads = 256;
   int64_t blocks = (total + threads - 1) / threads;

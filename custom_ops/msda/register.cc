@@ -33,8 +33,11 @@ using Ort::Custom::Tensor;
 // enough to balance two threads on the decoder's 515 queries, large enough to
 // make the per-task dispatch negligible.
 int64_t items_per_task(const MsdaDims& d) {
-  const int64_t per_item = d.L * d.P * (d.D > 0 ? d.D : 1) * 4;
-  const int64_t items = (int64_t{1} << 16) / (per_item > 0 ? per_item : 1);
+  constexpr int64_t kWork = int64_t{1} << 16;
+  const int64_t points = d.L * d.P;  // fits: msda_dims bounded items * L * P * 2
+  if (points >= kWork) return 1;     // one item is already enough work (and L*P*D*4 might overflow)
+  const int64_t per_item = points * (d.D > 0 ? d.D : 1) * 4;  // < 2^16 * kMaxHeadDim * 4
+  const int64_t items = kWork / (per_item > 0 ? per_item : 1);
   return items > 0 ? items : 1;
 }
 
@@ -107,6 +110,7 @@ Ort::Status compute_cpu_impl(OrtKernelContext* context, const Tensor<float>& val
   if (dims.M == 1 || dims.S == 0) {  // already head-major, or nothing to sample
     job.value_head_major = job.t.value;
   } else {
+    // N*S*M*D <= kMaxElements (msda_dims), so neither this nor the byte count overflows.
     const size_t floats = static_cast<size_t>(dims.N * dims.S * dims.M * dims.D);
     scratch = std::make_unique<Scratch>(context, sizeof(float) * floats);
     job.layout_buffer = scratch->data();
@@ -181,6 +185,13 @@ Ort::Status compute_cuda(OrtKernelContext* context, const Tensor<float>& value, 
 // [N, Lq, M, L, P, 2]; symbolic N and Lq are passed through.
 Ort::Status infer_shape(Ort::ShapeInferContext& ctx) {
   using Dim = Ort::ShapeInferContext::SymbolicInteger;
+  // A crafted node may list fewer inputs than the op has. ORT only logs a
+  // returned status here, but fails the model load on an exception.
+  if (ctx.GetInputCount() != 5) {
+    std::string msg = "MSDeformAttn: the node must have 5 inputs (value, spatial_shapes, level_start_index, "
+                            "sampling_locations, attention_weights), it has " + std::to_string(ctx.GetInputCount());
+    ORT_CXX_API_THROW(std::move(msg), ORT_INVALID_GRAPH);
+  }
   const auto& value = ctx.GetInputShape(0);
   const auto& loc = ctx.GetInputShape(3);
   if (value.size() != 4 || loc.size() != 6) {
@@ -190,7 +201,11 @@ Ort::Status infer_shape(Ort::ShapeInferContext& ctx) {
   // ORT writes integer dims verbatim, so an unknown M * D has no integer to
   // give; the output then keeps the type alone.
   if (!channels_known) return Ort::Status(nullptr);
-  return ctx.SetOutputShape(0, {loc[0], loc[1], Dim(value[2].AsInt() * value[3].AsInt())});
+  int64_t channels = 0;  // M and D are the graph's declared dims: a crafted file may make M * D overflow
+  if (!checked_mul(value[2].AsInt(), value[3].AsInt(), channels)) {
+    return Ort::Status("MSDeformAttn: value's declared M * D is too large", ORT_INVALID_ARGUMENT);
+  }
+  return ctx.SetOutputShape(0, {loc[0], loc[1], Dim(channels)});
 }
 
 Ort::Custom::OrtLiteCustomOp* cpu_op() {
