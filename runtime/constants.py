@@ -16,6 +16,7 @@ DEFAULT_OPSET: int = 18
 MSDA_DOMAIN: str = "sofi_edge"
 MSDA_OP: str = "MSDeformAttn"
 ARCHS: tuple[str, ...] = ("sofi", "ctrlc", "mscc")
+MAX_IMAGE_PIXELS: int = 100_000_000         # inputs above this are refused before decoding
 
 # pylsd-nova defaults used at training time: lsd(gray, scale=0.5)
 LSD_SCALE: float = 0.5

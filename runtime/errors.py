@@ -48,3 +48,15 @@ class DatasetError(SofiEdgeError):
 
 class EvaluationError(SofiEdgeError):
     """An evaluation cannot run as asked (e.g. a decoder layer the model was not exported with)."""
+
+
+class ModelRunError(SofiEdgeError):
+    """onnxruntime failed to run a loaded model (a malformed or crafted graph, e.g. a bad level table)."""
+
+
+class InputTooLargeError(ImageReadError):
+    """An input image or video frame declares more pixels than the configured limit."""
+
+
+class ArgumentError(SofiEdgeError, ValueError):
+    """An API argument or CLI option is out of its documented range (e.g. threads, max_pixels)."""

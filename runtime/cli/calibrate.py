@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -11,12 +12,16 @@ from typing import Iterator
 import cv2
 import numpy as np
 
-from runtime.errors import ImageReadError, SofiEdgeError
+from runtime.errors import ImageReadError, InputTooLargeError, ModelRunError, SofiEdgeError
 
 IMAGE_EXTS = frozenset({".jpg", ".jpeg", ".jpe", ".png", ".bmp", ".tif", ".tiff", ".webp", ".jp2",
                         ".pgm", ".ppm", ".pbm", ".pnm"})
 VIDEO_EXTS = frozenset({".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv", ".flv"})
 PROGRESS_MIN_ITEMS = 10      # below this, a progress bar is noise
+# Containers whose frame count is an index (exact); others (MKV, WebM, ...) estimate it from
+# the duration, so a shortfall within VIDEO_COUNT_SLACK of the count is not called truncation.
+EXACT_COUNT_EXTS = frozenset({".avi", ".mp4", ".mov", ".m4v"})
+VIDEO_COUNT_SLACK = 0.02
 
 
 @dataclass(frozen=True)
@@ -52,15 +57,32 @@ def expand_inputs(paths: list[str]) -> tuple[list[Source], list[tuple[str, str]]
     return sources, bad
 
 
-def frames(source: Source, every: int) -> Iterator[tuple[int | None, np.ndarray | Path]]:
-    """``(frame index or None, image or path)`` items of a source."""
+def _missing_frames(path: Path, read: int, declared: int) -> bool:
+    """Whether ``read`` frames fall short of the ``declared`` count by more than the container's slack."""
+    slack = 0 if path.suffix.lower() in EXACT_COUNT_EXTS else int(declared * VIDEO_COUNT_SLACK) + 1
+    return declared > 0 and read < declared - slack
+
+
+def frames(source: Source, every: int,
+           max_pixels: int | None = None) -> Iterator[tuple[int | None, np.ndarray | Path]]:
+    """``(frame index or None, image or path)`` items of a source.
+
+    A video whose frames exceed ``max_pixels`` is refused before its first frame is decoded;
+    one that ends before the frame count its container declares (truncated, corrupt) yields the
+    frames it has, then raises ImageReadError saying how many were read.
+    """
     if not source.video:
         yield None, source.path
         return
+    from runtime.pipeline.image import check_pixels
+
     cap = cv2.VideoCapture(str(source.path))
     if not cap.isOpened():
         raise ImageReadError(f"{source.path}: OpenCV cannot open this video; check the file or convert it to MP4.")
     try:
+        width, height = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+        check_pixels(width, height, max_pixels, f"{source.path}: each video frame")
+        declared = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
         index = 0
         while cap.grab():
             if index % every == 0:
@@ -70,6 +92,9 @@ def frames(source: Source, every: int) -> Iterator[tuple[int | None, np.ndarray 
             index += 1
         if index == 0:
             raise ImageReadError(f"{source.path}: the video has no decodable frame.")
+        if _missing_frames(source.path, index, declared):
+            raise ImageReadError(f"{source.path}: the video is truncated or corrupt: {index} of the {declared} "
+                                 "frames its container declares could be read")
     finally:
         cap.release()
 
@@ -131,18 +156,27 @@ def run(args: argparse.Namespace) -> int:
     from runtime.pipeline.calibrator import Calibrator
     from runtime.pipeline.image import load_bgr
 
+    from runtime.pipeline.image import OPENCV_PIXELS_ENV
+    from runtime.pipeline.limits import check_max_pixels, check_threads
+
     prog = "sofi-edge calibrate"
     if args.every < 1:
         print(f"{prog}: error: --every must be >= 1", file=sys.stderr)
         return 2
     try:
+        threads = check_threads(args.threads)
+        max_pixels = check_max_pixels(args.max_pixels)
+        # Nothing is decoded yet, so OpenCV still takes its limit from the environment: make it
+        # the flag's (the header probe cannot read every format).
+        os.environ[OPENCV_PIXELS_ENV] = str(max_pixels or 2**62)
         if args.model in (None, "classical"):
             from runtime.classical.calibrator import ClassicalCalibrator
             # Per image, "no reliable vanishing points" is then reported and skipped like any failure.
             calibrator = ClassicalCalibrator(lines=args.lines, on_unreliable="raise")
         else:
-            calibrator = Calibrator(args.model, args.provider, args.threads, protocol=args.protocol,
-                                    selection=args.selection, seed=args.seed, lines=args.lines)
+            calibrator = Calibrator(args.model, args.provider, threads, protocol=args.protocol,
+                                    selection=args.selection, seed=args.seed, lines=args.lines,
+                                    max_pixels=max_pixels)
     except SofiEdgeError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
@@ -170,12 +204,21 @@ def run(args: argparse.Namespace) -> int:
 
     for source in sources:
         try:
-            for frame, image in frames(source, args.every):
+            for frame, image in frames(source, args.every, max_pixels):
                 name = str(source.path) if frame is None else f"{source.path}#{frame}"
                 try:
-                    bgr = load_bgr(image)
+                    bgr = load_bgr(image, max_pixels)
                     cal = calibrator.calibrate(bgr)
                     drawer.write(source, frame, bgr, cal)
+                except ModelRunError as exc:
+                    # The model, not this input, is broken: every further input would fail alike.
+                    progress.clear()
+                    print(f"{prog}: error: {exc}", file=sys.stderr)
+                    return 2
+                except MemoryError:
+                    failed += 1
+                    report(name, InputTooLargeError("out of memory while calibrating this input; downscale it or "
+                                                    "lower --max-pixels"))
                 except (SofiEdgeError, cv2.error, OSError, ValueError) as exc:
                     failed += 1
                     report(name, exc)
@@ -198,6 +241,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def register(subparsers) -> None:
+    from runtime import constants as C
     from runtime.pipeline.image import PROTOCOLS
     from runtime.pipeline.lines import BACKENDS
     from runtime.pipeline.queries import SELECTIONS
@@ -214,7 +258,11 @@ def register(subparsers) -> None:
     p.add_argument("--json", action="store_true", help="one JSON object per image on stdout (else a table)")
     p.add_argument("--include-lines", action="store_true", help="with --json: every segment with class and score")
     p.add_argument("--draw", metavar="OUT_DIR", help="write images annotated with horizon, zenith and lines")
-    p.add_argument("--threads", type=int, metavar="N", help="onnxruntime intra-op threads")
+    p.add_argument("--threads", type=int, metavar="N",
+                   help="onnxruntime intra-op threads (1 to 4 per CPU; default: onnxruntime's choice)")
+    p.add_argument("--max-pixels", type=float, default=C.MAX_IMAGE_PIXELS, metavar="N",
+                   help=f"refuse images and video frames of more pixels, before decoding them "
+                        f"(default {C.MAX_IMAGE_PIXELS:.0e} = {C.MAX_IMAGE_PIXELS // 10**6} MP; 0: no limit)")
     p.add_argument("--provider", choices=PROVIDER_CHOICES, default="auto",
                    help="auto: CUDA when onnxruntime-gpu sees a GPU, else CPU")
     p.add_argument("--every", type=int, default=1, metavar="K", help="videos: use every K-th frame (default 1)")

@@ -11,10 +11,11 @@ import numpy as np
 
 from runtime.pipeline.calibration import Calibration, check_batch_args
 from runtime.pipeline.decode import decode_outputs
-from runtime.errors import NoSegmentsError, SofiEdgeError
-from runtime.pipeline.image import PROTOCOLS, load_bgr, network_input
+from runtime.errors import InputTooLargeError, ModelRunError, NoSegmentsError, SofiEdgeError
+from runtime.pipeline.image import MAX_PIXELS, PROTOCOLS, load_bgr, network_input
 from runtime.pipeline.lines import detect_segments, filter_segments, resolve_backend
 from runtime.pipeline.queries import SELECTIONS, LineQueries, build_queries, stack_queries
+from runtime.pipeline.limits import check_max_pixels, check_threads
 from runtime.pipeline.session import LoadedModel, open_model
 
 
@@ -28,16 +29,19 @@ class Calibrator:
     segments in detection order, deterministic) or "official" (512 drawn with
     replacement, weighted by length, from ``seed``). ``lines``: the line-detector
     backend ("auto", "native", "pylsd", "opencv"). ``custom_ops``: see ``open_model``.
+    ``max_pixels``: larger images are refused before decoding (None: no limit).
     """
 
     def __init__(self, model_path: str | Path, providers: str | list[str] | None = None,
                  threads: int | None = None, *, protocol: str = "crop", selection: str = "longest",
-                 seed: int | None = 0, lines: str = "auto", custom_ops: str | Path | None = "auto") -> None:
+                 seed: int | None = 0, lines: str = "auto", custom_ops: str | Path | None = "auto",
+                 max_pixels: int | None = MAX_PIXELS) -> None:
         if protocol not in PROTOCOLS:
             raise ValueError(f"unknown image protocol {protocol!r}; choose one of {PROTOCOLS}.")
         if selection not in SELECTIONS:
             raise ValueError(f"unknown segment selection {selection!r}; choose one of {SELECTIONS}.")
-        self.model: LoadedModel = open_model(model_path, providers, threads, custom_ops)
+        self.max_pixels = check_max_pixels(max_pixels)
+        self.model: LoadedModel = open_model(model_path, providers, check_threads(threads), custom_ops)
         self.spec = self.model.spec
         self.protocol, self.selection, self.seed = protocol, selection, seed
         self.lines_backend = resolve_backend(lines)
@@ -49,7 +53,16 @@ class Calibrator:
     def _prepare(self, image, segments) -> tuple[np.ndarray, np.ndarray, LineQueries, str | None, tuple[int, int]]:
         """One image's network input ``[3, S, S]``, its selected segments ``[K, 4]`` px, queries,
         the detector used (None for given segments) and its size (W, H)."""
-        bgr = load_bgr(image)
+        try:
+            return self._prepare_image(image, segments)
+        except MemoryError:
+            # numpy's _ArrayMemoryError included: this input is too large for this machine, not the batch.
+            where = f"{image}: " if isinstance(image, (str, Path)) else ""
+            raise InputTooLargeError(f"{where}out of memory while preparing this image; downscale it or lower "
+                                     "the pixel limit (max_pixels / --max-pixels)") from None
+
+    def _prepare_image(self, image, segments):
+        bgr = load_bgr(image, self.max_pixels)
         h, w = bgr.shape[:2]
         if segments is None:
             segs_px, backend = detect_segments(bgr, self.lines_backend, min_length=self.spec.min_line_length,
@@ -67,6 +80,19 @@ class Calibrator:
         return tensor, segs_px[queries.index], queries, backend, (w, h)
 
     def _run(self, tensors: list[np.ndarray], queries: list[LineQueries]) -> dict[str, np.ndarray]:
+        try:
+            return self._run_session(tensors, queries)
+        except SofiEdgeError:
+            raise
+        except Exception as exc:
+            if not type(exc).__module__.startswith("onnxruntime"):
+                raise
+            # onnxruntime's pybind errors (Fail, InvalidArgument, ...): the model, not this image, is at fault.
+            why = " ".join(str(exc).split())
+            raise ModelRunError(f"{self.model.path}: onnxruntime cannot run this model ({why}); the file is "
+                                "malformed or was not written by `sofi-edge export`: re-export it") from None
+
+    def _run_session(self, tensors: list[np.ndarray], queries: list[LineQueries]) -> dict[str, np.ndarray]:
         feeds = {"image": np.stack(tensors), **stack_queries(queries)}
         fixed = self.model.batch_size
         if fixed is None or fixed == len(tensors):
@@ -87,8 +113,9 @@ class Calibrator:
                         errors: str = "raise") -> list[Calibration | SofiEdgeError]:
         """Calibrate several images through one session call; ``segments``: one ``[N, 4]`` (or None) each.
 
-        ``errors="return"`` keeps going past a bad input (unreadable file, no segments): its
-        slot holds the SofiEdgeError that says why, and the other images are still calibrated.
+        ``errors="return"`` keeps going past a bad input (unreadable file, no segments, too many
+        pixels, out of memory): its slot holds the SofiEdgeError that says why, and the other images
+        are still calibrated. A model that onnxruntime cannot run raises ModelRunError either way.
         """
         check_batch_args(images, segments, errors)
         prepared: list = []

@@ -11,33 +11,74 @@ Two protocols map a W×H photo to the square network input:
 
 Either way: ``cv2.resize`` (INTER_LINEAR) to ``size``×``size``, BGR→RGB, /255,
 ImageNet mean/std, CHW float32.
+
+Pixel limit: an input larger than ``max_pixels`` (default ``MAX_PIXELS``, 100 MP,
+more than any camera sensor in use) is refused before it is decoded, from the size
+its header declares (``runtime.pipeline.image_header``). OpenCV's own limit,
+``OPENCV_IO_MAX_IMAGE_PIXELS``, is set to the same default at import unless the
+environment sets it, so formats the header probe does not read are bounded too;
+raising ``max_pixels`` above it needs that variable raised before the process starts.
 """
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from runtime import constants as C
-from runtime.errors import ImageReadError
+from runtime.errors import ImageReadError, InputTooLargeError
+from runtime.pipeline.image_header import declared_size
 
 PROTOCOLS: tuple[str, ...] = ("crop", "resize")
+MAX_PIXELS: int = C.MAX_IMAGE_PIXELS
+OPENCV_PIXELS_ENV: str = "OPENCV_IO_MAX_IMAGE_PIXELS"
+# OpenCV reads the variable once, at its first decode, which this import precedes in the runtime.
+os.environ.setdefault(OPENCV_PIXELS_ENV, str(MAX_PIXELS))
 
 
-def load_bgr(image: np.ndarray | str | Path) -> np.ndarray:
-    """A uint8 BGR image ``[H, W, 3]`` from a path or an array (gray and BGRA are converted)."""
+def check_pixels(width: int, height: int, max_pixels: int | None, what: str) -> None:
+    """Raise InputTooLargeError when ``width`` × ``height`` exceeds ``max_pixels`` (None: no limit)."""
+    if max_pixels is not None and width * height > max_pixels:
+        raise InputTooLargeError(
+            f"{what} is {width}x{height} = {width * height / 1e6:.1f} MP, over the limit of "
+            f"{max_pixels / 1e6:g} MP; refused before decoding. If it is a real photo, raise the limit "
+            f"(--max-pixels, or max_pixels= in the API) or downscale it.")
+
+
+def _decode(path: Path, max_pixels: int | None) -> np.ndarray:
+    # imdecode of the raw bytes, unlike imread, also handles non-ASCII paths.
+    data = np.fromfile(str(path), dtype=np.uint8)
+    size = declared_size(data[:65536].tobytes()) if data.size else None
+    if size is not None:
+        check_pixels(size[0], size[1], max_pixels, f"{path}: the image")
+    try:
+        bgr = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
+    except cv2.error as exc:
+        if "CV_IO_MAX_IMAGE_PIXELS" in str(exc):
+            raise InputTooLargeError(
+                f"{path}: the image has more pixels than OpenCV's limit {OPENCV_PIXELS_ENV}="
+                f"{os.environ.get(OPENCV_PIXELS_ENV)}; raise that variable before starting if it is a real "
+                "photo.") from None
+        raise ImageReadError(f"{path}: OpenCV cannot decode it ({' '.join(str(exc).split())[-200:]}).") from None
+    if bgr is None:
+        raise ImageReadError(
+            f"{path}: not a readable image (OpenCV cannot decode it); pass a JPEG, PNG, BMP, TIFF or WebP file.")
+    return bgr
+
+
+def load_bgr(image: np.ndarray | str | Path, max_pixels: int | None = MAX_PIXELS) -> np.ndarray:
+    """A uint8 BGR image ``[H, W, 3]`` from a path or an array (gray and BGRA are converted).
+
+    A file that declares more than ``max_pixels`` pixels raises InputTooLargeError before it
+    is decoded (None: no limit); arrays are already decoded and pass as they are.
+    """
     if isinstance(image, (str, Path)):
         path = Path(image)
         if not path.is_file():
             raise ImageReadError(f"{path}: no such file; check the path.")
-        # imdecode of the raw bytes, unlike imread, also handles non-ASCII paths.
-        data = np.fromfile(str(path), dtype=np.uint8)
-        bgr = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
-        if bgr is None:
-            raise ImageReadError(
-                f"{path}: not a readable image (OpenCV cannot decode it); pass a JPEG, PNG, BMP, TIFF or WebP file.")
-        return bgr
+        return _decode(path, max_pixels)
     arr = np.asarray(image)
     if arr.dtype != np.uint8:
         raise ImageReadError(f"image array has dtype {arr.dtype}; pass uint8 BGR (as cv2.imread returns).")

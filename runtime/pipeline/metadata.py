@@ -12,9 +12,7 @@ from pathlib import Path
 
 from runtime import constants as C
 from runtime.errors import ModelMetadataError
-
-PREFIX = "sofi_edge."
-SCHEMA_VERSION = 1
+from runtime.pipeline.metadata_schema import PREFIX, SCHEMA_VERSION, parse_props
 
 # What each architecture's heads mean (decode.py acts on these).
 OUTPUT_SEMANTICS: dict[str, dict[str, str]] = {
@@ -63,32 +61,39 @@ class ModelSpec:
 
     @classmethod
     def from_props(cls, props: dict[str, str], source: str = "model") -> "ModelSpec":
-        """Parse ``metadata_props``; raise ModelMetadataError if they are not ours."""
+        """Parse and validate ``metadata_props`` against ``SCHEMA``; raise ModelMetadataError naming the bad key."""
         ours = {k[len(PREFIX):]: v for k, v in props.items() if k.startswith(PREFIX)}
         if "arch" not in ours:
             raise ModelMetadataError(
                 f"{source} has no sofi-edge metadata (no '{PREFIX}arch' key): it was not written by "
                 "`sofi-edge export`. Export it with `sofi-edge export --arch ARCH --checkpoint CKPT --out MODEL.onnx`.")
-        kwargs = {}
-        for name, f in cls.__dataclass_fields__.items():
-            if name not in ours:
-                continue
-            raw = ours[name]
-            kwargs[name] = raw if f.type == "str" else json.loads(raw)
-        for name in ("inputs", "outputs", "mean", "std"):
-            if name in kwargs:
-                kwargs[name] = tuple(kwargs[name])
-        try:
-            spec = cls(**kwargs)
-        except TypeError as exc:
-            raise ModelMetadataError(f"{source}: incomplete sofi-edge metadata ({exc}); re-export the model.") from exc
-        if spec.arch not in C.ARCHS:
-            raise ModelMetadataError(f"{source}: unknown arch {spec.arch!r} in metadata; expected one of {C.ARCHS}.")
-        if spec.schema_version > SCHEMA_VERSION:
-            raise ModelMetadataError(
-                f"{source} was exported by a newer sofi-edge (metadata schema {spec.schema_version} > "
-                f"{SCHEMA_VERSION}); upgrade sofi-edge.")
-        return spec
+        return cls(**parse_props(ours, source))
+
+    def line_outputs(self) -> tuple[str, ...]:
+        """Names of the line-logit outputs this spec's semantics decode."""
+        sem = {**OUTPUT_SEMANTICS[self.arch], **self.output_semantics}
+        return tuple(sem["line_logits"].split(","))
+
+    def check_graph(self, inputs: list[str], outputs: list[str], source: str = "model") -> None:
+        """Raise ModelLoadError unless the graph's ``inputs``/``outputs`` are what this spec declares.
+
+        Every graph input must be one the runtime feeds and the spec lists; every declared
+        output, and every head the decoder reads (with its ``_auxI`` copies), must be in the graph.
+        """
+        from runtime.errors import ModelLoadError
+
+        unknown = [n for n in inputs if n not in self.inputs]
+        if unknown:
+            raise ModelLoadError(f"{source}: the graph has inputs {unknown} its metadata does not declare "
+                                 f"({list(self.inputs)}); the file is not a consistent sofi-edge export.")
+        heads = ("pred_zvp", "pred_fovy", "pred_hl", *self.line_outputs())
+        needed = list(self.outputs) + [h for h in heads if h not in self.outputs]
+        needed += [f"{h}_aux{i}" for i in range(self.aux_layers) for h in heads]
+        missing = [n for n in dict.fromkeys(needed) if n not in outputs]
+        if missing:
+            raise ModelLoadError(f"{source}: its {self.arch} metadata needs outputs {missing[:6]} that the graph "
+                                 f"lacks (graph outputs: {outputs[:8]}); metadata and graph do not match: "
+                                 "re-export the model.")
 
 
 def read_spec(model_path: str | Path) -> ModelSpec:

@@ -95,7 +95,7 @@ def resolve_providers(providers: str | list[str] | tuple[str, ...] | None = None
 
 def _session_options(threads: int | None, library: Path | None, optimize: bool = True) -> ort.SessionOptions:
     so = ort.SessionOptions()
-    so.log_severity_level = 3          # ORT's warnings (e.g. CUDA fallbacks) are reported by us instead
+    so.log_severity_level = 4          # ORT's warnings and errors (e.g. CUDA fallbacks) are reported by us instead
     if not optimize:                   # e.g. only reading metadata: skip the graph optimisations
         so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
     if threads:
@@ -152,4 +152,5 @@ def open_model(model_path: str | Path, providers: str | list[str] | None = None,
     missing = [n for n in spec.inputs if n not in names]
     if missing:
         raise ModelLoadError(f"{path}: metadata declares inputs {missing} the graph lacks; re-export the model.")
+    spec.check_graph([i.name for i in session.get_inputs()], [o.name for o in session.get_outputs()], str(path))
     return LoadedModel(path=path, session=session, spec=spec, providers=used)

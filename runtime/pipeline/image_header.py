@@ -1,0 +1,119 @@
+"""The pixel size an image file declares, read from its header without decoding it.
+
+A few hundred bytes of a crafted file can declare 20000×20000 pixels; decoding it
+would allocate gigabytes. ``declared_size`` reads the header of the formats OpenCV
+decodes most often (PNG, JPEG, BMP, GIF, WebP, PNM, TIFF) so the caller can refuse
+the file first; for other formats it returns None and OpenCV's own limit
+(``OPENCV_IO_MAX_IMAGE_PIXELS``, set by ``runtime.pipeline.image``) applies.
+"""
+from __future__ import annotations
+
+import struct
+
+_JPEG_SOF = frozenset({0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF})
+
+
+def declared_size(data: bytes) -> tuple[int, int] | None:
+    """``(width, height)`` from the header of ``data``, or None when the format is not probed here
+    or the header is too short to say (the decoder then rejects the file itself)."""
+    for probe in (_png, _jpeg, _bmp, _gif, _webp, _pnm, _tiff):
+        try:
+            size = probe(data)
+        except (struct.error, IndexError, ValueError):
+            return None
+        if size is not None:
+            return size
+    return None
+
+
+def _png(d: bytes) -> tuple[int, int] | None:
+    if not d.startswith(b"\x89PNG\r\n\x1a\n"):
+        return None
+    return struct.unpack(">II", d[16:24])        # IHDR is the first chunk: width, height
+
+
+def _jpeg(d: bytes) -> tuple[int, int] | None:
+    if not d.startswith(b"\xff\xd8"):
+        return None
+    i = 2
+    while i + 4 <= len(d):
+        if d[i] != 0xFF:
+            return None
+        marker = d[i + 1]
+        if marker == 0xFF:                        # fill byte
+            i += 1
+            continue
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:   # markers without a length
+            i += 2
+            continue
+        length = struct.unpack(">H", d[i + 2:i + 4])[0]
+        if marker in _JPEG_SOF:
+            height, width = struct.unpack(">HH", d[i + 5:i + 9])
+            return width, height
+        if marker == 0xDA:                        # scan data before any frame header: malformed
+            return None
+        i += 2 + length
+    return None
+
+
+def _bmp(d: bytes) -> tuple[int, int] | None:
+    if not d.startswith(b"BM") or len(d) < 26:
+        return None
+    header = struct.unpack("<I", d[14:18])[0]
+    if header == 12:                              # OS/2 BITMAPCOREHEADER: 16-bit sizes
+        return struct.unpack("<HH", d[18:22])
+    width, height = struct.unpack("<ii", d[18:26])
+    return abs(width), abs(height)               # negative height: top-down rows
+
+
+def _gif(d: bytes) -> tuple[int, int] | None:
+    if not d.startswith((b"GIF87a", b"GIF89a")):
+        return None
+    return struct.unpack("<HH", d[6:10])
+
+
+def _webp(d: bytes) -> tuple[int, int] | None:
+    if not (d.startswith(b"RIFF") and d[8:12] == b"WEBP"):
+        return None
+    kind = d[12:16]
+    if kind == b"VP8 ":                           # lossy: 14-bit sizes after the start code
+        w, h = struct.unpack("<HH", d[26:30])
+        return w & 0x3FFF, h & 0x3FFF
+    if kind == b"VP8L":                           # lossless: 14-bit sizes minus one, packed
+        bits = struct.unpack("<I", d[21:25])[0]
+        return (bits & 0x3FFF) + 1, ((bits >> 14) & 0x3FFF) + 1
+    if kind == b"VP8X":                           # extended: 24-bit canvas sizes minus one
+        return int.from_bytes(d[24:27], "little") + 1, int.from_bytes(d[27:30], "little") + 1
+    return None
+
+
+def _pnm(d: bytes) -> tuple[int, int] | None:
+    if len(d) < 3 or d[0:1] != b"P" or d[1:2] not in b"123456" or not d[2:3].isspace():
+        return None
+    fields: list[int] = []
+    for line in d[2:4096].split(b"\n"):
+        for token in line.split(b"#", 1)[0].split():
+            fields.append(int(token))
+            if len(fields) == 2:
+                return fields[0], fields[1]
+    return None
+
+
+def _tiff(d: bytes) -> tuple[int, int] | None:
+    if d[:4] == b"II*\x00":
+        end = "<"
+    elif d[:4] == b"MM\x00*":
+        end = ">"
+    else:
+        return None
+    offset = struct.unpack(end + "I", d[4:8])[0]
+    count = struct.unpack(end + "H", d[offset:offset + 2])[0]
+    found: dict[int, int] = {}
+    for k in range(count):                        # first IFD: ImageWidth (256), ImageLength (257)
+        entry = d[offset + 2 + 12 * k:offset + 14 + 12 * k]
+        tag, kind = struct.unpack(end + "HH", entry[:4])
+        if tag in (256, 257):
+            found[tag] = struct.unpack(end + ("H" if kind == 3 else "I"), entry[8:10 if kind == 3 else 12])[0]
+    if 256 in found and 257 in found:
+        return found[256], found[257]
+    return None

@@ -1,0 +1,349 @@
+"""Crafted and malformed inputs through the runtime and the CLI (issue 13).
+
+Each case is a real file (model, image, video) written here, run through the real
+onnxruntime/OpenCV path: it must give a clear error naming the cause, per input where
+the input is at fault, exit 2 where the model is, and never a crash or a lost batch.
+"""
+from __future__ import annotations
+
+import json
+import os
+import struct
+import subprocess
+import sys
+import zlib
+from pathlib import Path
+
+import cv2
+import numpy as np
+import onnx
+import pytest
+from onnx import helper, numpy_helper
+
+from runtime import Calibrator
+from runtime import constants as C
+from runtime.errors import (ArgumentError, ImageReadError, InputTooLargeError, ModelLoadError, ModelMetadataError,
+                            ModelRunError)
+from runtime.pipeline.image import load_bgr
+from runtime.pipeline.image_header import declared_size
+from runtime.pipeline.limits import check_max_pixels, check_threads, max_threads
+from runtime.pipeline.metadata import ModelSpec
+from runtime.pipeline.metadata_schema import SCHEMA
+from runtime.pipeline.session import open_model
+
+from runtime_models import toy_model
+from test_runtime_lines import photo
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def cli(args: list, **env: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "runtime.cli", *map(str, args)], capture_output=True, text=True,
+                          cwd=REPO, timeout=180, env={**os.environ, "PYTHONPATH": str(REPO), **env})
+
+
+def stderr_lines(res: subprocess.CompletedProcess) -> list[str]:
+    return [line for line in res.stderr.splitlines() if line.strip()]
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("hostile")
+    cv2.imwrite(str(root / "rocket.jpg"), photo("rocket"))
+    return {"root": root, "rocket": root / "rocket.jpg", "model": toy_model(root / "toy.onnx", "ctrlc")}
+
+
+# --------------------------------------------------------------------------- crafted MSDeformAttn tables
+
+def crafted_msda_model(path: Path, shapes: list[tuple[int, int]], starts: list[int], S: int) -> Path:
+    """A toy CTRL-C model plus one MSDeformAttn node whose level table is baked in as initializers."""
+    model = onnx.load(str(toy_model(path, "ctrlc")))
+    g = model.graph
+    g.initializer.extend([
+        numpy_helper.from_array(np.asarray(shapes, np.int64).reshape(-1, 2), "spatial_shapes"),
+        numpy_helper.from_array(np.asarray(starts, np.int64), "level_start_index"),
+        numpy_helper.from_array(np.array([1, S, 1, 1], np.int64), "value_shape"),
+        numpy_helper.from_array(np.full((1, 8, 1, len(shapes), 1, 2), 0.5, np.float32), "sampling_locations"),
+        numpy_helper.from_array(np.ones((1, 8, 1, len(shapes), 1), np.float32), "attention_weights"),
+        numpy_helper.from_array(np.array([0], np.int64), "zero_i"),
+        numpy_helper.from_array(np.array([S], np.int64), "s_i")])
+    # value depends on the image input, so no constant folding can run the node at load.
+    g.node.extend([
+        helper.make_node("Flatten", ["image"], ["image_flat"], axis=1),
+        helper.make_node("Slice", ["image_flat", "zero_i", "s_i", "s_i"], ["value_flat"], name="slice_value"),
+        helper.make_node("Reshape", ["value_flat", "value_shape"], ["value"]),
+        helper.make_node(C.MSDA_OP, ["value", "spatial_shapes", "level_start_index", "sampling_locations",
+                                     "attention_weights"], ["msda_out"], domain=C.MSDA_DOMAIN)])
+    g.node[-3].input[3] = "one_axis"
+    g.initializer.append(numpy_helper.from_array(np.array([1], np.int64), "one_axis"))
+    g.output.append(helper.make_tensor_value_info("msda_out", onnx.TensorProto.FLOAT, None))
+    model.opset_import.append(helper.make_opsetid(C.MSDA_DOMAIN, 1))
+    props = {p.key: p.value for p in model.metadata_props}
+    props["sofi_edge.outputs"] = json.dumps(json.loads(props["sofi_edge.outputs"]) + ["msda_out"])
+    props["sofi_edge.msda"] = "custom"
+    del model.metadata_props[:]
+    for key, value in props.items():
+        model.metadata_props.add(key=key, value=value)
+    onnx.save(model, str(path))
+    return path
+
+
+CRAFTED = {"hw_wraps_to_0": ([(2**32, 2**32)], [0], 16), "start_wraps_negative": ([(1, 64)], [2**63 - 64], 64)}
+
+
+@pytest.mark.parametrize("name", sorted(CRAFTED))
+def test_crafted_level_table_is_a_model_error_in_api_and_cli(name, files, msda_library, tmp_path):
+    path = crafted_msda_model(tmp_path / f"{name}.onnx", *CRAFTED[name])
+    good = crafted_msda_model(tmp_path / "good.onnx", [(4, 4)], [0], 16)
+    assert Calibrator(good, threads=1).calibrate(files["rocket"]).raw["msda_out"].shape == (8, 1)
+    calibrator = Calibrator(path, threads=1)
+    with pytest.raises(ModelRunError, match=r"MSDeformAttn: level 0 .* does not fit in value's S"):
+        calibrator.calibrate_batch([files["rocket"]], errors="return")
+    res = cli(["calibrate", files["rocket"], files["rocket"], "--model", path])
+    assert res.returncode == 2, res.stderr
+    (line,) = stderr_lines(res)
+    assert line.startswith("sofi-edge calibrate: error: ") and "does not fit in value's S" in line
+
+
+# --------------------------------------------------------------------------- metadata
+
+def model_with_props(path: Path, graph_arch: str = "ctrlc", /, **changes: str | None) -> Path:
+    """A toy ``graph_arch`` model whose ``sofi_edge.<key>`` props are replaced (None removes the key)."""
+    model = onnx.load(str(toy_model(path, graph_arch)))
+    props = {p.key: p.value for p in model.metadata_props}
+    for key, value in changes.items():
+        if value is None:
+            props.pop("sofi_edge." + key, None)
+        else:
+            props["sofi_edge." + key] = value
+    del model.metadata_props[:]
+    for key, value in props.items():
+        model.metadata_props.add(key=key, value=value)
+    onnx.save(model, str(path))
+    return path
+
+
+MALFORMED = [  # key, raw value, what the message says
+    ("inputs", "123", "must be a list of 1 to 4 names"),
+    ("inputs", '["image", "lines"', "is not valid JSON"),
+    ("inputs", '["image", "lines", "line_mask", "bogus"]', "may only name"),
+    ("inputs", '["image", "image"]', "distinct"),
+    ("outputs", '"pred_zvp"', "must be a list"),
+    ("outputs", "[]", "must be a list of 1 to 1024 names"),
+    ("min_line_length", '"ten"', "must be a finite number"),
+    ("min_line_length", "NaN", "is not valid JSON"),
+    ("min_line_length", "-1", "must be in [0, 1e+06]"),
+    ("num_lines", "-5", "must be in [1, 65536]"),
+    ("num_lines", "5.5", "must be an integer"),
+    ("num_lines", "true", "must be an integer"),
+    ("input_size", "200000", "must be in [32, 4096]"),
+    ("mean", "[0.5]", "must be a list of 3 numbers"),
+    ("mean", '[0.5, 0.5, "x"]', "must be a finite number"),
+    ("std", "[0.2, 0, 0.2]", "must be in (0, 10]"),
+    ("std", "[1e400, 1, 1]", "must be a finite number"),
+    ("samples_per_segment", "0", "must be in [1, 1024]"),
+    ("msda", "cuda", "must be one of"),
+    ("arch", "resnet", "must be one of"),
+    ("opset", "{}", "must be an integer"),
+    ("random_weights", '"yes"', "must be true or false"),
+    ("aux_layers", "1000", "must be in [0, 64]"),
+    ("checkpoint_sha256", "abc", "64 lowercase hex"),
+    ("output_semantics", '{"zvp": "degrees"}', "['zvp'] must be one of"),
+    ("output_semantics", '{"colour": "red"}', "unknown key 'colour'"),
+    ("output_semantics", "[1, 2]", "must be an object"),
+    ("schema_version", '"one"', "must be an integer"),
+    ("exporter_version", "x" * 200, "at most 128 characters"),
+    ("outputs", "[" * 100000, "at most 65536 characters"),
+    ("outputs", "[" * 5000 + "]" * 5000, "is not valid JSON"),
+]
+
+
+@pytest.mark.parametrize("key, raw, why", MALFORMED, ids=[f"{k}-{i}" for i, (k, _, _) in enumerate(MALFORMED)])
+def test_each_malformed_metadata_key_is_named_at_load(key, raw, why, tmp_path):
+    path = model_with_props(tmp_path / "m.onnx", **{key: raw})
+    with pytest.raises(ModelMetadataError) as info:
+        open_model(path)
+    message = str(info.value)
+    assert f"metadata key 'sofi_edge.{key}' " in message and why in message and "\n" not in message
+
+
+@pytest.mark.parametrize("key, raw", [("num_lines", "-5"), ("inputs", "123"), ("mean", "[0.5]"),
+                                      ("input_size", "200000"), ("min_line_length", '"ten"'), ("outputs", "{")])
+def test_malformed_metadata_exits_2_with_one_line(key, raw, files, tmp_path):
+    res = cli(["calibrate", files["rocket"], "--model", model_with_props(tmp_path / "m.onnx", **{key: raw})])
+    assert res.returncode == 2
+    (line,) = stderr_lines(res)
+    assert line.startswith("sofi-edge calibrate: error: ") and f"'sofi_edge.{key}'" in line
+
+
+def test_future_schema_version_and_missing_keys(tmp_path):
+    with pytest.raises(ModelMetadataError, match=r"newer sofi-edge \(metadata schema 2 > 1\); upgrade"):
+        open_model(model_with_props(tmp_path / "a.onnx", schema_version="2", num_lines="-5"))
+    with pytest.raises(ModelMetadataError, match=r"incomplete sofi-edge metadata \(missing sofi_edge.outputs\)"):
+        open_model(model_with_props(tmp_path / "b.onnx", outputs=None))
+    # Keys this version does not know are ignored; a good file is unchanged by the schema.
+    spec = open_model(model_with_props(tmp_path / "c.onnx", future_key="[1]")).spec
+    assert spec == open_model(toy_model(tmp_path / "d.onnx", "ctrlc")).spec
+
+
+def test_schema_declares_every_spec_field_and_accepts_what_export_writes():
+    assert set(SCHEMA) == set(ModelSpec.__dataclass_fields__)
+    for arch in C.ARCHS:
+        spec = ModelSpec(arch=arch, inputs=("image", "lines", "line_mask"), outputs=("pred_zvp",), aux_layers=5,
+                         checkpoint_sha256="ab" * 32, exporter_version="1.0", random_weights=True)
+        assert ModelSpec.from_props(spec.to_props()) == spec
+
+
+def test_graph_outputs_are_checked_against_the_metadata(files, tmp_path):
+    # A SOFI graph carrying CTRL-C metadata: refused at load, not on the first image.
+    sofi = onnx.load(str(toy_model(tmp_path / "sofi.onnx", "sofi")))
+    ctrlc = onnx.load(str(files["model"]))
+    del sofi.metadata_props[:]
+    sofi.metadata_props.extend(ctrlc.metadata_props)
+    onnx.save(sofi, str(tmp_path / "mixed_all.onnx"))
+    with pytest.raises(ModelLoadError, match=r"the graph has inputs \['segs'\] its metadata does not declare"):
+        open_model(tmp_path / "mixed_all.onnx")
+    for prop in sofi.metadata_props:             # even with SOFI's inputs declared, the outputs differ
+        if prop.key == "sofi_edge.inputs":
+            prop.value = '["image", "lines", "line_mask", "segs"]'
+    onnx.save(sofi, str(tmp_path / "mixed.onnx"))
+    with pytest.raises(ModelLoadError, match=r"ctrlc metadata needs outputs \['pred_vline_logits', "
+                                             r"'pred_hline_logits'\] that the graph lacks"):
+        open_model(tmp_path / "mixed.onnx")
+    res = cli(["calibrate", files["rocket"], "--model", tmp_path / "mixed.onnx"])
+    assert res.returncode == 2 and len(stderr_lines(res)) == 1 and "pred_vline_logits" in res.stderr
+    # Declared aux layers must exist too.
+    with pytest.raises(ModelLoadError, match=r"pred_zvp_aux0"):
+        open_model(model_with_props(tmp_path / "aux.onnx", aux_layers="2"))
+    # A graph input the metadata does not declare (the runtime would not feed it).
+    with pytest.raises(ModelLoadError, match=r"the graph has inputs \['segs'\] its metadata does not declare"):
+        open_model(model_with_props(tmp_path / "in.onnx", "sofi", inputs='["image", "lines", "line_mask"]'))
+
+
+# --------------------------------------------------------------------------- images
+
+def png_declaring(path: Path, width: int, height: int) -> Path:
+    """A valid PNG header (8-bit gray) declaring ``width`` × ``height``, with a few rows of data."""
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+    rows = zlib.compress(b"\x00" * (min(width, 4096) + 1) * 4)
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0))
+                     + chunk(b"IDAT", rows) + chunk(b"IEND", b""))
+    return path
+
+
+def test_tiny_png_declaring_a_huge_size_is_refused_before_decoding(files, tmp_path):
+    huge = png_declaring(tmp_path / "huge.png", 20000, 20000)
+    assert huge.stat().st_size < 1000
+    with pytest.raises(InputTooLargeError, match=r"huge.png: the image is 20000x20000 = 400.0 MP, over the limit "
+                                                 r"of 100 MP; refused before decoding"):
+        load_bgr(huge)
+    calibrator = Calibrator(files["model"], threads=1)
+    bad, good = calibrator.calibrate_batch([huge, files["rocket"]], errors="return")
+    assert isinstance(bad, InputTooLargeError) and good.image_size == (640, 427)
+    res = cli(["calibrate", huge, files["rocket"], "--model", files["model"], "--json"])
+    assert res.returncode == 1 and "huge.png: the image is 20000x20000" in res.stderr
+    assert json.loads(res.stdout)["image_size"] == [640, 427]
+    # The limit is an option: 0.2 MP refuses the 640x427 photo too, per file.
+    res = cli(["calibrate", files["rocket"], "--model", files["model"], "--max-pixels", "2e5"])
+    assert res.returncode == 1 and "over the limit of 0.2 MP" in res.stderr
+
+
+def test_opencv_limit_backs_up_formats_the_probe_does_not_read(tmp_path):
+    # The CLI sets OPENCV_IO_MAX_IMAGE_PIXELS from --max-pixels: a PNG the probe is told nothing
+    # about (its header cut after the size) still cannot decode past it.
+    code = ("import cv2, numpy as np, sys; from runtime.pipeline.image import load_bgr\n"
+            "cv2.imwrite(sys.argv[1], np.zeros((300, 400, 3), np.uint8))\n"
+            "try:\n    load_bgr(sys.argv[1], max_pixels=None)\nexcept Exception as e:\n    print(type(e).__name__, e)\n")
+    res = subprocess.run([sys.executable, "-c", code, str(tmp_path / "a.tif")], capture_output=True, text=True,
+                         cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO), "OPENCV_IO_MAX_IMAGE_PIXELS": "1000"})
+    assert res.stdout.startswith("InputTooLargeError") and "OPENCV_IO_MAX_IMAGE_PIXELS=1000" in res.stdout
+
+
+@pytest.mark.parametrize("ext", [".png", ".jpg", ".bmp", ".webp", ".tif", ".ppm", ".pgm"])
+def test_header_probe_reads_what_opencv_writes(ext, tmp_path):
+    path = tmp_path / f"a{ext}"
+    image = np.zeros((123, 457, 3), np.uint8)
+    assert cv2.imwrite(str(path), image if ext != ".pgm" else image[:, :, 0])
+    assert declared_size(path.read_bytes()) == (457, 123)
+
+
+@pytest.mark.parametrize("data", [
+    b"\xff\xd8\xff\xc0\x00\x11\x08\xff\xff\xff\xff\x03",             # JPEG SOF0 65535 x 65535
+    b"BM" + bytes(12) + struct.pack("<Iii", 40, 70000, -70000),      # BMP, top-down
+    b"GIF89a" + struct.pack("<HH", 65535, 65535),
+    b"RIFF\x00\x00\x00\x00WEBPVP8X" + bytes(8) + (2**24 - 1).to_bytes(3, "little") * 2,
+    b"P6\n# a comment\n60000 60000\n255\n",
+    b"II*\x00\x08\x00\x00\x00\x02\x00" + struct.pack("<HHII", 256, 4, 1, 90000) + struct.pack("<HHII", 257, 4, 1, 90000),
+])
+def test_crafted_headers_declaring_huge_sizes_are_refused(data, tmp_path):
+    w, h = declared_size(data)
+    assert w * h > 10**9
+    path = tmp_path / "crafted.img"
+    path.write_bytes(data + bytes(64))
+    with pytest.raises(InputTooLargeError, match="over the limit of 100 MP"):
+        load_bgr(path)
+
+
+@pytest.mark.parametrize("data", [b"", b"\x89PNG\r\n\x1a\n", b"\xff\xd8\xff", b"BM", b"P6\n", b"II*\x00\xff\xff\xff\xff",
+                                  b"RIFF\x00\x00\x00\x00WEBPVP8 ", bytes(100)])
+def test_truncated_headers_say_nothing_and_fail_as_unreadable(data, tmp_path):
+    assert declared_size(data) is None
+    path = tmp_path / "short.png"
+    path.write_bytes(data)
+    with pytest.raises(ImageReadError, match="not a readable image"):
+        load_bgr(path)
+
+
+def test_jpeg_with_a_huge_exif_block_and_absurd_orientation_decodes_normally(tmp_path):
+    # An APP1 block of 60 KB of garbage EXIF before the frame: the probe skips it, OpenCV too.
+    ok, jpeg = cv2.imencode(".jpg", photo("rocket"))
+    body = jpeg.tobytes()
+    exif = b"Exif\x00\x00II*\x00\x08\x00\x00\x00\x01\x00" + struct.pack("<HHIHH", 0x0112, 3, 1, 65535, 0)
+    exif += os.urandom(60000)
+    crafted = body[:2] + b"\xff\xe1" + struct.pack(">H", len(exif) + 2) + exif + body[2:]
+    (tmp_path / "exif.jpg").write_bytes(crafted)
+    assert declared_size(crafted) == (640, 427)
+    assert load_bgr(tmp_path / "exif.jpg").shape[:2] in ((427, 640), (640, 427))
+
+
+# --------------------------------------------------------------------------- options
+
+def test_threads_and_pixel_limit_are_range_checked(files):
+    assert check_threads(None) is None and check_threads(0) is None and check_threads(2) == 2
+    for bad in (-1, max_threads() + 1, 100000, 1.5, True, "4"):
+        with pytest.raises(ArgumentError, match="threads must be"):
+            check_threads(bad)
+    with pytest.raises(ArgumentError, match=r"threads must be between 1 and \d+"):
+        Calibrator(files["model"], threads=-1)
+    assert check_max_pixels(0) is None and check_max_pixels(1e8) == 10**8
+    for bad in (-5, 10, float("nan"), float("inf"), True):
+        with pytest.raises(ArgumentError, match="max_pixels must be"):
+            check_max_pixels(bad)
+    for flag in (["--threads", "100000"], ["--threads", "-1"], ["--max-pixels", "-3"]):
+        res = cli(["calibrate", files["rocket"], "--model", files["model"], *flag])
+        assert res.returncode == 2 and len(stderr_lines(res)) == 1, res.stderr
+        assert "must be" in res.stderr
+
+
+# --------------------------------------------------------------------------- video
+
+def test_truncated_video_is_a_failed_input_with_its_frame_count(files, tmp_path):
+    video = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, (320, 240))
+    base = cv2.resize(photo("rocket"), (320, 240))
+    for i in range(6):
+        writer.write(np.roll(base, 5 * i, axis=1))
+    writer.release()
+    full = video.read_bytes()
+    cut = tmp_path / "cut.avi"
+    cut.write_bytes(full[:len(full) // 2])               # the index stays at the front: it still says 6
+    res = cli(["calibrate", video, "--model", files["model"], "--json"])
+    assert res.returncode == 0 and len(res.stdout.splitlines()) == 6
+    res = cli(["calibrate", cut, files["rocket"], "--model", files["model"], "--json"])
+    assert res.returncode == 1
+    rows = [json.loads(line) for line in res.stdout.splitlines()]
+    read = [r["frame"] for r in rows if "frame" in r]
+    assert 0 < len(read) < 6 and rows[-1]["input"].endswith("rocket.jpg")
+    assert f"cut.avi: the video is truncated or corrupt: {len(read)} of the 6 frames" in res.stderr
+    assert "1 input(s) failed" in res.stderr
