@@ -216,15 +216,48 @@ def test_non_finite_and_extreme_gray_levels_do_not_crash():
 
 def test_image_too_large_for_the_scale_is_an_error():
     with pytest.raises(LineDetectorError, match="lower `scale`"):
-        lsd_native.detect(np.zeros((100, 100)), scale=1e5)
+        lsd_native.detect(np.zeros((1000, 1000)), scale=64.0)   # the largest scale, 64000^2 px
 
 
 @pytest.mark.parametrize("params", [dict(scale=0.0), dict(scale=-1.0), dict(ang_th=0.0), dict(ang_th=180.0),
                                     dict(density_th=1.5), dict(quant=0.0),
                                     dict(sigma_scale=float("nan")), dict(eps=float("inf")), dict(max_grad=0.0)])
 def test_invalid_parameters_are_errors(params):
-    with pytest.raises(LineDetectorError, match="need scale > 0"):
+    (name,) = params
+    with pytest.raises(LineDetectorError, match=f"LSD parameter {name} must be in"):
         lsd_native.detect(np.zeros((10, 10)), **params)
+
+
+@pytest.mark.parametrize("params, message", [
+    (dict(n_bins=2**21), r"n_bins must be in \[1, 1.04858e\+06\]"),
+    (dict(n_bins=2**31), r"n_bins must be in"),
+    (dict(n_bins=1.5), r"n_bins must be an integer"),
+    (dict(sigma_scale=1e4), r"sigma_scale must be in \(0, 10\]"),
+    (dict(quant="2"), r"quant must be a number"),
+    (dict(scale=True), r"scale must be a number"),
+    (dict(eps=-1e9), r"eps must be in \[-1000, 1000\]"),
+    (dict(max_grad=float("inf")), r"max_grad must be in"),
+    (dict(density_th=-0.1), r"density_th must be in \[0, 1\]"),
+])
+def test_parameter_ranges_name_the_parameter(params, message):
+    # Checked before any memory is allocated: n_bins = 2^31 once meant two 16 GiB buffers, and
+    # sigma_scale = 1e4 a minute of work on a 640x480 image.
+    with pytest.raises(LineDetectorError, match=message):
+        lsd_native.detect(np.zeros((480, 640)), **params)
+    bounds = lsd_native.PARAM_RANGES
+    edge = {"n_bins": bounds["n_bins"][1], "sigma_scale": bounds["sigma_scale"][1], "density_th": 0.0}
+    assert lsd_native.detect(np.zeros((48, 64)), **edge).shape == (0, 5)     # the limits themselves are valid
+
+
+def test_misaligned_float64_buffer_is_copied_and_gives_the_same_segments():
+    g = np.ascontiguousarray(gray("coffee"), dtype=np.float64)
+    raw = np.zeros(g.nbytes + 1, np.uint8)
+    odd = raw[1:].view(np.float64).reshape(g.shape)       # contiguous, at an odd address
+    odd[:] = g
+    assert odd.flags.c_contiguous and not odd.flags.aligned
+    image = lsd_native._as_image(odd)
+    assert image.flags.aligned and image.ctypes.data % 8 == 0
+    np.testing.assert_array_equal(lsd_native.detect(odd), lsd_native.detect(g))
 
 
 @pytest.mark.parametrize("n_bins", [0, -1, 2**31])

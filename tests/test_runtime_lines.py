@@ -108,3 +108,57 @@ def test_flat_image_has_no_segments_and_bad_inputs_are_clear(tmp_path):
         detect_segments(tmp_path / "note.jpg")
     with pytest.raises(ImageReadError, match="uint8"):
         detect_segments(np.zeros((50, 50), np.float32))
+
+
+# Issue 13: pylsd-nova's C code exit(1)s on images it rejects. Each backend refuses what
+# its library cannot take before calling it; run in a child process so that a regression
+# shows as a failed test (and the exit code) instead of ending the test session.
+_TINY = [(1, 1), (1, 57), (57, 1), (4, 4), (5, 5), (1, 640), (480, 1), (0, 9)]
+_GUARD = """
+import sys, numpy as np
+from runtime.errors import SofiEdgeError
+from runtime.pipeline.lines import detect_segments
+from runtime.pipeline.calibrator import Calibrator
+backend = sys.argv[1]
+for h, w in {shapes}:
+    img = np.random.default_rng(h * 1000 + w).integers(0, 256, (h, w)).astype(np.uint8)
+    try:
+        got = detect_segments(img, backend)
+        print(h, w, "segments", len(got))
+    except SofiEdgeError as exc:
+        print(h, w, type(exc).__name__, exc)
+print("alive")
+"""
+
+
+@pytest.mark.parametrize("backend", ["pylsd", "opencv", "native"])
+def test_tiny_and_thin_images_are_refused_per_image_by_every_backend(backend):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    if backend not in available_backends():
+        pytest.skip(f"{backend} is not available here")
+    res = subprocess.run([sys.executable, "-c", _GUARD.format(shapes=_TINY), backend], capture_output=True,
+                         text=True, cwd=Path(__file__).resolve().parents[1], timeout=120)
+    assert res.returncode == 0 and res.stdout.splitlines()[-1] == "alive", res.stdout + res.stderr
+    assert "LSD Error" not in res.stderr
+    rows = {tuple(map(int, line.split()[:2])): line.split(None, 2)[2] for line in res.stdout.splitlines()[:-1]}
+    assert rows[(0, 9)].startswith("LineDetectorError") and "non-empty 2-D gray image" in rows[(0, 9)]
+    for shape in _TINY[:-1]:
+        if backend == "native":               # its library takes any non-empty image: nothing found
+            assert rows[shape] == "segments 0"
+        elif backend == "opencv" and min(shape) >= 4:
+            assert rows[shape] == "segments 0"
+        else:
+            assert rows[shape].startswith("LineDetectorError") and "is too small for the" in rows[shape]
+
+
+def test_smallest_accepted_pylsd_image_equals_pylsd_nova():
+    # Just above the guard (sub-sampled to 3 px on the short side): run, and equal to pylsd-nova's lsd().
+    from runtime.pipeline.lines import lsd_pylsd
+
+    for h, w in [(6, 6), (7, 80), (80, 7)]:
+        img = np.random.default_rng(h).integers(0, 256, (h, w)).astype(np.uint8)
+        want = np.asarray(lsd(img.astype(np.float64), scale=0.5), np.float64).reshape(-1, 5)
+        np.testing.assert_array_equal(lsd_pylsd(img), want)

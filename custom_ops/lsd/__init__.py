@@ -57,8 +57,47 @@ def available() -> bool:
     return _library() is not None
 
 
+# Accepted range of each parameter: (low, high, low inclusive, high inclusive). Beyond the
+# library's own validity rules these bound the work and memory a caller can ask for:
+# n_bins sizes two arrays of that many entries, and the Gaussian kernel's cost grows with
+# sigma_scale (1e4 took 54 s on 640x480). Defaults sit well inside every range.
+PARAM_RANGES: dict[str, tuple[float, float, bool, bool]] = {
+    "scale": (0.0, 64.0, False, True),
+    "sigma_scale": (0.0, 10.0, False, True),
+    "quant": (0.0, 1000.0, False, True),
+    "ang_th": (0.0, 180.0, False, False),
+    "eps": (-1000.0, 1000.0, True, True),
+    "density_th": (0.0, 1.0, True, True),
+    "n_bins": (1, 2**20, True, True),
+    "max_grad": (0.0, 1e9, False, True),
+}
+
+
+def check_params(**params: float) -> dict[str, float]:
+    """The parameters as floats (n_bins as int), or LineDetectorError naming the first one out of range."""
+    out: dict[str, float] = {}
+    for name, value in params.items():
+        lo, hi, lo_in, hi_in = PARAM_RANGES[name]
+        interval = f"{'[' if lo_in else '('}{lo:g}, {hi:g}{']' if hi_in else ')'}"
+        is_int = name == "n_bins"
+        kinds = (int, np.integer) if is_int else (int, float, np.integer, np.floating)
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, kinds):
+            raise LineDetectorError(f"LSD parameter {name} must be {'an integer' if is_int else 'a number'} in "
+                                    f"{interval}, got {value!r}")
+        v = int(value) if is_int else float(value)
+        inside = (lo <= v if lo_in else lo < v) and (v <= hi if hi_in else v < hi)
+        if not inside:          # NaN fails both comparisons
+            raise LineDetectorError(f"LSD parameter {name} must be in {interval}, got {value!r}")
+        out[name] = v
+    return out
+
+
 def _as_image(gray: np.ndarray) -> np.ndarray:
-    """``gray`` ``[H, W]`` as a C-contiguous float64 array, copied only when it is not one already."""
+    """``gray`` ``[H, W]`` as an aligned C-contiguous float64 array, copied only when it is not one already.
+
+    A contiguous float64 view at an odd address (e.g. of a byte buffer) is copied too: C
+    reads it as ``double*``, and a misaligned one is undefined behaviour.
+    """
     gray = np.asarray(gray)
     if gray.ndim != 2 or gray.size == 0:
         raise LineDetectorError(f"LSD needs a non-empty 2-D gray image, got shape {gray.shape}; "
@@ -66,7 +105,7 @@ def _as_image(gray: np.ndarray) -> np.ndarray:
     if not (np.issubdtype(gray.dtype, np.number) or gray.dtype == np.bool_) or np.iscomplexobj(gray):
         raise LineDetectorError(f"LSD needs a real-valued gray image, got dtype {gray.dtype}; "
                                 f"pass uint8 or float gray levels")
-    return np.ascontiguousarray(gray, dtype=np.float64)
+    return np.require(gray, dtype=np.float64, requirements=["C_CONTIGUOUS", "ALIGNED"])
 
 
 def detect(gray: np.ndarray, *, scale: float = C.LSD_SCALE, sigma_scale: float = C.LSD_SIGMA_SCALE,
@@ -78,17 +117,18 @@ def detect(gray: np.ndarray, *, scale: float = C.LSD_SCALE, sigma_scale: float =
     Same parameters, meaning and output as pylsd-nova's ``lsd()`` (coordinates
     in ``gray``'s pixels, origin at the centre of pixel (0, 0); ``eps`` is the
     threshold on -log10(NFA)), in detection order. Raises ``LineDetectorError``
-    when the library is not built or an argument is invalid.
+    when the library is not built or an argument is invalid (``PARAM_RANGES``; the
+    message names the parameter).
     """
     lib = _library()
     if lib is None:
         raise LineDetectorError("the native LSD library is not built; build it with `python -m custom_ops.build` "
                                 "(needs a C++17 compiler), or use another line-detector backend")
     image = _as_image(gray)
-    if not 0 < int(n_bins) < 2**31:
-        raise LineDetectorError(f"LSD n_bins must be in [1, 2^31), got {n_bins}; the default is {C.LSD_N_BINS}")
-    params = _Params(float(scale), float(sigma_scale), float(quant), float(ang_th), float(eps),
-                     float(density_th), int(n_bins), float(max_grad))
+    v = check_params(scale=scale, sigma_scale=sigma_scale, quant=quant, ang_th=ang_th, eps=eps,
+                     density_th=density_th, n_bins=n_bins, max_grad=max_grad)
+    params = _Params(v["scale"], v["sigma_scale"], v["quant"], v["ang_th"], v["eps"], v["density_th"],
+                     v["n_bins"], v["max_grad"])
     out = ctypes.POINTER(ctypes.c_double)()
     count = ctypes.c_int64(0)
     code = lib.lsd_detect(image.ctypes.data, image.shape[1], image.shape[0], ctypes.byref(params),

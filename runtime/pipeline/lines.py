@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import ctypes
 import math
+import numbers
 import os
 import tempfile
 from functools import lru_cache
@@ -75,6 +76,40 @@ def resolve_backend(backend: str = "auto") -> str:
     return backend
 
 
+# --------------------------------------------------------------------------- input guards
+
+# Smallest side, in pixels after LSD's sub-sampling by ``scale``, that each library takes.
+# pylsd-nova's C code calls exit(1) on what it rejects, killing the whole process: measured
+# over every H, W <= 12 (random, flat, ramp, checker and line images), it exits for a
+# sub-sampled side of 0 ("new_image_double: invalid image size") and for a 2x2 sub-sampled
+# image ("region2rect: region size <= 1"), so it gets 3. OpenCV's LSD asserts a non-empty
+# image (an exception, not an exit). The native LSD takes any non-empty image.
+MIN_SCALED_SIDE: dict[str, int] = {"pylsd": 3, "opencv": 1, "native": 0}
+_C_INT_MAX = 2**31 - 1        # pylsd's library takes its sizes as C ints
+
+
+def check_lsd_input(gray: np.ndarray, scale: float, backend: str) -> None:
+    """Raise LineDetectorError unless ``backend``'s library can take ``gray`` at ``scale``.
+
+    Called before the library, so that an image it would reject (or exit on) becomes this
+    image's error instead of a crash of the batch.
+    """
+    if gray.ndim != 2 or gray.size == 0:
+        raise LineDetectorError(f"the {backend} line detector needs a non-empty 2-D gray image, got shape "
+                                f"{gray.shape}.")
+    if not (isinstance(scale, numbers.Real) and math.isfinite(scale) and 0 < scale <= 1):
+        raise LineDetectorError(f"LSD scale must be in (0, 1], got {scale!r}; the networks use {C.LSD_SCALE}.")
+    h, w = gray.shape
+    if backend == "pylsd" and max(h, w) > _C_INT_MAX:
+        raise LineDetectorError(f"the {w}x{h} image is too large for pylsd's library; use the native backend.")
+    need = MIN_SCALED_SIDE[backend]
+    side = min(math.floor(h * scale), math.floor(w * scale))
+    if side < need:
+        raise LineDetectorError(
+            f"the {w}x{h} image is too small for the {backend} line detector: at LSD scale {scale:g} its short "
+            f"side becomes {side} px, and {backend} needs at least {need} px; no line segment can be found in it.")
+
+
 # --------------------------------------------------------------------------- backends
 
 def lsd_pylsd(gray: np.ndarray, scale: float = C.LSD_SCALE) -> np.ndarray:
@@ -83,6 +118,7 @@ def lsd_pylsd(gray: np.ndarray, scale: float = C.LSD_SCALE) -> np.ndarray:
     if lib is None:
         raise LineDetectorError("pylsd-nova's library does not load here; use the opencv or native backend.")
     img = np.ascontiguousarray(gray, dtype=np.float64)
+    check_lsd_input(img, scale, "pylsd")
     rows, cols = img.shape
     # The C library writes its result to a named text file ("count dim values..."), as pylsd does.
     fd, name = tempfile.mkstemp(prefix="sofi-edge-lsd-", suffix=".txt")
@@ -144,6 +180,7 @@ def gaussian_subsample(gray: np.ndarray, scale: float = C.LSD_SCALE,
 
 def lsd_opencv(gray: np.ndarray, scale: float = C.LSD_SCALE) -> np.ndarray:
     """OpenCV's LSD on the LSD-sub-sampled, 8-bit-rounded image → ``[N, 4]`` float64, original pixels."""
+    check_lsd_input(np.asarray(gray), scale, "opencv")
     small = gray if scale == 1.0 else gaussian_subsample(gray, scale)
     small = np.clip(np.rint(small), 0, 255).astype(np.uint8)
     detector = cv2.createLineSegmentDetector(cv2.LSD_REFINE_ADV, 1.0, C.LSD_SIGMA_SCALE, C.LSD_QUANT,
@@ -160,6 +197,7 @@ def lsd_native(gray: np.ndarray, scale: float = C.LSD_SCALE) -> np.ndarray:
     module = _native_module()
     if module is None:
         raise LineDetectorError("the native LSD is not built; run `python -m custom_ops.build`.")
+    check_lsd_input(np.asarray(gray), scale, "native")
     return module.detect(np.asarray(gray, dtype=np.float64), scale=scale)
 
 
