@@ -4,6 +4,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import secrets
 import time
 import warnings
 from dataclasses import dataclass
@@ -158,11 +159,21 @@ def export_onnx(arch: str, out_path: str | Path, *, checkpoint: str | Path | Non
         proto.metadata_props.add(key=key, value=value)
     proto.producer_name, proto.producer_version = "sofi-edge", spec.exporter_version
     _check_graph(proto, cfg)
+    # Written under a temporary name beside ``out`` and renamed only once verified, so a failed
+    # export never leaves an unverified file at ``out`` (nor clobbers a good one already there).
+    tmp = out.with_name(f".{out.name}.{secrets.token_hex(4)}.tmp")
     try:
-        onnx.save_model(proto, str(out))
-    except OSError as exc:
-        raise ExportError(f"cannot write {out}: {exc.strerror or exc}") from None
-    diff = verify_export(out, model, cfg, aux) if verify else None
+        try:
+            onnx.save_model(proto, str(tmp))
+        except OSError as exc:
+            raise ExportError(f"cannot write {out}: {exc.strerror or exc}") from None
+        diff = verify_export(tmp, model, cfg, aux, label=out) if verify else None
+        try:
+            os.replace(tmp, out)
+        except OSError as exc:
+            raise ExportError(f"cannot write {out}: {exc.strerror or exc}") from None
+    finally:
+        tmp.unlink(missing_ok=True)
     return ExportResult(out, spec, time.perf_counter() - start, diff)
 
 
@@ -177,8 +188,9 @@ def _check_graph(proto: onnx.ModelProto, cfg: ArchConfig) -> None:
 
 
 def verify_export(path: Path, model: nn.Module, cfg: ArchConfig, aux: bool, seed: int = 7,
-                  tol: float = VERIFY_TOL) -> float:
-    """Run the file in onnxruntime and the torch model on a fresh input; fail beyond ``tol`` max abs."""
+                  tol: float = VERIFY_TOL, label: str | Path | None = None) -> float:
+    """Run the file in onnxruntime and the torch model on a fresh input; fail beyond ``tol`` max abs
+    (or on NaN). ``label`` names the file in the error (default ``path``)."""
     import onnxruntime as ort
 
     so = ort.SessionOptions()
@@ -197,5 +209,6 @@ def verify_export(path: Path, model: nn.Module, cfg: ArchConfig, aux: bool, seed
     worst = max(float(np.abs(g - w.numpy()).max()) for g, w in zip(got, want))
     if not worst <= tol:
         raise ExportError(f"verification failed: onnxruntime differs from torch by {worst:.3g} (> {tol}) on "
-                          f"the verification input; the export of {path} is not trustworthy.")
+                          f"the verification input; the export of {label or path} is not trustworthy, "
+                          "so it was not written.")
     return worst

@@ -146,3 +146,41 @@ def test_guess_arch_from_official_keys():
     assert guess_arch(state_dict("sofi", 1)) == "sofi"
     assert guess_arch(state_dict("ctrlc", 1)) == "ctrlc"
     assert guess_arch(state_dict("mscc", 1)) == "mscc"
+
+
+class RunsCodeOnLoad:
+    """A pickle payload: unpickling it calls ``_write_marker(path)``, i.e. runs code from the file."""
+
+    def __init__(self, marker) -> None:
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (_write_marker, (self.marker,))
+
+
+def _write_marker(path: str) -> str:
+    with open(path, "w") as f:
+        f.write("the checkpoint ran code")
+    return path
+
+
+def test_checkpoint_whose_pickle_runs_code_is_refused_without_trust(tmp_path, ctrlc_weights):
+    from runtime.cli import main as cli
+
+    marker = tmp_path / "marker.txt"
+    ckpt = tmp_path / "evil.pth"
+    torch.save({"model": ctrlc_weights, "cfg": RunsCodeOnLoad(marker)}, ckpt)
+    with pytest.raises(CheckpointError, match="unpickling it can run code from the file"):
+        export.load_checkpoint(export.build_model("ctrlc"), ckpt)
+    with pytest.raises(CheckpointError, match="trust_pickle=True"):
+        export.convert_checkpoint(ckpt, tmp_path / "out.npz")
+    with pytest.raises(CheckpointError, match="--trust-checkpoint"):
+        export.export_onnx("ctrlc", tmp_path / "out.onnx", checkpoint=ckpt, verify=False)
+    assert cli.main(["convert", str(ckpt), str(tmp_path / "cli.npz")]) == 2
+    assert cli.main(["export", "--arch", "ctrlc", "--checkpoint", str(ckpt), "--out", str(tmp_path / "cli.onnx"),
+                     "--no-verify"]) == 2
+    assert not marker.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["evil.pth"]       # nothing written either
+    # The payload is real: trusting the file runs it (which is why trust is opt-in).
+    export.load_checkpoint(export.build_model("ctrlc"), ckpt, trust_pickle=True)
+    assert marker.read_text() == "the checkpoint ran code"

@@ -1,16 +1,20 @@
 """ONNX export of the three models in both deformable-attention modes (issue: export)."""
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import onnx
 import onnxruntime as ort
 import pytest
+import torch
 
 from custom_ops import msda as custom_ops
 from export import export_onnx
 from export.checkpoint import CheckpointError
 from export.onnx_export import ExportError
-from official_fixtures import ARCHS, CASES, expected_outputs, load_case, model_inputs, save_official_checkpoint
+from official_fixtures import (ARCHS, CASES, expected_outputs, load_case, model_inputs, save_official_checkpoint,
+                               state_dict)
 from runtime.cli import main as cli
 from runtime.constants import MSDA_DOMAIN
 from runtime.pipeline.metadata import ModelSpec
@@ -143,3 +147,28 @@ def test_cli_reports_errors_with_nonzero_exit(tmp_path, capsys):
     assert "this checkpoint is MSCC, not CTRL-C" in capsys.readouterr().err
     code = cli.main(["export", "--arch", "ctrlc", "--random-init", "--opset", "5", "--out", str(tmp_path / "y.onnx")])
     assert code == 2 and "opset 5 is not supported" in capsys.readouterr().err
+
+
+def test_failed_verification_leaves_no_file_and_keeps_the_old_one(tmp_path):
+    # A checkpoint with a NaN weight: onnxruntime and torch both give NaN, which no tolerance
+    # accepts, so verification really fails. The file at --out is the earlier good export, untouched.
+    out = tmp_path / "model.onnx"
+    out.write_bytes(b"earlier export")
+    sd = {k: torch.from_numpy(v) for k, v in state_dict("ctrlc", 2).items()}
+    key = next(k for k in sd if k.endswith(".weight") and "zvp" in k)
+    sd[key] = sd[key].clone()
+    sd[key].view(-1)[0] = float("nan")
+    ckpt = tmp_path / "nan.pth"
+    torch.save({"model": sd}, ckpt)
+    with pytest.raises(ExportError, match=rf"verification failed: .* the export of {out} is not trustworthy, "
+                                          r"so it was not written"):
+        export_onnx("ctrlc", out, checkpoint=ckpt)
+    assert out.read_bytes() == b"earlier export"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model.onnx", "nan.pth"]      # no temporary left
+    # Verified: renamed into place, with the permissions a plainly written file gets.
+    good = export_onnx("ctrlc", out, checkpoint=save_official_checkpoint("ctrlc", 2, tmp_path / "ok.pth"))
+    assert good.path == out and onnx.load(str(out)).graph.output[0].name == "pred_zvp"
+    umask = os.umask(0)
+    os.umask(umask)
+    assert out.stat().st_mode & 0o777 == 0o666 & ~umask
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model.onnx", "nan.pth", "ok.pth"]
