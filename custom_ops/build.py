@@ -24,13 +24,17 @@ from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 
-from custom_ops.paths import PACKAGE_DIR, build_dir, library_file
+from custom_ops.paths import PACKAGE_DIR, SANITIZE_ENV, build_dir, library_file, sanitize_mode
 from runtime.constants import MSDA_DOMAIN, MSDA_OP
 from runtime.errors import CustomOpBuildError
 
 # No -march=native: the library must run on any x86-64 it is copied to; hot
 # loops pick their instruction set at load time (target_clones) instead.
 BASE_FLAGS: tuple[str, ...] = ("-O3", "-shared", "-fPIC", "-std=c++17", "-Wall")
+# Sanitizer build (python -m custom_ops.build --sanitize): AddressSanitizer for out-of-bounds
+# and use-after-free, UBSan for overflow, misalignment and the like; any UBSan report aborts.
+SANITIZE_FLAGS: tuple[str, ...] = ("-O1", "-g", "-fno-omit-frame-pointer", "-fsanitize=address,undefined",
+                                   "-fno-sanitize-recover=undefined")
 # Real SASS for common datacenter/desktop GPUs plus PTX for newer ones.
 CUDA_GENCODE: tuple[str, ...] = (
     "-gencode=arch=compute_75,code=[sm_75,compute_75]",
@@ -132,7 +136,8 @@ def build_library(name: str, sources: list[Path], *, ort_headers: bool, extra_fl
     include path; ``cuda_sources`` are compiled by nvcc and linked with cudart.
     The folder of each source is on the include path too. The result goes to
     ``out_dir`` (default :func:`custom_ops.paths.build_dir`) and is reused
-    while the build key is unchanged. Raises ``CustomOpBuildError``.
+    while the build key is unchanged. In sanitize mode (``$SOFI_EDGE_SANITIZE``)
+    ``SANITIZE_FLAGS`` are added. Raises ``CustomOpBuildError``.
     """
     sources = [Path(s).resolve() for s in sources]
     cuda_sources = [Path(s).resolve() for s in cuda_sources]
@@ -147,7 +152,7 @@ def build_library(name: str, sources: list[Path], *, ort_headers: bool, extra_fl
         from custom_ops.headers import ort_include_dir  # only builds that need them fetch headers
         include_dirs.append(ort_include_dir())
     includes = [f"-I{d}" for d in include_dirs]
-    flags = [*BASE_FLAGS, *extra_flags]
+    flags = [*BASE_FLAGS, *extra_flags, *(SANITIZE_FLAGS if sanitize_mode() else ())]
     tools = [cxx]
     nvcc = None
     link: list[str] = []
@@ -202,7 +207,7 @@ def cuda_wanted() -> bool:
 
 def build_msda(out_dir: Path | None = None, cuda: bool | None = None) -> Path:
     """Build the MSDeformAttn custom-op library (CPU; plus CUDA when ``cuda``)."""
-    cuda = cuda_wanted() if cuda is None else cuda
+    cuda = (cuda_wanted() and not sanitize_mode()) if cuda is None else cuda
     flags = [f'-DSOFI_EDGE_DOMAIN="{MSDA_DOMAIN}"', f'-DSOFI_EDGE_MSDA_OP="{MSDA_OP}"',
              "-fvisibility=hidden", "-ffp-contract=fast"]  # -std=c++17 alone would forbid FMA contraction
     if cuda:
@@ -256,8 +261,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cuda", choices=("auto", "on", "off"), default="auto",
                         help="build the CUDA kernels (auto: where nvcc and a CUDA onnxruntime are present)")
     parser.add_argument("--out-dir", type=Path, default=None, help=f"output folder (default {build_dir()})")
+    parser.add_argument("--sanitize", action="store_true",
+                        help=f"ASan + UBSan build into its own folder (what ${SANITIZE_ENV}=1 selects; "
+                             "run it with tests/sanitize/run.sh); CPU kernels only")
     args = parser.parse_args(argv)
     cuda = {"auto": None, "on": True, "off": False}[args.cuda]
+    if args.sanitize:
+        os.environ[SANITIZE_ENV] = "1"
+        cuda = False            # nvcc objects are not instrumented; the CUDA launch shares validate.h
     try:
         built = build_all(args.out_dir, cuda, args.names or None)
     except CustomOpBuildError as exc:

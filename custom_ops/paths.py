@@ -3,6 +3,11 @@
 ``$SOFI_EDGE_CACHE``, when set, holds both (``build/`` and ``headers/``) and is
 then the only place looked at; otherwise they live inside this package
 (``custom_ops/_build/``, ``custom_ops/_headers/``), which an install ships.
+
+``$SOFI_EDGE_SANITIZE=1`` selects the sanitizer build (ASan + UBSan) instead, in a
+folder of its own (``_build_sanitize/``, or ``build-sanitize/`` in the cache): the
+build writes there and every binding loads from there, so the same tests run
+against it (under ``LD_PRELOAD`` of libasan, see tests/sanitize/run.sh).
 """
 from __future__ import annotations
 
@@ -11,6 +16,7 @@ from pathlib import Path
 
 PACKAGE_DIR: Path = Path(__file__).resolve().parent
 CACHE_ENV: str = "SOFI_EDGE_CACHE"
+SANITIZE_ENV: str = "SOFI_EDGE_SANITIZE"
 BUILD_COMMAND: str = "python -m custom_ops.build"
 
 
@@ -19,10 +25,16 @@ def _cache_root() -> Path | None:
     return Path(value).expanduser().resolve() if value else None
 
 
+def sanitize_mode() -> bool:
+    """Whether ``$SOFI_EDGE_SANITIZE`` selects the sanitizer build."""
+    return os.environ.get(SANITIZE_ENV, "").strip().lower() in ("1", "on", "yes", "true")
+
+
 def build_dir() -> Path:
-    """Folder of the built shared libraries."""
+    """Folder of the built shared libraries (the sanitizer build's own in sanitize mode)."""
     root = _cache_root()
-    return root / "build" if root else PACKAGE_DIR / "_build"
+    name = "build-sanitize" if sanitize_mode() else "build"
+    return root / name if root else PACKAGE_DIR / ("_build_sanitize" if sanitize_mode() else "_build")
 
 
 def headers_dir() -> Path:
