@@ -60,3 +60,7 @@ class InputTooLargeError(ImageReadError):
 
 class ArgumentError(SofiEdgeError, ValueError):
     """An API argument or CLI option is out of its documented range (e.g. threads, max_pixels)."""
+
+
+class InvalidSegmentsError(SofiEdgeError, ValueError):
+    """Segments given to a calibrator are not a finite numeric ``[N, 4]`` array."""

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import struct
 import subprocess
 import sys
@@ -22,8 +23,8 @@ from onnx import helper, numpy_helper
 
 from runtime import Calibrator
 from runtime import constants as C
-from runtime.errors import (ArgumentError, ImageReadError, InputTooLargeError, ModelLoadError, ModelMetadataError,
-                            ModelRunError)
+from runtime.errors import (ArgumentError, ImageReadError, InputTooLargeError, InvalidSegmentsError, ModelLoadError,
+                            ModelMetadataError, ModelRunError)
 from runtime.pipeline.image import load_bgr
 from runtime.pipeline.image_header import declared_size
 from runtime.pipeline.limits import check_max_pixels, check_threads, max_threads
@@ -347,3 +348,57 @@ def test_truncated_video_is_a_failed_input_with_its_frame_count(files, tmp_path)
     assert 0 < len(read) < 6 and rows[-1]["input"].endswith("rocket.jpg")
     assert f"cut.avi: the video is truncated or corrupt: {len(read)} of the 6 frames" in res.stderr
     assert "1 input(s) failed" in res.stderr
+
+
+# --------------------------------------------------------------------------- given segments
+
+@pytest.mark.parametrize("segments, why", [
+    ([[0, 0, float("inf"), 5], [10, 10, 100, 10]], r"segment 0 has coordinates .* must be finite"),
+    ([[10, 10, 100, 10], [float("nan"), 0, 50, 5]], r"segment 1 has coordinates \[nan"),
+    ([[1e308, -1e308, 1e308, 1e308]], r"within ±1e\+07 px"),
+    (np.zeros((4, 3)), r"must be \[N, 4\]"),
+    (np.zeros((2, 2, 4)), r"must be \[N, 4\]"),
+    ([["a", "b", "c", "d"]], r"must be a numeric \[N, 4\] array"),
+    ([[1, 2, 3, 4], [1, 2]], r"must be a numeric \[N, 4\] array"),
+])
+def test_crafted_segments_are_refused_per_image(segments, why, files, tmp_path):
+    # Segments read from a JSON file a user was given: one NaN or inf would reach every output.
+    path = tmp_path / "segments.json"
+    path.write_text(json.dumps(segments if isinstance(segments, list) else segments.tolist()).replace("Infinity", "1e999"))
+    loaded = json.loads(path.read_text())
+    calibrator = Calibrator(files["model"], threads=1)
+    good = [[10.0, 10.0, 300.0, 12.0], [50.0, 20.0, 52.0, 400.0]]
+    bad, ok = calibrator.calibrate_batch([files["rocket"]] * 2, segments=[loaded, good], errors="return")
+    assert isinstance(bad, InvalidSegmentsError) and isinstance(bad, ValueError)
+    assert re.search(why, str(bad)), str(bad)
+    assert np.isfinite(ok.pitch) and ok.segments.shape == (2, 4)
+
+
+# --------------------------------------------------------------------------- graph output shapes
+
+def model_with_head_sliced(path: Path, head: str, keep: int, axis: int) -> Path:
+    """A toy CTRL-C model whose output ``head`` keeps only ``keep`` entries along ``axis`` (shape undeclared)."""
+    model = onnx.load(str(toy_model(path, "ctrlc")))
+    g = model.graph
+    for node in g.node:
+        if node.output and node.output[0] == head:
+            node.output[0] = head + "_full"
+    g.initializer.extend([numpy_helper.from_array(np.array([0], np.int64), "cut_start"),
+                          numpy_helper.from_array(np.array([keep], np.int64), "cut_end"),
+                          numpy_helper.from_array(np.array([axis], np.int64), "cut_axis")])
+    g.node.append(helper.make_node("Slice", [head + "_full", "cut_start", "cut_end", "cut_axis"], [head]))
+    for out in g.output:
+        if out.name == head:
+            out.type.tensor_type.ClearField("shape")
+    onnx.save(model, str(path))
+    return path
+
+
+@pytest.mark.parametrize("head, keep, axis, shape", [("pred_zvp", 2, 1, r"\[1, 2\]"),
+                                                     ("pred_vline_logits", 3, 1, r"\[1, 3, 1\]")])
+def test_graph_output_of_the_wrong_shape_is_a_model_error(head, keep, axis, shape, files, tmp_path):
+    path = model_with_head_sliced(tmp_path / "m.onnx", head, keep, axis)
+    with pytest.raises(ModelRunError, match=rf"output '{head}' is float32{shape}, the decoder needs"):
+        Calibrator(path, threads=1).calibrate(files["rocket"])
+    res = cli(["calibrate", files["rocket"], "--model", path])
+    assert res.returncode == 2 and len(stderr_lines(res)) == 1 and f"output '{head}'" in res.stderr

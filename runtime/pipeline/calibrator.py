@@ -68,7 +68,7 @@ class Calibrator:
             segs_px, backend = detect_segments(bgr, self.lines_backend, min_length=self.spec.min_line_length,
                                                return_backend=True)
         else:
-            segs_px, backend = filter_segments(np.asarray(segments), self.spec.min_line_length), None
+            segs_px, backend = filter_segments(segments, self.spec.min_line_length), None
         if len(segs_px) == 0:
             where = f" ({image})" if isinstance(image, (str, Path)) else ""
             found = f"the {backend} line detector found" if backend else "the given segments have"
@@ -81,7 +81,9 @@ class Calibrator:
 
     def _run(self, tensors: list[np.ndarray], queries: list[LineQueries]) -> dict[str, np.ndarray]:
         try:
-            return self._run_session(tensors, queries)
+            outputs = self._run_session(tensors, queries)
+            self.spec.check_arrays(outputs, len(tensors), str(self.model.path))
+            return outputs
         except SofiEdgeError:
             raise
         except Exception as exc:

@@ -31,7 +31,7 @@ import cv2
 import numpy as np
 
 from runtime import constants as C
-from runtime.errors import ImageReadError, LineDetectorError
+from runtime.errors import ImageReadError, InvalidSegmentsError, LineDetectorError
 from runtime.pipeline.image import load_bgr, to_gray
 
 BACKENDS: tuple[str, ...] = ("native", "pylsd", "opencv")
@@ -206,13 +206,30 @@ _RUN = {"native": lsd_native, "pylsd": lsd_pylsd, "opencv": lsd_opencv}
 
 # --------------------------------------------------------------------------- public API
 
+MAX_SEGMENT_COORD: float = 1e7     # px; float32 still holds whole pixels exactly, and far beyond any image
+
+
 def filter_segments(raw: np.ndarray, min_length: float = C.MIN_LINE_LENGTH) -> np.ndarray:
-    """Rows of ``raw`` ``[N, ≥4]`` longer than ``min_length`` (strict), first 4 columns, as float32 ``[M, 4]``."""
-    raw = np.asarray(raw, dtype=np.float64)
+    """Rows of ``raw`` ``[N, ≥4]`` longer than ``min_length`` (strict), first 4 columns, as float32 ``[M, 4]``.
+
+    Raises InvalidSegmentsError (a ValueError) for anything but a numeric ``[N, ≥4]`` array of finite
+    coordinates within ±MAX_SEGMENT_COORD: segments a caller passes in (e.g. read from a file) feed
+    the network's line queries, where one NaN or inf would spread to every output.
+    """
+    try:
+        raw = np.asarray(raw, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InvalidSegmentsError(f"segments must be a numeric [N, 4] array (x1, y1, x2, y2): {exc}") from None
     if raw.size == 0:
         return np.zeros((0, 4), np.float32)
     if raw.ndim != 2 or raw.shape[1] < 4:
-        raise ValueError(f"segments must be [N, 4] (x1, y1, x2, y2), got shape {raw.shape}.")
+        raise InvalidSegmentsError(f"segments must be [N, 4] (x1, y1, x2, y2), got shape {raw.shape}.")
+    coords = raw[:, :4]
+    bad = ~(np.abs(coords) <= MAX_SEGMENT_COORD).all(axis=1)          # NaN fails the comparison too
+    if bad.any():
+        row = int(np.argmax(bad))
+        raise InvalidSegmentsError(f"segment {row} has coordinates {coords[row].tolist()}: every coordinate "
+                                   f"must be finite and within ±{MAX_SEGMENT_COORD:g} px ({int(bad.sum())} such rows).")
     length = np.hypot(raw[:, 2] - raw[:, 0], raw[:, 3] - raw[:, 1])
     return raw[length > min_length, :4].astype(np.float32)
 

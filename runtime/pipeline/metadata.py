@@ -96,6 +96,33 @@ class ModelSpec:
                                  "re-export the model.")
 
 
+    def check_arrays(self, outputs: dict, batch: int, source: str = "model") -> None:
+        """Raise ModelRunError unless every head the decoder reads has its shape ``[batch, ...]``.
+
+        A graph can declare any output shape (or none): a wrong one would otherwise surface as a
+        reshape error per image, or as line classes read from the wrong slots.
+        """
+        import numpy as np
+
+        from runtime.errors import ModelRunError
+
+        tails = {"pred_zvp": (3,), "pred_fovy": (1,), "pred_hl": (3,)}
+        for name in self.line_outputs():
+            tails[name] = (self.num_lines, 3 if name == "pred_line_class_logits" else 1)
+        for layer in [""] + [f"_aux{i}" for i in range(self.aux_layers)]:
+            for head, tail in tails.items():
+                arr = outputs.get(head + layer)
+                want = (batch, *tail)
+                if arr is None:
+                    raise ModelRunError(f"{source}: the model gave no output {head + layer!r}; re-export it.")
+                arr = np.asarray(arr)
+                kind = arr.dtype.kind
+                if arr.shape != want or kind not in "fiu":
+                    raise ModelRunError(f"{source}: output {head + layer!r} is {arr.dtype}{list(arr.shape)}, the "
+                                        f"decoder needs a real-valued {list(want)}; the graph does not match its "
+                                        "metadata: re-export the model.")
+
+
 def read_spec(model_path: str | Path) -> ModelSpec:
     """Read the spec of an ONNX file through onnxruntime (no onnx package needed).
 
