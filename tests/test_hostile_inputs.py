@@ -402,3 +402,32 @@ def test_graph_output_of_the_wrong_shape_is_a_model_error(head, keep, axis, shap
         Calibrator(path, threads=1).calibrate(files["rocket"])
     res = cli(["calibrate", files["rocket"], "--model", path])
     assert res.returncode == 2 and len(stderr_lines(res)) == 1 and f"output '{head}'" in res.stderr
+
+
+# --------------------------------------------------------------------------- external data
+
+@pytest.mark.parametrize("where", ["absolute", "parent", "symlink", "inside"])
+def test_external_data_outside_the_model_folder_is_refused(where, tmp_path):
+    # An initializer stored "externally" can name any file; onnxruntime (1.32) refuses paths that
+    # leave the model's folder, symlinks included, so a model cannot read /etc/... into a tensor.
+    folder = tmp_path / "model"
+    folder.mkdir()
+    secret = tmp_path / "secret.txt"
+    secret.write_bytes(b"secret!!")
+    (folder / "weights.bin").write_bytes(b"weights!")
+    (folder / "link.bin").symlink_to(secret)
+    location = {"absolute": str(secret), "parent": "../secret.txt", "symlink": "link.bin", "inside": "weights.bin"}
+    model = onnx.load(str(toy_model(folder / "m.onnx", "ctrlc")))
+    tensor = onnx.TensorProto(name="blob", data_type=onnx.TensorProto.UINT8, dims=[8],
+                              data_location=onnx.TensorProto.EXTERNAL)
+    for key, value in (("location", location[where]), ("offset", "0"), ("length", "8")):
+        tensor.external_data.add(key=key, value=value)
+    model.graph.initializer.append(tensor)
+    model.graph.node.append(helper.make_node("Identity", ["blob"], ["blob_out"]))
+    model.graph.output.append(helper.make_tensor_value_info("blob_out", onnx.TensorProto.UINT8, [8]))
+    onnx.save(model, str(folder / "m.onnx"))
+    if where == "inside":
+        assert open_model(folder / "m.onnx").spec.arch == "ctrlc"
+        return
+    with pytest.raises(ModelLoadError, match="External data path"):
+        open_model(folder / "m.onnx")

@@ -399,3 +399,21 @@ def test_zero_sized_axis_cannot_make_the_output_size_overflow(msda_library):
 def test_node_with_too_few_inputs_is_refused_at_load(n_inputs, msda_library):
     with pytest.raises(Exception, match=f"MSDeformAttn: the node must have 5 inputs .* it has {n_inputs}"):
         _session(_crafted_graph(np.array([[4, 4]]), np.array([0]), n_inputs=n_inputs))
+
+
+def test_sanitize_mode_builds_instrumented_libraries_into_their_own_folder(tmp_path, monkeypatch):
+    from custom_ops.paths import build_dir
+
+    monkeypatch.delenv("SOFI_EDGE_SANITIZE", raising=False)       # tests/sanitize/run.sh sets it
+    monkeypatch.setenv("SOFI_EDGE_CACHE", str(tmp_path))
+    assert build_dir() == tmp_path / "build"
+    monkeypatch.setenv("SOFI_EDGE_SANITIZE", "1")
+    assert build_dir() == tmp_path / "build-sanitize"
+    src = tmp_path / "add.cc"
+    src.write_text('extern "C" int sofi_add(int a, int b) { return a + b; }\n')
+    lib = build_library("toy", [src], ort_headers=False)
+    assert lib.parent == tmp_path / "build-sanitize"
+    assert b"libasan.so" in lib.read_bytes() and b"libubsan.so" in lib.read_bytes()    # linked against both
+    monkeypatch.delenv("SOFI_EDGE_SANITIZE")
+    plain = build_library("toy", [src], ort_headers=False)
+    assert plain.parent == tmp_path / "build" and b"libasan.so" not in plain.read_bytes()
