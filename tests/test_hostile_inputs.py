@@ -431,3 +431,40 @@ def test_external_data_outside_the_model_folder_is_refused(where, tmp_path):
         return
     with pytest.raises(ModelLoadError, match="External data path"):
         open_model(folder / "m.onnx")
+
+
+# --------------------------------------------------------------------------- memory
+
+_OOM = """
+import resource, sys
+from pathlib import Path
+import cv2, numpy as np
+sys.path.insert(0, "tests")
+from runtime import Calibrator
+from runtime_models import toy_model
+from test_runtime_lines import photo
+big = Path(sys.argv[2])
+yy, xx = np.mgrid[0:9000, 0:9000]
+cv2.imwrite(str(big), ((xx // 300 + yy // 300) % 2 * 200 + 20).astype(np.uint8))   # 81 MP, under the limit
+del yy, xx
+cal = Calibrator(toy_model(big.with_suffix(".onnx"), "ctrlc"), threads=1)
+cal.calibrate(photo("rocket"))
+vm = next(int(line.split()[1]) for line in open("/proc/self/status") if line.startswith("VmSize")) * 1024
+resource.setrlimit(resource.RLIMIT_AS, (vm + int(sys.argv[1]) * 2**20, resource.RLIM_INFINITY))
+bad, good = cal.calibrate_batch([big, photo("rocket")], errors="return")
+print(type(bad).__name__, "|", bad, "|", type(good).__name__, good.image_size)
+"""
+
+
+# With 300 MB to spare OpenCV cannot allocate the 243 MB decoded image; with 600 MB numpy's
+# MemoryError comes later, in LSD. Where exactly depends on the allocator, so either is accepted.
+@pytest.mark.parametrize("headroom_mb", [300, 600])
+def test_out_of_memory_in_one_input_is_that_inputs_error(headroom_mb, tmp_path):
+    res = subprocess.run([sys.executable, "-c", _OOM, str(headroom_mb), str(tmp_path / "big.png")],
+                         capture_output=True, text=True, cwd=REPO, timeout=300,
+                         env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert res.returncode == 0, res.stderr[-2000:]
+    kind, message, rest = res.stdout.strip().split(" | ")
+    assert (kind, "Insufficient memory" in message or "out of memory while preparing" in message) in {
+        ("ImageReadError", True), ("InputTooLargeError", True)}, res.stdout
+    assert rest == "Calibration (640, 427)"                  # the next image of the batch is calibrated
