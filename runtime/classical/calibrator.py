@@ -42,6 +42,7 @@ from runtime.pipeline.decode import decode_outputs
 from runtime.errors import NoVanishingPointsError, SofiEdgeError
 from runtime.pipeline.image import load_bgr
 from runtime.pipeline.lines import detect_segments, filter_segments, resolve_backend
+from runtime.classical.horizon import fit_horizon
 from runtime.classical.vanishing import ManhattanFit, VPParams, fit_manhattan, vps_of
 
 ARCH = "classical"
@@ -156,6 +157,7 @@ class ClassicalCalibrator:
         self.lines_backend = resolve_backend(lines)
         self.params = params or VPParams()
         self.on_unreliable = on_unreliable
+        self.use_horizon = True
 
     def calibrate(self, image: np.ndarray | str | Path, segments: np.ndarray | None = None) -> ClassicalCalibration:
         """Calibrate one image (uint8 BGR array or path); ``segments`` ``[N, 4]`` px skip the detector."""
@@ -193,6 +195,9 @@ class ClassicalCalibrator:
             ok, evidence, why = _up_evidence(fit)
         if ok:
             up, focal_n = fit.directions[0], fit.focal_n
+            if self.use_horizon:
+                hz = fit_horizon(fit, segs, w, h, self.params)
+                up, focal_n = hz.up, hz.focal_n
             status = "ok" if fit.focal_observed else "ok, focal from the default FoV"
         else:
             if self.on_unreliable == "raise":
