@@ -1,4 +1,4 @@
-"""``sofi-edge eval``: official errors and horizon AUC of a model on GSV, HLW, Holicity or a synthetic set."""
+"""``sofi-edge eval``: official errors and horizon AUC of a model on GSV, HLW, Holicity, ECD, YUD or a synthetic set."""
 from __future__ import annotations
 
 import argparse
@@ -16,6 +16,14 @@ def _print_summary(summary: dict, paths: dict) -> None:
     for col, s in summary["errors"].items():
         print(f"{col:10} {s['mean']:9.4f} {s['median']:9.4f} {s['max']:9.4f}")
     print("horizon AUC " + "  ".join(f"@{t}: {v:.2f}" for t, v in summary["auc"].items()))
+    for name, sub in summary.get("subsets", {}).items():
+        print(f"  subset {name}: {sub['images']} images, AUC@0.25 {sub['auc@0.25']:.2f}")
+    conf = summary.get("confidence")
+    if conf:
+        print(f"  most confident {100 * conf['fraction']:.0f} %: AUC@0.25 {conf['auc@0.25_confident']:.2f} "
+              f"(all {conf['auc@0.25_all']:.2f}); errors > 0.1: {conf['large_errors']}, "
+              f"{conf['large_errors_in_least_confident']} of them in the least confident "
+              f"{100 - 100 * conf['fraction']:.0f} %; {conf['unreliable']} flagged unreliable")
     if summary["images_per_s"]:
         print(f"{summary['images_per_s']:.2f} images/s (median calibrate {summary['calibrate_ms_median']:.1f} ms)")
     print(f"wrote {paths['csv']}, {paths['summary']}, {paths['plot']}")
@@ -68,7 +76,7 @@ def register(subparsers) -> None:
     from runtime.pipeline.session import PROVIDER_CHOICES
 
     p = subparsers.add_parser(
-        "eval", help="evaluate a model on GSV, HLW, Holicity or a synthetic set (official metrics)",
+        "eval", help="evaluate a model on GSV, HLW, Holicity, ECD, YUD or a synthetic set (official metrics)",
         description="Per-image up-direction, pitch, roll and FoV errors (degrees) and horizon error (fraction "
                     "of the image height) by the official formulas; mean/median/max and the horizon AUC at "
                     "0.10/0.15/0.25; writes per_image.csv, summary.json and cumulative_errors.png. "

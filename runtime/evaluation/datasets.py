@@ -13,6 +13,17 @@
   and the vertical ``fov`` in degrees; roll 0), ``line/<id>_line.csv``. When
   ``split/filelist.txt`` exists its order is used, as by the official loader.
 * ``synthetic``: the ``gsv`` layout written by ``sofi-edge synth`` (``synthetic.csv``).
+* ``ecd``: Eurasian Cities (``gt.csv`` with a header: ``file`` relative to the root, ``hor_a, hor_b,
+  hor_c`` the horizon ``a·x + b·y + c = 0`` in pixels, y down; optional ``lezama_split``
+  (train/test) kept as the image's subset). Horizon only: the camera is unknown.
+* ``yud``: York Urban DB as distributed: ``cameraParameters.mat`` (``focal`` and ``pixelSize`` in
+  mm, ``pp`` 1-based px), one folder ``P…/`` per image with ``P….jpg`` and
+  ``P…GroundTruthVP_CamParams.mat`` (``vp``: columns are unit directions, x right, **y up**, z
+  forward, column 2 vertical); ``Manhattan_Image_DB_Names.mat`` fixes the order and
+  ``ECCV_TrainingAndTestImageNumbers.mat`` the subsets when present. The horizon follows Lezama
+  et al.: the line through columns 1 and 3 projected with f = 1.08·W and the dataset's pp; the
+  camera (up = column 2, focal = focal/pixelSize) gives the up-direction and FoV errors. Needs
+  scipy (the ``eval`` extra).
 
 Values are kept in float64 (the official loaders cast the CSV to float32, a ~1e-6°
 difference).
@@ -20,6 +31,7 @@ difference).
 from __future__ import annotations
 
 import csv
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,15 +40,18 @@ import numpy as np
 from runtime.evaluation import metrics as M
 from runtime.errors import DatasetError
 
-DATASETS: tuple[str, ...] = ("gsv", "hlw", "holicity", "synthetic")
+DATASETS: tuple[str, ...] = ("gsv", "hlw", "holicity", "synthetic", "ecd", "yud")
 DEFAULT_SPLITS: dict[str, tuple[str, ...]] = {
     "gsv": ("gsv_test_20210313.csv", "data_csv/gsv_test_20210313.csv", "../data_csv/gsv_test_20210313.csv"),
     "hlw": ("hlw_test.csv", "data_csv/hlw_test.csv", "../hlw_test.csv", "../../data_csv/hlw_test.csv"),
     "holicity": ("split/test-split.csv", "holicity-test-split.csv", "data_csv/holicity-test-split.csv",
                  "../../data_csv/holicity-test-split.csv"),
     "synthetic": ("synthetic.csv",),
+    "ecd": ("gt.csv",),
+    "yud": ("cameraParameters.mat",),
 }
 SPLIT_SOURCE = {"gsv": "gsv_test_20210313.csv", "hlw": "hlw_test.csv", "holicity": "holicity-test-split.csv"}
+YUD_LEZAMA_FOCAL = 1.08              # Lezama et al.'s YUD horizon: the horizontal VPs projected with f = 1.08·W
 
 
 @dataclass(frozen=True)
@@ -49,15 +64,22 @@ class GroundTruth:
     fov: float | None = None                            # Holicity: vertical FoV, degrees
     horizon_hlw: tuple[float, float, float, float] | None = None   # HLW: x1, y1, x2, y2 centred px, y up
     hvps: np.ndarray | None = None                      # [2, 2] px (GSV / synthetic)
+    horizon_px: tuple[float, float, float] | None = None  # ECD / YUD: a·x + b·y + c = 0, px, y down
+    up: tuple[float, float, float] | None = None        # YUD: camera-frame up (x right, y down, z forward)
+    yud_vp: np.ndarray | None = None                    # YUD: [3, 3] the annotated directions (columns, y up)
+    principal_point: tuple[float, float] | None = None  # YUD: 0-based px
 
     @property
     def has_camera(self) -> bool:
-        return self.pitch is not None
+        return self.pitch is not None or (self.up is not None and self.focal_px is not None)
 
     def camera(self, width: int, height: int) -> tuple[np.ndarray, float, float]:
         """Official ``(up [3], f_n, fovy rad)`` for a ``width × height`` image."""
         if not self.has_camera:
             raise DatasetError("this annotation has only a horizon (HLW); it has no camera to compare with.")
+        if self.up is not None:
+            return (np.asarray(self.up, np.float64), M.normalised_focal(self.focal_px, width, height),
+                    M.gt_fovy(self.focal_px, height))
         up = M.gt_up_vector(self.pitch, self.roll)
         if self.fov is not None:
             fovy = np.radians(self.fov)
@@ -68,6 +90,11 @@ class GroundTruth:
         """``[2]`` y of the GT horizon at the left and right borders (centred px, y down)."""
         if self.horizon_hlw is not None:
             return M.horizon_y_hlw(*self.horizon_hlw, width)
+        if self.horizon_px is not None:
+            return M.horizon_y_pixels(np.array(self.horizon_px), width, height)
+        if self.yud_vp is not None:
+            line = lezama_yud_horizon(self.yud_vp, self.principal_point, width)
+            return M.horizon_y_pixels(np.array(line), width, height)
         up, f_n, _ = self.camera(width, height)
         return M.horizon_y_normalised(M.gt_horizon(up, f_n), width, height)
 
@@ -80,6 +107,7 @@ class Item:
     image: Path
     lines: Path | None
     gt: GroundTruth
+    subset: str = ""                                    # e.g. ECD's Lezama split (train/test), YUD's ECCV one
 
 
 def _rows(path: Path) -> list[list[str]]:
@@ -98,8 +126,12 @@ def find_split(dataset: str, root: Path, split: str | Path | None) -> Path:
         if (root / rel).is_file():
             return root / rel
     tried = ", ".join(str(root / rel) for rel in DEFAULT_SPLITS[dataset])
-    fix = ("write the set with `sofi-edge synth --out DIR`" if dataset == "synthetic"
-           else f"pass --split path/to/{SPLIT_SOURCE[dataset]} (in the SOFI repository's data_csv/)")
+    if dataset == "synthetic":
+        fix = "write the set with `sofi-edge synth --out DIR`"
+    elif dataset in SPLIT_SOURCE:
+        fix = f"pass --split path/to/{SPLIT_SOURCE[dataset]} (in the SOFI repository's data_csv/)"
+    else:
+        fix = f"--root must be the {dataset.upper()} folder as its authors distribute it (docs/evaluation.md)"
     raise DatasetError(f"no {dataset} split file found (tried {tried}); {fix}.")
 
 
@@ -151,7 +183,120 @@ def read_holicity(root: Path, split: Path) -> list[Item]:
     return items
 
 
-_READERS = {"gsv": read_gsv, "synthetic": read_gsv, "hlw": read_hlw, "holicity": read_holicity}
+def read_ecd(root: Path, split: Path) -> list[Item]:
+    """Eurasian Cities ``gt.csv`` (header): ``file``, ``hor_a, hor_b, hor_c`` (px, y down), ``lezama_split``."""
+    with open(split, newline="") as fh:
+        reader = csv.DictReader(fh)
+        missing = {"file", "hor_a", "hor_b", "hor_c"} - set(reader.fieldnames or ())
+        if missing:
+            raise DatasetError(f"{split} lacks the column(s) {sorted(missing)}; expected the ECD gt.csv "
+                               "(file, hor_a, hor_b, hor_c, ...).")
+        items = []
+        for n, row in enumerate(reader, 2):
+            vals = list(row.values())
+            try:
+                line = tuple(float(row[k]) for k in ("hor_a", "hor_b", "hor_c"))
+            except (TypeError, ValueError):
+                raise DatasetError(f"{split}:{n}: hor_a/hor_b/hor_c are not numbers ({vals!r}).") from None
+            if not all(math.isfinite(v) for v in line) or line[0] == 0 and line[1] == 0:
+                raise DatasetError(f"{split}:{n}: the horizon {line} is not a line.")
+            items.append(Item(row["file"], root / row["file"], None, GroundTruth(horizon_px=line),
+                              subset=(row.get("lezama_split") or "").strip()))
+    return items
+
+
+def _loadmat(path: Path) -> dict:
+    try:
+        from scipy.io import loadmat
+    except ImportError:
+        raise DatasetError("reading the York Urban DB's .mat files needs scipy: pip install 'sofi-edge[eval]' "
+                           "(scipy==1.17.1).") from None
+    if not path.is_file():
+        raise DatasetError(f"{path} not found; --root must be the YorkUrbanDB folder as distributed.")
+    try:
+        return loadmat(str(path))
+    except Exception as exc:                            # scipy raises several unrelated types on bad files
+        raise DatasetError(f"{path} is not a readable MATLAB file ({exc}).") from None
+
+
+def _mat_array(mat: dict, key: str, shape: tuple[int, ...] | None, path: Path) -> np.ndarray:
+    if key not in mat:
+        raise DatasetError(f"{path} has no variable {key!r}; is this the York Urban DB layout?")
+    arr = np.asarray(mat[key], np.float64)
+    if shape is not None:
+        if arr.size != int(np.prod(shape)):
+            raise DatasetError(f"{path}: {key!r} has shape {arr.shape}, expected {shape}.")
+        arr = arr.reshape(shape)
+    if not np.isfinite(arr).all():
+        raise DatasetError(f"{path}: {key!r} holds non-finite values.")
+    return arr
+
+
+def _yud_names(root: Path) -> list[str]:
+    """Image folder names in the dataset's order (``Manhattan_Image_DB_Names.mat``), else sorted ``P*/``."""
+    names_file = root / "Manhattan_Image_DB_Names.mat"
+    if names_file.is_file():
+        cells = _loadmat(names_file).get("Manhattan_Image_DB_Names")
+        if cells is None:
+            raise DatasetError(f"{names_file} has no variable 'Manhattan_Image_DB_Names'.")
+        return [str(np.ravel(c)[0]).strip().strip("\\/") for c in np.ravel(cells)]
+    return sorted(p.name for p in root.iterdir() if p.is_dir() and p.name.startswith("P"))
+
+
+def _yud_subsets(root: Path, count: int) -> list[str]:
+    path = root / "ECCV_TrainingAndTestImageNumbers.mat"
+    subsets = [""] * count
+    if path.is_file():
+        mat = _loadmat(path)
+        for key, label in (("trainingSetIndex", "train"), ("testSetIndex", "test")):
+            for i in np.ravel(mat.get(key, [])).astype(int):
+                if 1 <= i <= count:
+                    subsets[i - 1] = label
+    return subsets
+
+
+def lezama_yud_horizon(vp: np.ndarray, pp: tuple[float, float], width: int) -> tuple[float, float, float]:
+    """Lezama et al.'s YUD horizon: columns 1 and 3 of ``vp`` (y up) projected with f = 1.08·W and ``pp``
+    (0-based px), the line through them as ``a·x + b·y + c = 0`` in px, y down, (a, b) unit."""
+    f = YUD_LEZAMA_FOCAL * width
+    K = np.array([[f, 0.0, pp[0]], [0.0, f, pp[1]], [0.0, 0.0, 1.0]])
+    flip = np.diag([1.0, -1.0, 1.0])                    # the dataset's y up → image y down
+    p1, p3 = (K @ flip @ vp[:, k] for k in (0, 2))
+    line = np.cross(p1, p3)
+    norm = math.hypot(line[0], line[1])
+    if norm < 1e-12:
+        raise DatasetError("the two horizontal vanishing directions coincide; no horizon.")
+    return tuple(float(v) for v in line / norm)
+
+
+def read_yud(root: Path, split: Path) -> list[Item]:
+    """York Urban DB: ``cameraParameters.mat`` (``split``) and one ``P…/`` folder per image."""
+    cam = _loadmat(split)
+    focal_mm = float(_mat_array(cam, "focal", (1,), split)[0])
+    pixel_mm = float(_mat_array(cam, "pixelSize", (1,), split)[0])
+    pp = _mat_array(cam, "pp", (2,), split) - 1.0       # MATLAB's 1-based pixel centres → 0-based
+    if not (focal_mm > 0 and pixel_mm > 0):
+        raise DatasetError(f"{split}: focal {focal_mm} and pixelSize {pixel_mm} must be positive.")
+    names = _yud_names(root)
+    subsets = _yud_subsets(root, len(names))
+    items = []
+    for name, subset in zip(names, subsets):
+        folder = root / name
+        image = folder / f"{name}.jpg"
+        gt_file = folder / f"{name}GroundTruthVP_CamParams.mat"
+        vp = _mat_array(_loadmat(gt_file), "vp", (3, 3), gt_file)
+        up = np.array([vp[0, 1], -vp[1, 1], vp[2, 1]])  # column 2, y flipped to y down
+        up = up / np.linalg.norm(up)
+        if up[1] > 0:
+            up = -up                                    # the world's up: up_y < 0 in the image frame
+        items.append(Item(name, image, None, GroundTruth(
+            focal_px=focal_mm / pixel_mm, up=tuple(float(v) for v in up), yud_vp=vp,
+            principal_point=(float(pp[0]), float(pp[1]))), subset=subset))
+    return items
+
+
+_READERS = {"gsv": read_gsv, "synthetic": read_gsv, "hlw": read_hlw, "holicity": read_holicity,
+            "ecd": read_ecd, "yud": read_yud}
 
 
 def read_dataset(dataset: str, root: str | Path, split: str | Path | None = None) -> tuple[list[Item], Path]:

@@ -32,9 +32,12 @@ from runtime.errors import EvaluationError, SofiEdgeError
 from runtime.pipeline.image import load_bgr
 
 LAYERS: dict[str, int | None] = {"final": None, "aux4": 4}
-DEFAULT_PROTOCOL: dict[str, str] = {"gsv": "resize", "holicity": "resize", "hlw": "crop", "synthetic": "crop"}
+DEFAULT_PROTOCOL: dict[str, str] = {"gsv": "resize", "holicity": "resize", "hlw": "crop", "synthetic": "crop",
+                                    "ecd": "resize", "yud": "resize"}
 VALUE_COLUMNS: tuple[str, ...] = ("pred-pitch", "pred-roll", "pred-fovy", "gt-pitch", "gt-roll", "gt-fovy")
-CSV_COLUMNS: tuple[str, ...] = ("filename", *M.ERROR_COLUMNS, *VALUE_COLUMNS, "num-segs", "seconds")
+CSV_COLUMNS: tuple[str, ...] = ("filename", *M.ERROR_COLUMNS, *VALUE_COLUMNS, "num-segs", "seconds",
+                                 "subset", "confidence", "reliable")
+CONFIDENT_FRACTION = 0.8     # the summary's AUC of the most confident 80 % (predictors with a confidence)
 ANGLE_XMAX = 10.0        # degrees shown in the angle panel of the plot
 CSV_NAME, SUMMARY_NAME, PLOT_NAME = "per_image.csv", "summary.json", "cumulative_errors.png"
 
@@ -129,7 +132,9 @@ def evaluate(items: list[Item], predictor, *, official_lines: bool = False,
             seconds = time.perf_counter() - t0
             h, w = image.shape[:2]
             row = {"filename": str(Path(item.name).with_suffix("")), **image_errors(cal, item, w, h),
-                   "num-segs": int(len(cal.segments)), "seconds": seconds}
+                   "num-segs": int(len(cal.segments)), "seconds": seconds, "subset": item.subset}
+            if hasattr(cal, "confidence"):              # the classical calibrator's quality fields
+                row.update(confidence=float(cal.confidence), reliable=int(bool(cal.reliable)))
             run.rows.append(row)
         except (SofiEdgeError, cv2.error, OSError, ValueError) as exc:
             run.failures.append((item.name, str(exc)))
@@ -151,8 +156,35 @@ def summarize(run: EvalRun, **meta) -> dict:
     return {**meta, "images": n, "failed": len(run.failures),
             "failures": [{"image": name, "error": msg} for name, msg in run.failures],
             "errors": errors, "auc": {f"{t:.2f}": M.auc(hl, t) for t in M.THRESHOLDS},
+            "subsets": subset_aucs(run.rows), "confidence": confidence_summary(run.rows),
             "seconds": run.seconds, "images_per_s": n / run.seconds if run.seconds > 0 else None,
             "calibrate_ms_median": 1000 * float(np.median([r["seconds"] for r in run.rows])) if n else None}
+
+
+def subset_aucs(rows: list[dict]) -> dict[str, dict]:
+    """Horizon AUC@0.25 and image count per named subset (e.g. ECD's Lezama train/test split)."""
+    names = sorted({r.get("subset", "") for r in rows} - {""})
+    out = {}
+    for name in names:
+        hl = np.array([r["hl-err"] for r in rows if r.get("subset") == name])
+        out[name] = {"images": int(len(hl)), "auc@0.25": M.auc(hl, 0.25)}
+    return out
+
+
+def confidence_summary(rows: list[dict], fraction: float = CONFIDENT_FRACTION) -> dict | None:
+    """Does the confidence rank the results? AUC@0.25 of the most confident ``fraction`` beside all, where
+    the large errors (> 0.1 of the height) fall, and how many were flagged unreliable (None without one)."""
+    if not rows or any("confidence" not in r for r in rows):
+        return None
+    conf = np.array([r["confidence"] for r in rows])
+    hl = np.array([r["hl-err"] for r in rows])
+    order = np.argsort(-conf, kind="stable")
+    k = int(round(fraction * len(rows)))
+    big = hl > 0.1
+    return {"fraction": fraction, "auc@0.25_confident": M.auc(hl[order[:k]], 0.25),
+            "auc@0.25_all": M.auc(hl, 0.25), "large_errors": int(big.sum()),
+            "large_errors_in_least_confident": int(big[order[k:]].sum()),
+            "unreliable": int(sum(not r["reliable"] for r in rows))}
 
 
 def write_csv(rows: list[dict], path: Path) -> None:

@@ -1,0 +1,236 @@
+"""The horizon benchmarks' layouts (Eurasian Cities, York Urban DB): readers, protocol, CLI, summaries.
+
+The sets are written here from rendered scenes with exact cameras (ECD's ``gt.csv``; YUD's .mat
+files through ``scipy.io.savemat``, in the structure the dataset's authors distribute).
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from scipy.io import savemat
+
+from runtime import decode_outputs
+from runtime.cli import main as cli
+from runtime.errors import DatasetError
+from runtime.evaluation import metrics as M
+from runtime.evaluation import synth
+from runtime.evaluation.datasets import lezama_yud_horizon, read_dataset
+from runtime.evaluation.evaluate import evaluate, summarize, write_outputs
+
+ECD_HEADER = ["file", "width", "height", "hor_a", "hor_b", "hor_c", "ecd_index", "lezama_split"]
+FLIP = np.diag([1.0, -1.0, 1.0])                          # y down ↔ YUD's y up
+
+
+class LevelCentre:
+    """A predictor that always answers a level camera (horizon through the image centre), 60° FoV."""
+
+    lines_backend = None
+
+    def calibrate(self, image: np.ndarray, segments=None):
+        h, w = image.shape[:2]
+        f_n = 1 / math.tan(math.radians(30))
+        out = {"pred_zvp": np.array([0.0, -1.0, 0.0]), "pred_fovy": np.array([math.radians(60)]),
+               "pred_hl": np.array([0.0, -1.0, 0.0 * f_n])}
+        return decode_outputs("sofi", out, w, h, protocol="crop",
+                              semantics={"zvp": "unit_homogeneous", "hl": "unit_homogeneous", "fovy": "radians"})
+
+
+class TrueCamera:
+    """A predictor that answers each image's exact synthetic camera (by image size → camera)."""
+
+    lines_backend = None
+
+    def __init__(self, cameras: dict) -> None:
+        self.cameras = cameras
+
+    def calibrate(self, image: np.ndarray, segments=None):
+        h, w = image.shape[:2]
+        cam = self.cameras[(w, h)]
+        f_n = 2 * cam.focal_px / min(w, h)
+        up = cam.up
+        z = up if up[2] >= 0 else -up
+        out = {"pred_zvp": np.array([f_n * z[0], f_n * z[1], z[2]]),
+               "pred_fovy": np.array([2 * math.atan(1 / f_n)]),
+               "pred_hl": np.array([up[0], up[1], f_n * up[2]])}
+        return decode_outputs("sofi", out, w, h, protocol="crop",
+                              semantics={"zvp": "unit_homogeneous", "hl": "unit_homogeneous", "fovy": "radians"})
+
+
+def _write_ecd(root: Path, lines: list[tuple[float, float, float]], size=(320, 240)) -> None:
+    (root / "images").mkdir(parents=True)
+    with open(root / "gt.csv", "w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(ECD_HEADER)
+        for i, line in enumerate(lines, 1):
+            name = f"images/{i:03d}.jpg"
+            cv2.imwrite(str(root / name), synth.sample(3, i, *size).image)
+            writer.writerow([name, *size, *line, i, "train" if i == 1 else "test"])
+
+
+def _line_through(x0: float, y0: float, x1: float, y1: float) -> tuple[float, float, float]:
+    """``a·x + b·y + c = 0`` through two pixel points, (a, b) unit (the ECD convention)."""
+    line = np.cross([x0, y0, 1.0], [x1, y1, 1.0])
+    return tuple(line / math.hypot(line[0], line[1]))
+
+
+def test_ecd_layout_gives_the_hand_computed_errors_and_auc(tmp_path):
+    # Image 1: horizon from y = 0.3·H at x = 0 to 0.6·H at x = W; image 2: level at 0.45·H. A level
+    # horizon through the centre is off by max(0.2, 0.1) = 0.2 and by 0.05 of the height.
+    _write_ecd(tmp_path, [_line_through(0, 72, 320, 144), _line_through(0, 108, 320, 108)])
+    items, split = read_dataset("ecd", tmp_path)
+    assert split == tmp_path / "gt.csv" and [it.subset for it in items] == ["train", "test"]
+    run = evaluate(items, LevelCentre())
+    assert [r["hl-err"] for r in run.rows] == pytest.approx([0.2, 0.05], abs=1e-12)
+    summary = summarize(run, dataset="ecd")
+    # AUC on [0, 0.25]: (0.2 − 0.05)·½ + (0.25 − 0.2)·1 = 0.125 of 0.25.
+    assert summary["auc"]["0.25"] == pytest.approx(50.0, abs=1e-9)
+    assert summary["subsets"] == {"test": {"images": 1, "auc@0.25": pytest.approx(80.0)},
+                                  "train": {"images": 1, "auc@0.25": pytest.approx(20.0)}}
+    assert summary["confidence"] is None                  # the predictor has no confidence
+    assert "angle-err" not in summary["errors"]            # no camera in ECD's ground truth
+
+
+def test_ecd_cli_with_the_classical_calibrator_finds_rendered_horizons(tmp_path):
+    cams = [synth.sample(3, i, 320, 240).camera for i in (1, 2, 3)]
+    _write_ecd(tmp_path / "ecd", [tuple(c.horizon / math.hypot(*c.horizon[:2])) for c in cams])
+    out = tmp_path / "out"
+    assert cli.main(["eval", "--dataset", "ecd", "--root", str(tmp_path / "ecd"), "--model", "classical",
+                "--out", str(out)]) == 0
+    rows = list(csv.DictReader(open(out / "per_image.csv")))
+    assert [r["subset"] for r in rows] == ["train", "test", "test"]
+    errors = [float(r["hl-err"]) for r in rows]
+    assert max(errors) < 0.02, errors                     # the rendered GT horizon, found from the pixels
+    assert all(0.0 <= float(r["confidence"]) <= 1.0 and r["reliable"] in ("0", "1") for r in rows)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["confidence"]["auc@0.25_all"] == pytest.approx(M.auc(np.array(errors), 0.25))
+    assert set(summary["subsets"]) == {"train", "test"}
+
+
+def test_ecd_reader_rejects_other_files(tmp_path):
+    (tmp_path / "gt.csv").write_text("file,a,b\nimages/001.jpg,1,2\n")
+    with pytest.raises(DatasetError, match="hor_a"):
+        read_dataset("ecd", tmp_path)
+    (tmp_path / "gt.csv").write_text("file,hor_a,hor_b,hor_c\nimages/001.jpg,0,0,5\n")
+    with pytest.raises(DatasetError, match="not a line"):
+        read_dataset("ecd", tmp_path)
+
+
+# --------------------------------------------------------------------------- York Urban DB
+
+YUD_FOCAL_MM, YUD_PIXEL_MM, YUD_PP = 6.05317, 0.0089688, (307.551305, 251.454710)   # the distributed values
+
+
+def _write_yud(root: Path, cams: list, names: list[str], with_lists: bool = True) -> None:
+    root.mkdir(parents=True)
+    savemat(root / "cameraParameters.mat", {"focal": YUD_FOCAL_MM, "pixelSize": YUD_PIXEL_MM,
+                                            "pp": np.array([YUD_PP])})
+    for cam, name in zip(cams, names):
+        (root / name).mkdir()
+        cv2.imwrite(str(root / name / f"{name}.jpg"), synth.sample(5, names.index(name), cam.width, cam.height,
+                                                                      ranges=_fixed(cam)).image)
+        # Columns: horizontal x, vertical, horizontal z; the dataset's camera frame has y up.
+        vp = FLIP @ np.stack([cam.R[:, 0], cam.up, cam.R[:, 2]], axis=1)
+        savemat(root / name / f"{name}GroundTruthVP_CamParams.mat", {"vp": vp})
+    if with_lists:
+        cells = np.empty((len(names), 1), dtype=object)
+        for i, name in enumerate(names):
+            cells[i, 0] = name + "\\"                    # the distributed names end in a backslash
+        savemat(root / "Manhattan_Image_DB_Names.mat", {"Manhattan_Image_DB_Names": cells})
+        savemat(root / "ECCV_TrainingAndTestImageNumbers.mat",
+                {"trainingSetIndex": np.array([[1]]), "testSetIndex": np.arange(2, len(names) + 1)[:, None]})
+
+
+def _fixed(cam) -> synth.SynthRanges:
+    return synth.SynthRanges(pitch=(cam.pitch, cam.pitch), roll=(cam.roll, cam.roll), hfov=(cam.hfov, cam.hfov),
+                             yaw=(cam.yaw, cam.yaw))
+
+
+def _yud_camera(pitch: float, roll: float, yaw: float) -> synth.SynthCamera:
+    focal = YUD_FOCAL_MM / YUD_PIXEL_MM                    # 674.9 px
+    hfov = math.degrees(2 * math.atan(320 / focal))
+    return synth.SynthCamera(640, 480, pitch, roll, hfov, yaw, (0.0, -1.6, 0.0))
+
+
+def test_lezama_yud_horizon_is_the_polar_of_up_with_the_nominal_focal():
+    cam = _yud_camera(8.0, -4.0, 33.0)
+    vp = FLIP @ np.stack([cam.R[:, 0], cam.up, cam.R[:, 2]], axis=1)
+    pp = (YUD_PP[0] - 1, YUD_PP[1] - 1)
+    line = np.array(lezama_yud_horizon(vp, pp, 640))
+    # The horizontal directions are orthogonal to up, so their images lie on K_L⁻ᵀ·up (K_L: f = 1.08·640).
+    K = np.array([[691.2, 0, pp[0]], [0, 691.2, pp[1]], [0, 0, 1.0]])
+    expected = np.linalg.inv(K).T @ cam.up
+    expected /= math.hypot(*expected[:2])
+    assert np.allclose(line, expected, atol=1e-12) or np.allclose(line, -expected, atol=1e-12)
+
+
+def test_yud_layout_scores_the_true_camera(tmp_path):
+    cams = [_yud_camera(0.0, 0.0, 20.0), _yud_camera(10.0, 5.0, 40.0)]
+    names = ["P1020171", "P1020826"]
+    _write_yud(tmp_path / "yud", cams, names)
+    items, _ = read_dataset("yud", tmp_path / "yud")
+    assert [it.name for it in items] == names and [it.subset for it in items] == ["train", "test"]
+    assert items[0].gt.focal_px == pytest.approx(YUD_FOCAL_MM / YUD_PIXEL_MM)
+    run = evaluate(items, _PerImage(cams))
+    assert not run.failures
+    for row, cam in zip(run.rows, cams):
+        assert row["angle-err"] < 1e-6 and row["fovy-err"] < 1e-9
+        true_fov = math.degrees(2 * math.atan(240 / (YUD_FOCAL_MM / YUD_PIXEL_MM)))   # 39.15°
+        assert row["gt-fovy"] == pytest.approx(true_fov, abs=1e-9)
+        # Horizon error: Lezama's GT (f = 691.2, the dataset's pp) against the true camera's horizon.
+        pp = (YUD_PP[0] - 1, YUD_PP[1] - 1)
+        K = np.array([[691.2, 0, pp[0]], [0, 691.2, pp[1]], [0, 0, 1.0]])
+        gt = np.linalg.inv(K).T @ cam.up
+        pred = cam.horizon
+        y = lambda line, x: -(line[0] * x + line[2]) / line[1]      # noqa: E731
+        expected = max(abs(y(gt, x) - y(pred, x)) for x in (0.0, 640.0)) / 480
+        assert row["hl-err"] == pytest.approx(expected, abs=1e-9)
+    # Level camera: the two horizons differ only by the principal point's 10.45 px offset (0-based).
+    assert run.rows[0]["hl-err"] == pytest.approx((YUD_PP[1] - 1 - 240) / 480, abs=1e-9)
+
+
+class _PerImage:
+    """``TrueCamera`` keyed by the call order (both YUD images are 640×480)."""
+
+    lines_backend = None
+
+    def __init__(self, cams: list) -> None:
+        self.cams, self.i = cams, 0
+
+    def calibrate(self, image, segments=None):
+        cal = TrueCamera({image.shape[1::-1]: self.cams[self.i]}).calibrate(image)
+        self.i += 1
+        return cal
+
+
+def test_yud_without_lists_takes_the_folders_in_order_and_the_cli_writes_the_outputs(tmp_path):
+    cams = [_yud_camera(4.0, 2.0, 25.0), _yud_camera(-6.0, -3.0, 50.0)]
+    _write_yud(tmp_path / "yud", cams, ["P2", "P1"], with_lists=False)
+    items, _ = read_dataset("yud", tmp_path / "yud")
+    assert [it.name for it in items] == ["P1", "P2"] and {it.subset for it in items} == {""}
+    out = tmp_path / "out"
+    assert cli.main(["eval", "--dataset", "yud", "--root", str(tmp_path / "yud"), "--model", "classical",
+                "--out", str(out)]) == 0
+    rows = list(csv.DictReader(open(out / "per_image.csv")))
+    assert len(rows) == 2 and all(float(r["gt-fovy"]) == pytest.approx(39.1509, abs=1e-4) for r in rows)
+    assert all(float(r["angle-err"]) < 2.0 for r in rows), rows           # rendered streets, real pixels
+    plot = cv2.imread(str(out / "cumulative_errors.png"))
+    assert plot.shape == (480, 1280, 3)                   # horizon panel and the camera-error panel
+
+
+def test_yud_reader_names_what_is_wrong(tmp_path):
+    root = tmp_path / "yud"
+    _write_yud(root, [_yud_camera(0.0, 0.0, 10.0)], ["P1"])
+    savemat(root / "P1" / "P1GroundTruthVP_CamParams.mat", {"vp": np.eye(2)})
+    with pytest.raises(DatasetError, match=r"'vp' has shape \(2, 2\)"):
+        read_dataset("yud", root)
+    (root / "cameraParameters.mat").write_bytes(b"not a mat file")
+    with pytest.raises(DatasetError, match="not a readable MATLAB file"):
+        read_dataset("yud", root)
+    with pytest.raises(DatasetError, match="YUD folder"):
+        read_dataset("yud", tmp_path)
