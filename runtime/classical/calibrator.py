@@ -42,7 +42,7 @@ from runtime.pipeline.decode import decode_outputs
 from runtime.errors import NoVanishingPointsError, SofiEdgeError
 from runtime.pipeline.image import load_bgr
 from runtime.pipeline.lines import detect_segments, filter_segments, resolve_backend
-from runtime.classical.horizon import fit_horizon
+from runtime.classical.horizon import HorizonParams, fit_horizon
 from runtime.classical.vanishing import ManhattanFit, VPParams, fit_manhattan, vps_of
 
 ARCH = "classical"
@@ -51,7 +51,7 @@ UNRELIABLE = "no reliable vanishing points"
 ON_UNRELIABLE = ("flag", "raise")
 _SEMANTICS = {"zvp": "unit_homogeneous", "hl": "unit_homogeneous", "fovy": "radians"}
 _EVIDENCE_FULL = 20.0              # −log10 NFA at which the evidence term saturates
-_SIGMA_SCALE_DEG = 2.0
+_HORIZON_SIGMA_SCALE = 0.02       # σ of the horizon (fraction of the image height) at which confidence is 1/e
 _DEFAULT_FOCAL_FACTOR = 0.6
 _PRIOR_TILT_MAX_DEG = 30.0         # a lone horizontal VP tilts the flagged prior camera at most this much
 
@@ -68,6 +68,9 @@ class ClassicalCalibration(Calibration):
     vp_inliers: np.ndarray = field(default_factory=lambda: np.zeros(3, np.int64))          # [3] segments per VP
     vp_log10_nfa: np.ndarray = field(default_factory=lambda: np.full(3, np.inf))           # [3] see vanishing.py
     up_sigma_deg: float = math.inf
+    horizon_sigma: float = math.inf                # 1-σ of the horizon, fraction of the image height
+    horizon_rival: float = 1.0                     # support of the best disagreeing horizon / the winner's
+    horizontal_vps: int = 0                        # significant horizontal VPs found (any directions)
 
     def to_dict(self, include_lines: bool = False) -> dict:
         """``Calibration.to_dict`` plus ``"quality"`` (inf and NaN as null: JSON has neither)."""
@@ -78,6 +81,8 @@ class ClassicalCalibration(Calibration):
             "vanishing_points": [_finite(row) for row in np.asarray(self.vanishing_points, float)],
             "vp_inliers": [int(v) for v in self.vp_inliers], "vp_log10_nfa": _finite(self.vp_log10_nfa),
             "up_sigma_deg": _finite([self.up_sigma_deg])[0],
+            "horizon_sigma": _finite([self.horizon_sigma])[0], "horizon_rival": float(self.horizon_rival),
+            "horizontal_vps": int(self.horizontal_vps),
         }
         return d
 
@@ -105,6 +110,17 @@ def _pixel_vps(directions: np.ndarray, focal_px: float, width: int, height: int)
     out = vp / scale[:, None]
     out[~finite, 2] = 0.0
     return out
+
+
+def _turn_frame(frame: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """``frame`` ``[3, 3]`` (rows, zenith first) turned by the smallest rotation that takes its zenith to ``up``."""
+    a, b = frame[0], up / np.linalg.norm(up)
+    v, c = np.cross(a, b), float(a @ b)
+    if np.linalg.norm(v) < 1e-15:
+        return frame.copy()
+    vx = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    R = np.eye(3) + vx + vx @ vx / (1 + c)
+    return frame @ R.T
 
 
 def _camera(up: np.ndarray, focal_n: float, width: int, height: int) -> Calibration:
@@ -151,13 +167,14 @@ class ClassicalCalibrator:
     (``NoVanishingPointsError``).
     """
 
-    def __init__(self, lines: str = "auto", *, params: VPParams | None = None, on_unreliable: str = "flag") -> None:
+    def __init__(self, lines: str = "auto", *, params: VPParams | None = None, on_unreliable: str = "flag",
+                 horizon: HorizonParams | None = None) -> None:
         if on_unreliable not in ON_UNRELIABLE:
             raise ValueError(f"unknown on_unreliable {on_unreliable!r}; choose one of {ON_UNRELIABLE}.")
         self.lines_backend = resolve_backend(lines)
         self.params = params or VPParams()
+        self.horizon_params = horizon or HorizonParams()
         self.on_unreliable = on_unreliable
-        self.use_horizon = True
 
     def calibrate(self, image: np.ndarray | str | Path, segments: np.ndarray | None = None) -> ClassicalCalibration:
         """Calibrate one image (uint8 BGR array or path); ``segments`` ``[N, 4]`` px skip the detector."""
@@ -193,12 +210,11 @@ class ClassicalCalibrator:
             ok, evidence, why = False, 0.0, f"only {len(segs)} segment(s) longer than {C.MIN_LINE_LENGTH:g} px"
         else:
             ok, evidence, why = _up_evidence(fit)
+        hz = None
         if ok:
-            up, focal_n = fit.directions[0], fit.focal_n
-            if self.use_horizon:
-                hz = fit_horizon(fit, segs, w, h, self.params)
-                up, focal_n = hz.up, hz.focal_n
-            status = "ok" if fit.focal_observed else "ok, focal from the default FoV"
+            hz = fit_horizon(fit, segs, w, h, self.params, self.horizon_params)
+            up, focal_n = hz.up, hz.focal_n
+            status = "ok" if hz.focal_observed else "ok, focal from the default FoV"
         else:
             if self.on_unreliable == "raise":
                 raise NoVanishingPointsError(
@@ -214,14 +230,17 @@ class ClassicalCalibrator:
                       model_file=None, protocol=PROTOCOL, lines_backend=backend, raw=base.raw | _raw(fit))
         quality: dict = {"reliable": ok, "status": status}
         if fit is not None:
-            quality.update(focal_source="vanishing points" if (ok and fit.focal_observed) else "default",
-                           vanishing_points=_pixel_vps(fit.directions, fit.focal_n * min(w, h) / 2, w, h),
+            frame, f_n = (_turn_frame(fit.directions, hz.up), hz.focal_n) if hz else (fit.directions, fit.focal_n)
+            quality.update(focal_source="vanishing points" if (ok and hz.focal_observed) else "default",
+                           vanishing_points=_pixel_vps(frame, f_n * min(w, h) / 2, w, h),
                            vp_inliers=fit.inliers.astype(np.int64), vp_log10_nfa=fit.log10_nfa.copy(),
                            up_sigma_deg=fit.up_sigma_deg)
         if ok:
+            sigma_h = hz.offset_sigma * min(w, h) / 2 / h          # as a fraction of the image height
+            quality.update(horizon_sigma=sigma_h, horizon_rival=hz.rival, horizontal_vps=int(len(hz.vps)))
             quality["confidence"] = (min(evidence, _EVIDENCE_FULL) / _EVIDENCE_FULL
-                                     * math.exp(-fit.up_sigma_deg / _SIGMA_SCALE_DEG)
-                                     * (1.0 if fit.focal_observed else _DEFAULT_FOCAL_FACTOR))
+                                     * math.exp(-sigma_h / _HORIZON_SIGMA_SCALE) * (1.0 - min(hz.rival, 1.0))
+                                     * (1.0 if hz.focal_observed else _DEFAULT_FOCAL_FACTOR))
         return ClassicalCalibration(**values, **quality)
 
     def _line_labels(self, fit: ManhattanFit | None, n: int) -> tuple[np.ndarray, np.ndarray]:

@@ -44,18 +44,16 @@ from runtime.classical.vanishing import ManhattanFit, VPParams, log10_binomial_t
 class HorizonParams:
     """Tuning of the horizon search (normalised units: half the short image side is 1)."""
 
-    hypotheses: int = 256            # segment pairs drawn for the horizontal VPs
+    pair_segments: int = 64          # the horizontal VPs' hypotheses: all pairs of this many longest segments
     max_vps: int = 6                 # horizontal VPs searched one after another
-    vertical_exclusion: float = 3.0  # segments within this many τ of the zenith VP are not horizontal
+    vertical_exclusion_deg: float = 7.5   # segments this close to pointing at the zenith are not horizontal
+                                          # (lens distortion and leaning posts make "verticals" miss the VP)
+    evidence_cap: float = 20.0       # −log10 NFA at which a VP's vote saturates (the zenith estimate votes this)
     level_deg: float = 0.5           # elevation scatter of real "horizontal" directions (not exactly level)
     min_focal_sigma: float = 0.1     # the Manhattan focal's σ(log f) is at least this (a far VP biases it)
+    outlier_density: float = 0.25    # ρ of the votes' outlier class: uniform over ~4 normalised units
     consensus_sigmas: float = 2.5    # a vote counts for the winning candidate within this many σ
     noise_floor_deg: float = 0.15    # smallest angular noise of a segment assumed in a VP's covariance
-    seed: int = 1
-    joint: bool = False              # refine zenith, focal and the agreeing horizontal VPs together
-    joint_rounds: int = 2            # assignment / refinement rounds of the joint fit
-    fit_precision: bool = False      # average the Manhattan estimate at its fitted precision
-    segment_sigma_deg: float = 0.5   # angular noise of a segment, to weigh the focal priors against them
 
 
 @dataclass
@@ -74,10 +72,16 @@ class Horizon:
     vp_log10_nfa: np.ndarray         # [K]
     votes: int                       # VPs (and the Manhattan estimate) that agree with the offset
     label: np.ndarray                # [N] per segment of the fit's set: −1, or the index of its horizontal VP
+    focal_observed: bool = False     # the focal came from the segments (Manhattan or zenith–horizon), not the prior
+    rival: float = 0.0               # support of the best disagreeing offset / the winner's (0: unambiguous)
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
     return v / max(float(np.linalg.norm(v)), 1e-300)
+
+
+def _take(geo: dict, keep: np.ndarray) -> dict:
+    return {k: (v[:, keep] if k == "feats" else v[keep]) for k, v in geo.items()}
 
 
 def _unit_lines(geo: dict) -> np.ndarray:
@@ -103,6 +107,45 @@ def point_from_lines(lines_unit: np.ndarray, weight: np.ndarray,
     return v, cov
 
 
+def _segment_residuals(vps: np.ndarray, label: np.ndarray, geo: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Signed ``sin θ`` ``[K]`` of segments to the VP ``vps[label]`` and ``∂ sin θ/∂vp`` ``[K, 3]``
+    (the formula of ``vanishing.residuals``)."""
+    v = vps[label]
+    lines, m, t = geo["lines"], geo["mid"], geo["length"]
+    num = (lines * v).sum(1)
+    a, b = v[:, 0] - m[:, 0] * v[:, 2], v[:, 1] - m[:, 1] * v[:, 2]
+    q = np.maximum(np.hypot(a, b), 1e-12)
+    g = np.stack([a, b, -a * m[:, 0] - b * m[:, 1]], axis=1)
+    return num / (t * q), (lines - (num / (q * q))[:, None] * g) / (t * q)[:, None]
+
+
+def point_from_segments(v0: np.ndarray, geo: dict, weight: np.ndarray, noise: float,
+                        iterations: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """The VP ``[3]`` (unit) minimising Σ w·sin²θ (θ: segment vs the direction from its midpoint to the VP),
+    Gauss–Newton from ``v0`` on the sphere, and its covariance ``[3, 3]`` (tangent plane, σ from the
+    residuals, at least ``noise``)."""
+    v = _unit(v0)
+    label = np.zeros(len(weight), np.int64)
+    ws = np.sqrt(weight / weight.mean())
+    cov = np.zeros((3, 3))
+    for it in range(iterations + 1):
+        e1 = _unit(np.cross(v, [1.0, 0.0, 0.0] if abs(v[0]) < 0.9 else [0.0, 1.0, 0.0]))
+        e2 = np.cross(v, e1)
+        r, dr = _segment_residuals(v[None], label, geo)
+        J = np.stack([dr @ e1, dr @ e2], axis=1) * ws[:, None]
+        rw = r * ws
+        H = J.T @ J + 1e-12 * np.eye(2)
+        if it == iterations:
+            sigma2 = max(float(rw @ rw) / max(len(r) - 2, 1), noise * noise)
+            Hi = np.linalg.inv(H)
+            B = np.stack([e1, e2], axis=1)
+            cov = sigma2 * B @ Hi @ B.T
+            break
+        step = np.linalg.solve(H, -J.T @ rw)
+        v = _unit(v + step[0] * e1 + step[1] * e2)
+    return v, cov
+
+
 def _offset(v: np.ndarray, cov: np.ndarray, n: np.ndarray) -> tuple[float, float]:
     """``h = n·v_xy/v_z`` of a homogeneous point and its σ (nan/inf at infinity)."""
     if abs(v[2]) < 1e-9 * np.linalg.norm(v):
@@ -123,7 +166,7 @@ def horizontal_vps(geo: dict, zenith: np.ndarray | None, tau2: float, vp: VPPara
     label = np.full(n_all, -1, np.int64)
     cand = np.ones(n_all, bool)
     if zenith is not None:
-        cand &= sin2_to_points(zenith[None], geo)[0] > tau2 * hp.vertical_exclusion ** 2
+        cand &= sin2_to_points(zenith[None], geo)[0] > math.sin(math.radians(hp.vertical_exclusion_deg)) ** 2
     idx = np.flatnonzero(cand)
     empty = (np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros(0), label)
     if len(idx) < vp.min_inliers:
@@ -131,8 +174,10 @@ def horizontal_vps(geo: dict, zenith: np.ndarray | None, tau2: float, vp: VPPara
     sub = {k: (v[:, idx] if k == "feats" else v[idx]) for k, v in geo.items()}
     length = sub["length"]
     lines_u = _unit_lines(sub)
-    rng = np.random.default_rng(hp.seed)
-    pairs = rng.choice(len(idx), size=(hp.hypotheses, 2), p=length / length.sum())
+    # Hypotheses: every pair of the longest candidates (deterministic: the set does not depend on draws).
+    top = np.argsort(-length, kind="stable")[:hp.pair_segments]
+    ii, jj = np.triu_indices(len(top), 1)
+    pairs = np.stack([top[ii], top[jj]], axis=1)
     hyp = np.cross(sub["lines"][pairs[:, 0]], sub["lines"][pairs[:, 1]])
     hyp = np.concatenate([hyp, *(s[None] for s in seeds)]) if seeds else hyp
     norms = np.linalg.norm(hyp, axis=1)
@@ -178,7 +223,8 @@ def horizontal_vps(geo: dict, zenith: np.ndarray | None, tau2: float, vp: VPPara
     for k in range(len(vps)):
         mine = own == k
         if mine.sum() >= vp.min_inliers:
-            vps[k], covs[k] = point_from_lines(lines_u[mine], length[mine], noise)
+            v0, _ = point_from_lines(lines_u[mine], length[mine], noise)
+            vps[k], covs[k] = point_from_segments(v0, _take(sub, mine), length[mine], noise)
             keep.append(k)
     label[:] = -1
     for new_k, k in enumerate(keep):
@@ -186,196 +232,104 @@ def horizontal_vps(geo: dict, zenith: np.ndarray | None, tau2: float, vp: VPPara
     return vps[keep], covs[keep], nfas[keep], label
 
 
-def estimate_horizon(fit: ManhattanFit, geo: dict, zen_label: np.ndarray, tau2: float, vp: VPParams,
-                     hp: HorizonParams = HorizonParams()) -> Horizon | None:
-    """The horizon of a Manhattan fit (``geo``: the fit's segment set, ``zen_label``: its zenith inliers)."""
-    noise = math.sin(math.radians(hp.noise_floor_deg))
-    up = fit.directions[0]
-    f_m = fit.focal_n
-    # The zenith as (f·u_x, f·u_y, u_z) with u_y < 0: n = its image direction, 1/d_z = u_z/(f·|u_xy|).
-    zen = np.array([f_m * up[0], f_m * up[1], up[2]])
-    zen_cov = None
+def _zenith(fit: ManhattanFit, geo: dict, zen_label: np.ndarray, noise: float) -> tuple[np.ndarray, np.ndarray | None]:
+    """The zenith VP ``(f·u_x, f·u_y, u_z)`` (unit, pointing up in the image) refitted on its own segments,
+    so that its distance from the principal point does not depend on the focal, and its covariance."""
+    up, f = fit.directions[0], fit.focal_n
+    zen = np.array([f * up[0], f * up[1], up[2]])
+    cov = None
     if zen_label.sum() >= 3:
-        z, zen_cov = point_from_lines(_unit_lines(geo)[zen_label], geo["length"][zen_label], noise)
+        z, cov = point_from_lines(_unit_lines(geo)[zen_label], geo["length"][zen_label], noise)
         zen = z if z @ zen >= 0 else -z
     if zen[1] > 0:
         zen = -zen
-    zen = _unit(zen)
-    n = _unit(zen[:2])
-    # Manhattan seeds: the fit's horizontal VPs.
+    return _unit(zen), cov
+
+
+def _consensus(h: np.ndarray, s_vote: np.ndarray, s_noise: np.ndarray, w: np.ndarray,
+               hp: HorizonParams) -> tuple[float, float, np.ndarray, float]:
+    """Robust vote among offsets ``h`` ``[V]``: (offset, σ, the agreeing votes ``[V]`` bool, rival ratio).
+
+    Each vote is a Gaussian of σ ``s_vote`` or an outlier of density ρ; the candidate with the largest
+    weighted log-likelihood wins, the votes within ``consensus_sigmas`` of it are averaged by their
+    measurement precision ``w/s_noise²``. σ: the agreeing votes' scatter, at least their noise; a lone
+    vote cannot be checked and keeps its vote σ.
+    """
+    s2 = s_vote ** 2
+    dens = np.exp(-0.5 * (h[:, None] - h[None, :]) ** 2 / s2[None, :]) / np.sqrt(2 * math.pi * s2)[None, :]
+    support = (w[None, :] * np.log1p(dens / hp.outlier_density)).sum(1)
+    c = int(np.argmax(support))
+    agree = (h - h[c]) ** 2 <= hp.consensus_sigmas ** 2 * (s2 + s2[c])
+    rival = float(support[~agree].max() / support[c]) if (~agree).any() and support[c] > 0 else 0.0
+    noise2 = np.maximum(s_noise[agree] ** 2, 1e-24)
+    prec = w[agree] / noise2
+    mean = float((prec * h[agree]).sum() / prec.sum())
+    if agree.sum() >= 2:
+        scatter2 = float((prec * (h[agree] - mean) ** 2).sum() / prec.sum()) / (agree.sum() - 1)
+        sigma = math.sqrt(max(scatter2, 1.0 / float((1.0 / noise2).sum())))
+    else:
+        sigma = float(s_vote[agree][0])
+    return mean, sigma, agree, max(rival, 0.0)
+
+
+def estimate_horizon(fit: ManhattanFit, geo: dict, zen_label: np.ndarray, tau2: float, vp: VPParams,
+                     hp: HorizonParams = HorizonParams()) -> Horizon:
+    """The horizon of a Manhattan fit (``geo``: the fit's segment set, ``zen_label``: its zenith inliers)."""
+    noise = math.sin(math.radians(hp.noise_floor_deg))
+    up, f_m = fit.directions[0], fit.focal_n
+    # The roll: the Manhattan frame's (all segments constrain it, not only the vertical ones).
+    n = _unit(up[:2]) if up[1] < 0 else -_unit(up[:2])
+    zen, zen_cov = _zenith(fit, geo, zen_label, noise)
     seeds = [np.array([f_m * d[0], f_m * d[1], d[2]]) for d in fit.directions[1:]]
     vps, covs, nfas, label = horizontal_vps(geo, zen, tau2, vp, hp, seeds)
-    offs = np.full(len(vps), math.nan)
-    sigs = np.full(len(vps), math.inf)
-    # A direction ε above level moves its VP's offset by ε·(f² + |p|²)/f: far VPs say little.
+
+    # Votes of the horizontal VPs: offset, measurement σ, and σ with the level model — a direction ε
+    # above level moves its VP's offset by ε·(f² + |p|²)/f, so far VPs say little.
+    offs, s_noise, s_vote = (np.full(len(vps), v) for v in (math.nan, math.inf, math.inf))
     eps = math.radians(hp.level_deg)
     for k in range(len(vps)):
-        offs[k], sigs[k] = _offset(vps[k], covs[k], n)
+        offs[k], s_noise[k] = _offset(vps[k], covs[k], n)
         if np.isfinite(offs[k]):
             p2 = float(vps[k][:2] @ vps[k][:2]) / vps[k][2] ** 2
-            sigs[k] = math.hypot(sigs[k], eps * (f_m * f_m + p2) / f_m)
+            s_vote[k] = math.hypot(s_noise[k], eps * (f_m * f_m + p2) / f_m)
 
-    # 1/d_z (0 for a level camera, < 0 looking down) and its σ from the zenith's covariance.
+    # The Manhattan vote h = −f²/d_z: 1/d_z from the zenith (0 for a level camera, < 0 looking down);
+    # it votes with a focal σ of at least min_focal_sigma (a wrong horizontal pair fits a wrong focal
+    # tightly) and is averaged at its fitted precision.
     r = float(np.linalg.norm(zen[:2]))
     inv_dz = float(zen[2]) / r
-    sig_inv_dz = math.inf
+    sig_inv_dz = 0.0
     if zen_cov is not None:
         g = np.array([-zen[2] * zen[0] / r ** 3, -zen[2] * zen[1] / r ** 3, 1 / r])
         sig_inv_dz = math.sqrt(max(float(g @ zen_cov @ g), 0.0))
-
-    # Candidates: each finite VP's offset, and the Manhattan h = −f²/d_z with its focal's uncertainty.
-    f_sig_m = max(fit.focal_sigma, hp.min_focal_sigma) if fit.focal_observed else vp.prior_focal_sigma
     h_m = -f_m * f_m * inv_dz
-    s_m = math.hypot(2 * abs(h_m) * f_sig_m, f_m * f_m * (sig_inv_dz if math.isfinite(sig_inv_dz) else 0.0))
-    cand_h = np.concatenate([offs, [h_m]])
-    cand_s = np.concatenate([sigs, [s_m]])
-    cand_w = np.concatenate([np.minimum(-nfas, 20.0), [20.0 if fit.significant[0] else 1.0]])
-    ok = np.isfinite(cand_h) & np.isfinite(cand_s)
-    which = np.flatnonzero(ok)                        # index into the VPs (len(vps): the Manhattan estimate)
-    cand_h, cand_s, cand_w = cand_h[ok], cand_s[ok], cand_w[ok]
-    s2 = cand_s ** 2
-    pair = s2[:, None] + s2[None, :]
-    support = (cand_w[None, :] * np.exp(-0.5 * (cand_h[:, None] - cand_h[None, :]) ** 2 / pair)).sum(1)
-    c = int(np.argmax(support))
-    agree = (cand_h - cand_h[c]) ** 2 <= hp.consensus_sigmas ** 2 * pair[c]
-    # The average takes the Manhattan estimate at its own (unfloored) precision: where it agrees, the
-    # frame fitted to all segments at once is the better estimate.
-    s2_mean = s2.copy()
-    if which[-1] == len(vps):
-        s_fit = math.hypot(2 * abs(h_m) * fit.focal_sigma if fit.focal_observed else s_m,
-                           f_m * f_m * (sig_inv_dz if math.isfinite(sig_inv_dz) else 0.0))
-        s2_mean[-1] = max(s_fit, 1e-12) ** 2 if hp.fit_precision else s2[-1]
-    prec = cand_w[agree] / s2_mean[agree]
-    h = float((prec * cand_h[agree]).sum() / prec.sum())
-    h_sig = math.sqrt(1.0 / float((1.0 / s2_mean[agree]).sum()))
+    f_vote = max(fit.focal_sigma, hp.min_focal_sigma) if fit.focal_observed else vp.prior_focal_sigma
+    f_fit = fit.focal_sigma if fit.focal_observed else vp.prior_focal_sigma
+    s_z = f_m * f_m * sig_inv_dz
+    h_all = np.concatenate([offs, [h_m]])
+    sv_all = np.concatenate([s_vote, [math.hypot(2 * abs(h_m) * f_vote, s_z)]])
+    sn_all = np.concatenate([s_noise, [math.hypot(2 * abs(h_m) * f_fit, s_z)]])
+    w_all = np.concatenate([np.minimum(-nfas, hp.evidence_cap), [hp.evidence_cap if fit.significant[0] else 1.0]])
+    ok = np.isfinite(h_all) & np.isfinite(sv_all)
+    h, h_sig, agree, rival = _consensus(h_all[ok], sv_all[ok], sn_all[ok], w_all[ok], hp)
+    from_vps = bool((np.flatnonzero(ok)[agree] < len(vps)).any())
 
-    # Focal: zenith and horizon (when finite and on both sides), Manhattan, prior — in log f.
-    f_prior = 1 / math.tan(math.radians(vp.prior_fov_deg) / 2)
-    priors = [(math.log(f_m), max(fit.focal_sigma, 1e-6))] if fit.focal_observed else \
-        [(math.log(f_prior), vp.prior_focal_sigma)]
-    terms = list(priors)
-    if inv_dz * h < 0 and math.isfinite(sig_inv_dz):
-        f2 = -h / inv_dz
+    # Focal, in log f: the Manhattan one (or the prior), and f² = −d_z·h when the horizon comes from
+    # horizontal VPs (else it would return the focal itself) and the zenith is finite on the other side.
+    if fit.focal_observed:
+        terms = [(math.log(f_m), max(fit.focal_sigma, 1e-6))]
+    else:
+        terms = [(math.log(1 / math.tan(math.radians(vp.prior_fov_deg) / 2)), vp.prior_focal_sigma)]
+    zh_focal = from_vps and inv_dz * h < 0 and zen_cov is not None
+    if zh_focal:
         s_log = 0.5 * math.hypot(h_sig / abs(h), sig_inv_dz / abs(inv_dz))
-        terms.append((0.5 * math.log(f2), max(s_log, 0.01)))
+        terms.append((0.5 * math.log(-h / inv_dz), max(s_log, 0.01)))
     wsum = sum(1 / s ** 2 for _, s in terms)
     f = math.exp(sum(m / s ** 2 for m, s in terms) / wsum)
-    up_new = _unit(np.array([n[0], n[1], -h / f]))
-    f_sig = math.sqrt(1 / wsum)
-    chosen = [int(k) for k in which[agree] if k < len(vps)]
-    if hp.joint and chosen:
-        up_new, f, h, h_sig, f_sig = refine_atlanta(up_new, f, vps[chosen], geo, tau2, priors, hp)
-    return Horizon(normal=n, offset=h, offset_sigma=h_sig, focal_n=f, focal_sigma=f_sig, up=up_new,
-                   vps=vps, vp_offsets=offs, vp_sigmas=sigs, vp_log10_nfa=nfas, votes=int(agree.sum()), label=label)
-
-
-def _atlanta_vps(x: np.ndarray, base: np.ndarray) -> np.ndarray:
-    """Homogeneous VPs ``[1 + K, 3]`` (zenith first) of parameters ``x = (α, β, log f, φ₁…φ_K)``.
-
-    ``base`` rows: the initial up and two unit vectors orthogonal to it; the up is ``up₀ + α·e₁ + β·e₂``
-    normalised, and horizontal direction k is ``cos φ_k·a + sin φ_k·b`` in the plane orthogonal to it.
-    """
-    up = _unit(base[0] + x[0] * base[1] + x[1] * base[2])
-    a = _unit(base[1] - (base[1] @ up) * up)
-    b = np.cross(up, a)
-    phi = x[3:]
-    dirs = np.concatenate([up[None], np.cos(phi)[:, None] * a + np.sin(phi)[:, None] * b])
-    f = math.exp(x[2])
-    return np.stack([f * dirs[:, 0], f * dirs[:, 1], dirs[:, 2]], axis=1)
-
-
-def _segment_residuals(vps: np.ndarray, label: np.ndarray, geo: dict) -> tuple[np.ndarray, np.ndarray]:
-    """Signed ``sin θ`` ``[K]`` of labelled segments to their VP and ``∂ sin θ/∂vp`` ``[K, 3]``."""
-    v = vps[label]
-    lines, m, t = geo["lines"], geo["mid"], geo["length"]
-    num = (lines * v).sum(1)
-    a, b = v[:, 0] - m[:, 0] * v[:, 2], v[:, 1] - m[:, 1] * v[:, 2]
-    q = np.maximum(np.hypot(a, b), 1e-12)
-    g = np.stack([a, b, -a * m[:, 0] - b * m[:, 1]], axis=1)
-    return num / (t * q), (lines - (num / (q * q))[:, None] * g) / (t * q)[:, None]
-
-
-def refine_atlanta(up: np.ndarray, f: float, hvps: np.ndarray, geo: dict, tau2: float,
-                   priors: list[tuple[float, float]], hp: HorizonParams):
-    """Zenith, focal and horizontal VPs on one horizon, jointly (Levenberg–Marquardt, length-weighted).
-
-    Every horizontal VP keeps its own azimuth; the up direction and the focal are shared, with
-    Gaussian priors ``(mean, σ)`` on log f. Returns (up, f, h, σ_h, σ_log f).
-    """
-    e1 = _unit(np.cross(up, [0.0, 0.0, 1.0]) if abs(up[2]) < 0.9 else np.cross(up, [1.0, 0.0, 0.0]))
-    base = np.stack([up, e1, np.cross(up, e1)])
-    a, b = base[1], base[2]
-    d = np.stack([hvps[:, 0] / f, hvps[:, 1] / f, hvps[:, 2]], axis=1)
-    phi = np.arctan2(d @ b, d @ a)
-    x = np.concatenate([[0.0, 0.0, math.log(f)], phi])
-    sig_r = math.sin(math.radians(hp.segment_sigma_deg))
-    w_sqrt = np.sqrt(geo["length"] / geo["length"].mean())
-    prior_m = np.array([m for m, _ in priors])
-    prior_s = np.array([s for _, s in priors])
-    eps = 1e-6
-    P = len(x)
-
-    def jac_vps(x):
-        v0 = _atlanta_vps(x, base)
-        dv = np.empty(v0.shape + (P,))
-        for j in range(P):
-            xj = x.copy()
-            xj[j] += eps
-            dv[..., j] = (_atlanta_vps(xj, base) - v0) / eps
-        return v0, dv
-
-    def system(x, label, keep):
-        v0, dv = jac_vps(x)
-        r, dr = _segment_residuals(v0, label, sub_of(keep))
-        ws = w_sqrt[keep] / sig_r
-        J = np.einsum("ki,kij->kj", dr, dv[label]) * ws[:, None]
-        rp = (x[2] - prior_m) / prior_s
-        Jp = np.zeros((len(priors), P))
-        Jp[:, 2] = 1 / prior_s
-        return np.concatenate([r * ws, rp]), np.concatenate([J, Jp])
-
-    def sub_of(keep):
-        return {k: v[keep] for k, v in geo.items() if k != "feats"}
-
-    H = np.eye(P)
-    for _ in range(hp.joint_rounds):
-        sin2 = sin2_to_points(_atlanta_vps(x, base), geo)
-        lab = np.argmin(sin2, axis=0)
-        keep = sin2[lab, np.arange(sin2.shape[1])] < tau2
-        label = lab[keep]
-        if keep.sum() < P + 2:
-            break
-        r, J = system(x, label, keep)
-        cost, mu = float(r @ r), 1e-3
-        for _ in range(10):
-            H, g = J.T @ J, J.T @ r
-            step = np.linalg.solve(H + mu * np.diag(np.diag(H) + 1e-9), -g)
-            r_new, J_new = system(x + step, label, keep)
-            c_new = float(r_new @ r_new)
-            if c_new < cost:
-                done = cost - c_new < 1e-8 * cost
-                x, r, J, cost, mu = x + step, r_new, J_new, c_new, mu * 0.3
-                if done:
-                    break
-            else:
-                mu *= 10
-        H = J.T @ J
-    v = _atlanta_vps(x, base)
-    up_new = _unit(np.array([v[0, 0] / math.exp(x[2]), v[0, 1] / math.exp(x[2]), v[0, 2]]))
-    f_new = math.exp(x[2])
-
-    def offset(x):
-        u = _unit(base[0] + x[0] * base[1] + x[1] * base[2])
-        return -math.exp(x[2]) * u[2] / math.hypot(u[0], u[1])
-
-    h = offset(x)
-    grad = np.zeros(P)
-    for j in range(3):
-        xj = x.copy()
-        xj[j] += eps
-        grad[j] = (offset(xj) - h) / eps
-    cov = np.linalg.inv(H + 1e-9 * np.eye(P))
-    return up_new, f_new, h, math.sqrt(max(float(grad @ cov @ grad), 0.0)), math.sqrt(max(cov[2, 2], 0.0))
+    return Horizon(normal=n, offset=h, offset_sigma=h_sig, focal_n=f, focal_sigma=math.sqrt(1 / wsum),
+                   up=_unit(np.array([n[0], n[1], -h / f])), vps=vps, vp_offsets=offs, vp_sigmas=s_vote,
+                   vp_log10_nfa=nfas, votes=int(agree.sum()), label=label, rival=rival,
+                   focal_observed=bool(fit.focal_observed or zh_focal))
 
 
 def fit_horizon(fit: ManhattanFit, segments: np.ndarray, width: int, height: int, vp: VPParams,
