@@ -182,7 +182,11 @@ def horizontal_vps(geo: dict, zenith: np.ndarray | None, tau2: float, vp: VPPara
     hyp = np.concatenate([hyp, *(s[None] for s in seeds)]) if seeds else hyp
     norms = np.linalg.norm(hyp, axis=1)
     hyp = hyp[norms > 1e-12] / norms[norms > 1e-12, None]
-    gain = np.maximum(0.0, 1.0 - sin2_to_points(hyp, sub) / tau2) * length[None, :]   # [M, n]
+    gain = sin2_to_points(hyp, sub, fast=True)        # → length·max(0, 1 − sin²/τ²), in place
+    gain *= np.float32(-1.0 / tau2)
+    gain += 1
+    np.maximum(gain, 0, out=gain)
+    gain *= length.astype(np.float32)
     alive = np.ones(len(idx), bool)
     p = 2 * vp.threshold_deg / 180.0
     n_used = len(idx)

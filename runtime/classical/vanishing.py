@@ -96,15 +96,31 @@ def segment_geometry(segments: np.ndarray, width: int, height: int) -> dict[str,
     return {"lines": lines, "mid": m, "length": length, "feats": feats}
 
 
-def sin2_to_points(vps: np.ndarray, geo: dict[str, np.ndarray]) -> np.ndarray:
-    """``sin²θ`` ``[P, N]`` between every segment and every homogeneous point of ``vps`` ``[P, 3]``."""
-    num = vps @ geo["lines"].T
+def sin2_to_points(vps: np.ndarray, geo: dict[str, np.ndarray], fast: bool = False) -> np.ndarray:
+    """``sin²θ`` ``[P, N]`` between every segment and every homogeneous point of ``vps`` ``[P, 3]``.
+
+    ``fast``: in float32 (unit points), about twice as fast and ~1e-6 relative — for scoring
+    hypotheses, not for the refinement.
+    """
+    lines, feats, len2 = geo["lines"], geo["feats"], geo["length"] ** 2
+    if fast:
+        vps = (vps / np.maximum(np.linalg.norm(vps, axis=1, keepdims=True), 1e-300)).astype(np.float32)
+        lines, feats, len2 = lines.astype(np.float32), feats.astype(np.float32), len2.astype(np.float32)
+    num = vps @ lines.T
     vx, vy, vz = vps[:, 0], vps[:, 1], vps[:, 2]
     # |v_xy − m·v_z|² expanded so that it is one [P, 4] @ [4, N] product, not a [P, N, 2] array
     coef = np.stack([vx * vx + vy * vy, -2 * vz * vx, -2 * vz * vy, vz * vz], axis=1)
-    den = (coef @ geo["feats"]) * (geo["length"] ** 2)[None, :]
+    den = coef @ feats
+    den *= len2[None, :]
+    # In place: these [P, N] arrays are the calibrator's largest (RANSAC scores every hypothesis).
     # A point on the segment's own midpoint has no direction: count it as disagreeing.
-    return np.where(den > _TINY, num * num / np.maximum(den, _TINY), 1.0)
+    tiny = _TINY if not fast else np.float32(1e-30)
+    degenerate = den <= tiny
+    np.square(num, out=num)
+    np.maximum(den, tiny, out=den)
+    num /= den
+    num[degenerate] = 1.0
+    return num
 
 
 def vps_of(directions: np.ndarray, focal_n: np.ndarray | float) -> np.ndarray:
@@ -177,8 +193,11 @@ def score_frames(frames: np.ndarray, focal: np.ndarray, geo: dict[str, np.ndarra
     """MSAC score ``[M]`` of each frame: Σ length·max(0, 1 − sin²θ/τ²), θ to the nearest of its three VPs."""
     m = len(frames)
     vps = vps_of(frames, focal).reshape(3 * m, 3)
-    sin2 = sin2_to_points(vps, geo).reshape(m, 3, -1).min(axis=1)
-    return np.maximum(0.0, 1.0 - sin2 / tau2) @ geo["length"]
+    gain = sin2_to_points(vps, geo, fast=True).reshape(m, 3, -1).min(axis=1)
+    gain *= np.float32(-1.0 / tau2)                   # 1 − sin²/τ², clipped at 0, in place
+    gain += 1
+    np.maximum(gain, 0, out=gain)
+    return (gain @ geo["length"].astype(np.float32)).astype(np.float64)
 
 
 # --------------------------------------------------------------------------- refinement
