@@ -8,24 +8,36 @@ an error in ``f`` moves the horizon by ``2·Δf/f·h``. But every horizontal dir
 of the world — not only two orthogonal ones — has its vanishing point *on* the
 horizon (an Atlanta world: one vertical, many horizontal directions). So:
 
-1. **Zenith in the image.** The zenith VP is re-fitted from its own segments alone
-   (weighted least squares on the unit homogeneous lines, a 3×3 eigenproblem), so its
-   image position does not depend on the focal. Its direction from the principal
-   point gives the horizon's orientation (roll); its distance ``d_z`` (may be
-   infinite: a level camera) and covariance come with it.
-2. **Horizontal VPs.** Among the segments that do not point at the zenith,
-   sequential RANSAC finds vanishing points one after another (hypotheses from pairs
-   of segments, MSAC score, the best one refined by least squares, its inliers
-   removed), each kept while it is significant (the a-contrario test of
-   ``vanishing.py``). Each finite one gives an offset ``h_k = n·v_k`` with a variance
-   from its covariance.
-3. **Consensus.** The offset candidates — the ``h_k`` and the Manhattan ``−f²/d_z`` with
-   its focal's uncertainty — vote with a Gaussian kernel of their combined σ; the
-   best-supported candidate's compatible votes are averaged by precision. VPs of
-   sloped or curved structure (stairs, roofs, arches) vote elsewhere and lose.
-4. **Focal.** ``f² = −d_z·h`` when the zenith is finite and on the other side of the
-   principal point; it is combined in log f with the Manhattan focal (when the
-   segments fixed it) and the prior, each by its precision.
+1. **Zenith.** The roll (the horizon's orientation, normal ``n``) is the Manhattan
+   frame's, which all segments constrain. The zenith VP is re-fitted on its own segments
+   (least squares on the unit homogeneous lines), so its distance ``d_z`` from the
+   principal point (infinite for a level camera) and its covariance do not depend on
+   the focal.
+2. **Horizontal VPs.** Segments within ``vertical_exclusion_deg`` of pointing at the
+   zenith are left out (lens distortion and leaning posts make "verticals" miss it).
+   Among the rest, sequential RANSAC finds VPs one after another: hypotheses are the
+   intersections of every pair of the ``pair_segments`` longest segments (plus the
+   Manhattan frame's two), scored by MSAC, the best refined, its inliers removed, kept
+   while significant (the a-contrario test of ``vanishing.py``). Then every segment goes
+   to the VP it fits best and each VP is refitted on its own segments by Gauss–Newton on
+   the angles ``sin θ`` (the algebraic fit is biased when near and far segments mix).
+   VP ``k`` votes for the offset ``h_k = n·v_k`` with its measurement σ, and with a
+   *vote* σ that adds the level model: a direction ε = ``level_deg`` off level moves
+   its VP by ε·(f² + |p|²)/f, so far VPs (nearly parallel lines) say little.
+3. **Consensus.** The votes — the ``h_k`` and the Manhattan ``−f²/d_z``, whose focal
+   counts with σ ≥ ``min_focal_sigma`` (a wrong horizontal pair fits a wrong focal
+   tightly) — are scored by a robust likelihood (each vote a Gaussian of its vote σ or an
+   outlier), the best candidate wins, and the votes within ``consensus_sigmas`` of it are
+   averaged by their measurement precision (the Manhattan one at its fitted σ: on a true
+   Manhattan scene the joint fit is the better estimate). VPs of sloped or curved
+   structure (stairs, roofs, arches) vote elsewhere and lose. The horizon's σ is the
+   agreeing votes' scatter (at least their noise; a lone vote keeps its vote σ), and
+   ``rival`` the best disagreeing candidate's support over the winner's: both feed the
+   calibrator's confidence.
+4. **Focal.** ``f² = −d_z·h`` when the horizon comes from horizontal VPs and the zenith
+   is finite on the other side of the principal point, combined in log f with the
+   Manhattan focal (or, when the segments did not fix it, the prior), each by its
+   precision. The camera's up is then ``(n, −h/f)`` normalised.
 
 Everything is in the normalised frame of ``vanishing.py`` (origin at the image
 centre, y down, unit ``min(W, H)/2`` px).
