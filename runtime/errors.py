@@ -48,3 +48,11 @@ class DatasetError(SofiEdgeError):
 
 class EvaluationError(SofiEdgeError):
     """An evaluation cannot run as asked (e.g. a decoder layer the model was not exported with)."""
+
+
+class MissingExtraError(SofiEdgeError):
+    """An optional part (e.g. Ray for ``calibrate --ray``) is not installed; the message names the extra."""
+
+
+class CollectionError(SofiEdgeError):
+    """A collection run cannot start or go on (bad output folder, cluster too small, inconsistent resume)."""

@@ -132,6 +132,9 @@ def run(args: argparse.Namespace) -> int:
     from runtime.pipeline.image import load_bgr
 
     prog = "sofi-edge calibrate"
+    from runtime.cli import calibrate_ray
+    if calibrate_ray.wants_ray(args):
+        return calibrate_ray.run(args)
     if args.every < 1:
         print(f"{prog}: error: --every must be >= 1", file=sys.stderr)
         return 2
@@ -226,4 +229,6 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of --selection official")
     p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
                    help="progress bar on stderr (default: when stderr is a terminal and there are many inputs)")
+    from runtime.cli.calibrate_ray import add_arguments as add_ray_arguments
+    add_ray_arguments(p)
     p.set_defaults(func=run)

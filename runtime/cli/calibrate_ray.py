@@ -1,0 +1,95 @@
+"""``sofi-edge calibrate … --ray [ADDRESS] --out results.parquet``: the collection path on a Ray cluster.
+
+Without ``--ray`` nothing here runs and ``calibrate`` is the single-process command.
+Rows go to the ``--out`` folder (see ``runtime.collection.results``); progress and the
+summary go to stderr. Exit status: 0 all inputs calibrated, 1 some failed (or were left
+without a row after repeated worker failures), 2 the run could not start.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from runtime.errors import SofiEdgeError
+
+PROG = "sofi-edge calibrate"
+# Single-process options that have no meaning for a --ray run (rows go to --out, one per image).
+_NOT_WITH_RAY = {"json": "--json (rows go to --out; read them with pandas/pyarrow)", "draw": "--draw",
+                 "threads": "--threads (use --threads-per-actor)"}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The ``--ray`` options of ``sofi-edge calibrate``."""
+    g = p.add_argument_group("collection runs on Ray (pip install 'sofi-edge[ray]')")
+    g.add_argument("--ray", nargs="?", const="default", default=None, metavar="ADDRESS",
+                   help="calibrate on Ray: no value = RAY_ADDRESS or a cluster started on this machine, else a "
+                        "new local one; 'local' = a new local instance; 'auto' = a running cluster; or host:port")
+    g.add_argument("--out", metavar="RESULTS.parquet",
+                   help="with --ray: output folder of part files (*.parquet or *.jsonl); rerunning resumes it")
+    g.add_argument("--actors", type=int, metavar="N", help="calibrator actors (default: cluster CPUs // T)")
+    g.add_argument("--threads-per-actor", type=int, default=1, metavar="T",
+                   help="CPUs each actor reserves and gives to onnxruntime/OpenCV (default 1)")
+    g.add_argument("--batch-size", type=int, metavar="B", help="images per model call (default: the model's fixed "
+                                                               "batch, else 8)")
+    g.add_argument("--gpus-per-actor", type=float, default=0, metavar="G", help="GPUs each actor reserves")
+    g.add_argument("--ship-model", action=argparse.BooleanOptionalAction, default=None,
+                   help="send the model file to the workers through Ray's object store (default: when <= 1 GiB); "
+                        "--no-ship-model: it must be at the same path on every node")
+    g.add_argument("--part-rows", type=int, default=256, metavar="R", help="rows per part file (default 256)")
+
+
+def wants_ray(args: argparse.Namespace) -> bool:
+    return getattr(args, "ray", None) is not None or getattr(args, "out", None) is not None
+
+
+def _options(args: argparse.Namespace) -> dict:
+    if args.model in (None, "classical"):
+        return {"lines": args.lines}
+    return {"providers": args.provider, "protocol": args.protocol, "selection": args.selection,
+            "seed": args.seed, "lines": args.lines}
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.ray is None:
+        print(f"{PROG}: error: --out is for --ray runs; without --ray, results go to stdout", file=sys.stderr)
+        return 2
+    if not args.out:
+        print(f"{PROG}: error: --ray needs --out RESULTS.parquet (or .jsonl)", file=sys.stderr)
+        return 2
+    for name, label in _NOT_WITH_RAY.items():
+        if getattr(args, name, None):
+            print(f"{PROG}: error: {label} is not available with --ray", file=sys.stderr)
+            return 2
+    if args.every != 1:
+        print(f"{PROG}: error: --every is not available with --ray (videos are not expanded there)", file=sys.stderr)
+        return 2
+    try:
+        from runtime.collection.ray_calibrate import calibrate_dataset, connect, require_ray
+        from runtime.collection.results import output_format
+        output_format(args.out)
+        ray = require_ray()
+        started = connect(args.ray)
+    except SofiEdgeError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        summary = calibrate_dataset(
+            args.paths, None if args.model in (None, "classical") else args.model, out=args.out,
+            actors=args.actors, threads_per_actor=args.threads_per_actor, batch_size=args.batch_size,
+            options=_options(args), include_lines=args.include_lines, gpus_per_actor=args.gpus_per_actor,
+            ship_model="auto" if args.ship_model is None else args.ship_model, part_rows=args.part_rows,
+            progress=args.progress is not False)
+    except SofiEdgeError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        if started:
+            ray.shutdown()
+    print(f"{PROG}: {summary.line()}", file=sys.stderr)
+    if summary.pending:
+        shown = ", ".join(summary.pending[:5]) + (" …" if len(summary.pending) > 5 else "")
+        print(f"{PROG}: {len(summary.pending)} input(s) have no row because workers kept failing on them "
+              f"({shown}); rerun the same command to retry them", file=sys.stderr)
+    if summary.failed_total:
+        print(f"{PROG}: {summary.failed_total} input(s) failed (rows with an error in {summary.out})", file=sys.stderr)
+    return 1 if (summary.failed_total or summary.pending) else 0

@@ -1,0 +1,350 @@
+"""Calibrating a collection on a Ray cluster: Ray Data streams the inputs through a pool of calibrator actors.
+
+>>> summary = calibrate_dataset(["photos/"], "sofi.onnx", out="results.parquet", actors=4)
+>>> summary.table().to_pandas()
+
+Pipeline: the inputs (files and folders, expanded on the driver into keyed work items;
+or a Ray Dataset with a ``path`` column and optionally the encoded ``bytes``, e.g.
+``ray.data.read_binary_files(..., include_paths=True)``) → ``map_batches`` on a
+fixed ``ActorPoolStrategy`` pool of ``CalibratorWorker`` actors (each opens the model
+once, with ``threads_per_actor`` threads, and reserves that many CPUs) in batches of
+``batch_size`` (default: the model's fixed batch, else 8) → rows streamed back to the
+driver (``iter_batches``), which writes them as part files (``results.PartWriter``).
+
+Why the driver writes: the rows are small (≈ 0.5 kB), so one writer costs nothing; it
+needs no storage shared with the workers; it is where each input's row is checked in
+exactly once, whatever Ray retried; and it makes the run resumable (the keys already
+in the output folder are left out of the next run's dataset). So ``calibrate_dataset``
+executes and returns a ``Summary`` (its ``table()`` reads the result); the lazy,
+unwritten ``ray.data.Dataset`` of rows, to compose with other Ray Data steps, is
+``calibration_dataset``.
+
+Faults: actors are created with ``max_restarts=-1`` and their tasks with
+``max_task_retries`` (Ray reruns a batch whose actor died and came back). When an
+execution still fails (an actor killed for good, a node lost), the rows already
+received are kept, and a new execution is started for the inputs not yet written, with
+batches of one (so an input that crashes its worker only holds back itself), up to
+``max_attempts`` executions. Inputs still missing then are listed in
+``Summary.pending`` (rerun to retry them); nothing is written twice.
+
+Ray, Ray Data and pyarrow come with the ``ray`` extra and are imported only here (and
+in the modules this one loads); ``require_ray`` says which extra to install.
+"""
+from __future__ import annotations
+
+import hashlib
+import logging
+import math
+import sys
+import time
+import warnings
+from pathlib import Path
+from typing import Any, Callable, Iterable
+
+import numpy as np
+
+from runtime.collection.inputs import WorkItem, list_work
+from runtime.collection.progress import Progress, Summary
+from runtime.collection.results import PartWriter, ResultsFolder
+from runtime.collection.rows import KEY, rows_to_table
+from runtime.collection.worker import CalibratorWorker, make_calibrator
+from runtime.errors import CollectionError, MissingExtraError
+
+RAY_EXTRA = "pip install 'sofi-edge[ray]'"
+DEFAULT_BATCH = 8
+SHIP_MAX_BYTES = 1 << 30          # "auto" ships models up to 1 GiB through the object store
+MAX_BLOCKS = 10_000               # input blocks of the path list (a block is about one batch)
+TASK_RETRIES = 2                  # Ray reruns of a batch whose actor died (then our own restart)
+RESULT_OPTIONS = ("protocol", "selection", "seed", "lines", "on_unreliable", "params")
+
+
+def require_ray():
+    """The ``ray`` module with Ray Data and pyarrow, or MissingExtraError naming the extra to install."""
+    try:
+        import pyarrow  # noqa: F401
+        import ray
+        import ray.data  # noqa: F401
+    except ImportError as exc:
+        raise MissingExtraError(f"--ray needs Ray Data and pyarrow, which are not installed ({exc}); "
+                                f"install the extra: {RAY_EXTRA}") from None
+    return ray
+
+
+def connect(address: str | None = None) -> bool:
+    """Join the Ray cluster at ``address`` unless Ray is already initialised; True when this call did it.
+
+    ``address``: None or "default" (Ray's own discovery: ``RAY_ADDRESS``, else a cluster started
+    on this machine with ``ray start``, else a new local one), "local" (always a new local
+    instance), "auto" (a running cluster, else an error), or ``host:port`` / ``ray://host:port``.
+    """
+    ray = require_ray()
+    if ray.is_initialized():
+        return False
+    kwargs: dict[str, Any] = {"log_to_driver": False, "configure_logging": False}
+    env = source_tree_env()
+    if env:
+        kwargs["runtime_env"] = env
+    if address in (None, "", "default"):
+        kwargs["include_dashboard"] = False
+    elif address == "local":
+        kwargs.update(address="local", include_dashboard=False)
+    else:
+        kwargs["address"] = address
+    try:
+        ray.init(**kwargs)
+    except (ConnectionError, RuntimeError, ValueError) as exc:
+        raise CollectionError(f"cannot join the Ray cluster at {address!r}: {exc}. Start one with "
+                              "`ray start --head`, or use --ray local for a one-machine run.") from exc
+    return True
+
+
+def source_tree_env() -> dict[str, Any]:
+    """A ``runtime_env`` that lets workers import the project when it runs from a source tree.
+
+    An installed ``sofi-edge`` (``pip install 'sofi-edge[ray]'`` on every node) needs nothing;
+    a checkout is put on the workers' ``PYTHONPATH`` (the same path must exist on every node:
+    a shared folder, or ``ray job submit --working-dir``).
+    """
+    from importlib import metadata
+
+    try:
+        metadata.distribution("sofi-edge")
+        return {}
+    except metadata.PackageNotFoundError:
+        root = str(Path(__file__).resolve().parents[2])
+        return {"env_vars": {"PYTHONPATH": root}}
+
+
+def _quiet_ray_data(ray) -> None:
+    """Our progress line replaces Ray Data's bars and execution banners."""
+    logging.getLogger("ray.data").setLevel(logging.ERROR)
+    ctx = ray.data.DataContext.get_current()
+    ctx.enable_progress_bars = False
+    ctx.print_on_execution_start = False
+
+
+def _digest(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+class _Model:
+    """The model side of a run, checked on the driver before any worker starts."""
+
+    def __init__(self, ray, model: str | Path | None, options: dict[str, Any], ship: bool | str) -> None:
+        self.name = None if model is None else str(model)
+        # Opening it here gives a clear error (missing file, no metadata, custom op not built) at once,
+        # instead of every actor dying in its constructor.
+        probe = make_calibrator(self.name, None if model is None else Path(model), 1,
+                                options if model is None else {**options, "providers": "cpu"})
+        self.fixed_batch = getattr(getattr(probe, "model", None), "batch_size", None)
+        del probe
+        self.digest = None if model is None else _digest(Path(model))
+        self.ref = None
+        if model is not None:
+            size = Path(model).stat().st_size
+            if ship is True or (ship == "auto" and size <= SHIP_MAX_BYTES):
+                # The ref must stay alive for the whole run: restarted actors fetch it again.
+                self.ref = (ray.put(Path(model).read_bytes()), self.digest)
+
+    def identity(self, options: dict[str, Any], include_lines: bool) -> dict[str, Any]:
+        """What decides the rows' values (checked when a run resumes into the same folder)."""
+        chosen = {k: (repr(v) if k == "params" else v) for k, v in sorted(options.items()) if k in RESULT_OPTIONS}
+        return {"version": 1, "calibrator": "classical" if self.name is None else "model",
+                "model_sha256": self.digest, "options": chosen, "include_lines": bool(include_lines)}
+
+
+def _cluster_check(ray, actors: int | None, threads: int, gpus: float) -> int:
+    cpus = int(ray.cluster_resources().get("CPU", 0))
+    if actors is None:
+        actors = max(1, cpus // threads)
+    if actors < 1 or threads < 1:
+        raise CollectionError(f"actors ({actors}) and threads per actor ({threads}) must be >= 1.")
+    if actors * threads > cpus:
+        raise CollectionError(f"{actors} actor(s) × {threads} thread(s) need {actors * threads} CPUs but the Ray "
+                              f"cluster has {cpus}; lower --actors or --threads-per-actor, or add nodes.")
+    have = ray.cluster_resources().get("GPU", 0)
+    if gpus and actors * gpus > have:
+        raise CollectionError(f"{actors} actor(s) × {gpus} GPU(s) need more than the cluster's {have:g} GPU(s).")
+    return actors
+
+
+def _keyed(batch: dict[str, np.ndarray], done: frozenset) -> dict[str, np.ndarray]:
+    """A user Dataset's batch → the worker's columns, without the inputs already done."""
+    if "path" not in batch:
+        raise CollectionError(f"the input Dataset needs a 'path' column (the key of each input), not "
+                              f"{sorted(batch)}; e.g. ray.data.read_binary_files(..., include_paths=True).")
+    paths = np.array([str(p) for p in batch["path"]], dtype=object)
+    keep = np.array([p not in done for p in paths], dtype=bool)
+    out = {"index": np.full(int(keep.sum()), -1, np.int64), "input": paths[keep], "path": paths[keep]}
+    if "bytes" in batch:
+        out["bytes"] = batch["bytes"][keep]
+    return out
+
+
+def _source(ray, inputs, done: set[str], batch_size: int):
+    """(dataset of pending inputs, their count or None for a user Dataset)."""
+    if isinstance(inputs, ray.data.Dataset):
+        return inputs.map_batches(_keyed, fn_kwargs={"done": frozenset(done)}, batch_format="numpy",
+                                  batch_size=None), None
+    pending: list[WorkItem] = [w for w in inputs if w.key not in done]
+    blocks = min(MAX_BLOCKS, max(1, math.ceil(len(pending) / batch_size)))
+    items = [{"index": w.index, "input": w.key, "path": w.path} for w in pending]
+    return ray.data.from_items(items, override_num_blocks=blocks), len(pending)
+
+
+def _map(ds, model: _Model, *, actors: int, threads: int, batch_size: int, options: dict[str, Any],
+         include_lines: bool, gpus: float):
+    ray = require_ray()
+    with warnings.catch_warnings():
+        # Ray 2.61 has no named parameter for these yet; its default max_task_retries=-1 would retry
+        # forever a batch whose input crashes the worker process, so it is bounded here.
+        warnings.simplefilter("ignore", category=DeprecationWarning)
+        return ds.map_batches(
+            CalibratorWorker, batch_size=batch_size, batch_format="numpy",
+            compute=ray.data.ActorPoolStrategy(size=actors), num_cpus=threads, num_gpus=gpus or None,
+            fn_constructor_kwargs={"model": model.name, "model_ref": model.ref, "threads": threads,
+                                   "options": options, "include_lines": include_lines},
+            max_restarts=-1, max_task_retries=TASK_RETRIES)
+
+
+def _resolve(inputs, ray):
+    """(work items or the user's Dataset, error rows for bad paths)."""
+    if isinstance(inputs, ray.data.Dataset):
+        return inputs, []
+    if isinstance(inputs, (str, Path)):
+        inputs = [inputs]
+    return list_work(inputs)
+
+
+def calibration_dataset(inputs, model: str | Path | None = None, *, actors: int | None = None,
+                        threads_per_actor: int = 1, batch_size: int | None = None,
+                        options: dict[str, Any] | None = None, include_lines: bool = False,
+                        gpus_per_actor: float = 0, ship_model: bool | str = "auto", ray_address: str | None = None):
+    """The lazy ``ray.data.Dataset`` of result rows (``rows.COLUMNS``) of ``inputs``; nothing is written.
+
+    Same inputs and options as ``calibrate_dataset``. Bad paths and videos are error rows
+    of the dataset too. Keep the dataset referenced while it runs (it holds the shipped model).
+    """
+    ray = require_ray()
+    connect(ray_address)
+    options = dict(options or {})
+    work, failed = _resolve(inputs, ray)
+    m = _Model(ray, model, options, ship_model)
+    size = batch_size or m.fixed_batch or DEFAULT_BATCH
+    ds, _ = _source(ray, work, set(), size)
+    ds = _map(ds, m, actors=_cluster_check(ray, actors, threads_per_actor, gpus_per_actor),
+              threads=threads_per_actor, batch_size=size, options=options, include_lines=include_lines,
+              gpus=gpus_per_actor)
+    ds._sofi_edge_model = m          # keeps the shipped model's ObjectRef alive with the dataset
+    return ds.union(ray.data.from_arrow(rows_to_table(failed))) if failed else ds
+
+
+def calibrate_dataset(inputs, model: str | Path | None = None, *, out: str | Path, actors: int | None = None,
+                      threads_per_actor: int = 1, batch_size: int | None = None,
+                      options: dict[str, Any] | None = None, include_lines: bool = False,
+                      gpus_per_actor: float = 0, ship_model: bool | str = "auto", ray_address: str | None = None,
+                      part_rows: int = 256, part_seconds: float = 30.0, max_attempts: int = 3,
+                      progress: bool = True, on_batch: Callable[[Summary], None] | None = None) -> Summary:
+    """Calibrate ``inputs`` on Ray and write one row per input to the folder ``out``; resumable.
+
+    ``inputs``: files and folders (folders recursively, image types only), or a Ray Dataset
+    with a ``path`` column and optionally ``bytes``. ``model``: an exported ONNX file, or None
+    for the classical calibrator. ``out``: ``*.parquet`` or ``*.jsonl`` folder of part files;
+    rerunning into it skips what it holds. ``actors`` (default: cluster CPUs //
+    ``threads_per_actor``), ``threads_per_actor`` (CPUs each actor reserves and gives to
+    onnxruntime and OpenCV), ``batch_size`` (default: the model's fixed batch, else 8),
+    ``gpus_per_actor``. ``options``: calibrator keyword arguments (``providers``, ``protocol``,
+    ``selection``, ``seed``, ``lines``, ``custom_ops``; classical: ``lines``, ``on_unreliable``,
+    ``params``). ``ship_model``: "auto" (through the object store when ≤ 1 GiB), True, or False
+    (the path must then be readable on every node). A part is written every ``part_rows`` rows or
+    ``part_seconds``. ``on_batch(summary)`` is called after each batch of rows arrives.
+    """
+    ray = require_ray()
+    connect(ray_address)
+    _quiet_ray_data(ray)
+    options = dict(options or {})
+    work, failed_rows = _resolve(inputs, ray)
+    m = _Model(ray, model, options, ship_model)
+    size = int(batch_size or m.fixed_batch or DEFAULT_BATCH)
+    if size < 1:
+        raise CollectionError(f"batch size must be >= 1, not {size}.")
+    n_actors = _cluster_check(ray, actors, threads_per_actor, gpus_per_actor)
+    folder = ResultsFolder(out)
+    folder.open(m.identity(options, include_lines))
+    start = time.monotonic()
+    writer = None
+    try:
+        written, failed_before = folder.scan()
+        writer = PartWriter(folder, written, part_rows, part_seconds)
+        is_list = not isinstance(work, ray.data.Dataset)
+        total = len(work) + len(failed_rows) if is_list else None
+        listed = {w.key for w in work} | {r[KEY] for r in failed_rows} if is_list else None
+        summary = Summary(out=folder.path, total=total if is_list else len(written),
+                          skipped=len(written & listed) if is_list else len(written))
+        failed_old = len(failed_before & listed) if is_list else len(failed_before)
+        bar = Progress(summary.total if is_list else None, progress)
+
+        def checkpoint() -> None:
+            summary.computed, summary.failed = writer.rows, writer.failed
+            summary.duplicates, summary.parts = writer.duplicates, list(writer.parts)
+            summary.failed_total = failed_old + writer.failed
+            summary.seconds = time.monotonic() - start
+            bar.update(summary.skipped + writer.rows, summary.failed_total)
+
+        writer.add(failed_rows)                   # bad paths and videos: rows without a worker
+        for attempt in range(1, max_attempts + 1):
+            ds, pending = _source(ray, work, writer.keys, size if attempt == 1 else 1)
+            if pending == 0:
+                break
+            summary.attempts = attempt
+            ds = _map(ds, m, actors=n_actors, threads=threads_per_actor, batch_size=size if attempt == 1 else 1,
+                      options=options, include_lines=include_lines, gpus=gpus_per_actor)
+            batches = ds.iter_batches(batch_size=None, batch_format="pyarrow")
+            try:
+                for batch in batches:
+                    writer.add(batch.to_pylist())
+                    checkpoint()
+                    if on_batch is not None:
+                        on_batch(summary)
+                break
+            except ray.exceptions.RayError as exc:
+                writer.flush()
+                left = "" if pending is None else f" for the {len(_missing(work, writer.keys))} input(s) not yet written"
+                if attempt < max_attempts:
+                    print(f"\nsofi-edge calibrate --ray: a worker failed ({type(exc).__name__}: "
+                          f"{str(exc).splitlines()[0][:200]}); starting again{left}", file=sys.stderr, flush=True)
+                else:
+                    print(f"\nsofi-edge calibrate --ray: a worker failed {max_attempts} times "
+                          f"({type(exc).__name__}); giving up{left}", file=sys.stderr, flush=True)
+            finally:
+                close = getattr(batches, "close", None)
+                if close is not None:
+                    close()               # stops the executor (and its actors) when we leave early
+        writer.flush()
+        checkpoint()
+        bar.close()
+        summary.pending = _missing(work, writer.keys) if is_list else []
+        if not is_list:
+            summary.total = summary.skipped + summary.computed
+        return summary
+    finally:
+        if writer is not None:
+            writer.flush()                # complete rows are kept even on Ctrl-C
+        folder.close()
+
+
+def _missing(work, keys: set[str]) -> list[str]:
+    return [w.key for w in work if w.key not in keys] if isinstance(work, list) else []
+
+
+def read_results(out: str | Path):
+    """The output folder as one ``pyarrow.Table`` (see ``results.read_table``)."""
+    from runtime.collection.results import read_table
+    return read_table(out)
+
+
+__all__: Iterable[str] = ("calibrate_dataset", "calibration_dataset", "connect", "read_results", "require_ray")

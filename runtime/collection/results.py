@@ -1,0 +1,211 @@
+"""The output folder of a collection run: part files written atomically, read back as one table.
+
+``results.parquet/`` (or ``results.jsonl/``) holds ``part-<run>-<seq>.parquet`` (or
+``.jsonl``) files — a folder that pyarrow, pandas, DuckDB, Spark and
+``ray.data.read_parquet`` read as one table — plus ``_sofi_edge_run.json``, what
+produced the rows (calibrator, model digest, options), checked when a run resumes.
+
+Atomicity: a part is written under a hidden temporary name, fsync'ed, then renamed
+into place (``os.replace`` is atomic on POSIX), so a crash leaves either a whole part
+or a stray temporary file, which the next run deletes; a part that exists is complete.
+Resume: the keys (``input``) of every part are the inputs already done; duplicates
+cannot enter through ``PartWriter`` and ``read_table`` drops any left by hand-copied
+parts (first occurrence wins). One run at a time per folder (an advisory lock,
+released by the OS even when the run is killed).
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+import uuid
+from pathlib import Path
+from typing import Any, Iterable
+
+from runtime.collection.rows import KEY, record_to_row, row_to_record, rows_to_table
+from runtime.errors import CollectionError
+
+FORMATS = {".parquet": "parquet", ".jsonl": "jsonl"}
+META_NAME = "_sofi_edge_run.json"
+LOCK_NAME = ".sofi_edge.lock"
+TMP_PREFIX = ".tmp-"
+
+
+def output_format(out: str | Path) -> str:
+    """"parquet" or "jsonl" from the output folder's suffix."""
+    fmt = FORMATS.get(Path(out).suffix.lower())
+    if fmt is None:
+        raise CollectionError(f"output {out}: name it *.parquet or *.jsonl (a folder of part files in that format).")
+    return fmt
+
+
+def _fsync_dir(folder: Path) -> None:
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:                       # e.g. Windows: directories cannot be opened; rename is durable enough
+        return
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+class ResultsFolder:
+    """The part files of one output folder; ``open()`` locks it, checks what it holds, cleans up."""
+
+    def __init__(self, out: str | Path) -> None:
+        self.path = Path(out)
+        self.format = output_format(out)
+        self.ext = "." + self.format
+        self._lock = None
+
+    # ---------------------------------------------------------------- opening
+    def open(self, identity: dict[str, Any]) -> None:
+        """Create/lock the folder, refuse results of another calibrator, remove crash leftovers."""
+        if self.path.exists() and not self.path.is_dir():
+            raise CollectionError(f"output {self.path} exists and is not a folder; choose another --out.")
+        self.path.mkdir(parents=True, exist_ok=True)
+        self._take_lock()
+        meta = self.path / META_NAME
+        if meta.exists():
+            try:
+                held = json.loads(meta.read_text())
+            except (OSError, ValueError) as exc:
+                raise CollectionError(f"{meta} is unreadable ({exc}); delete the folder to start over.") from exc
+            if held != identity:
+                diff = sorted(k for k in set(held) | set(identity) if held.get(k) != identity.get(k))
+                raise CollectionError(
+                    f"{self.path} holds results of another run configuration (differs in {', '.join(diff)}); "
+                    "resume with the same model and options, or write to another --out.")
+        elif self.part_files():
+            raise CollectionError(f"{self.path} has part files but no {META_NAME}; it was not written by "
+                                  "sofi-edge: choose another --out.")
+        else:
+            self._atomic_write(meta, json.dumps(identity, indent=1, sort_keys=True).encode())
+        for stale in self.path.glob(TMP_PREFIX + "*"):
+            stale.unlink(missing_ok=True)         # a part whose writer died before the rename
+
+    def _take_lock(self) -> None:
+        try:
+            import fcntl
+        except ImportError:                       # no advisory locks (Windows): one run per folder is on the user
+            return
+        handle = open(self.path / LOCK_NAME, "a")
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            handle.close()
+            raise CollectionError(f"another run is writing to {self.path}; wait for it or choose another --out.") from None
+        self._lock = handle
+
+    def close(self) -> None:
+        if self._lock is not None:
+            self._lock.close()
+            self._lock = None
+
+    # ---------------------------------------------------------------- reading
+    def part_files(self) -> list[Path]:
+        """Complete parts, in write order (names sort by run start time, then sequence)."""
+        return sorted(p for p in self.path.glob("part-*" + self.ext) if p.is_file())
+
+    def read_part(self, part: Path, columns: list[str] | None = None) -> list[dict[str, Any]]:
+        """A part's rows (``columns``: only those, for Parquet)."""
+        try:
+            if self.format == "parquet":
+                import pyarrow.parquet as pq
+                return pq.read_table(part, columns=columns).to_pylist()
+            with open(part, encoding="utf-8") as f:
+                return [record_to_row(json.loads(line)) for line in f if line.strip()]
+        except Exception as exc:      # pyarrow/json raise many types; all mean the same: this file is bad
+            raise CollectionError(f"part file {part} is unreadable ({exc}); delete it and rerun to recompute "
+                                  "its inputs.") from exc
+
+    def scan(self) -> tuple[set[str], set[str]]:
+        """(inputs already in the folder, those of them that failed)."""
+        keys: set[str] = set()
+        failed: set[str] = set()
+        for part in self.part_files():
+            for r in self.read_part(part, columns=[KEY, "ok"]):
+                keys.add(r[KEY])
+                if not r["ok"]:
+                    failed.add(r[KEY])
+        return keys, failed
+
+    # ---------------------------------------------------------------- writing
+    def _atomic_write(self, final: Path, data: bytes | None = None, writer=None) -> None:
+        tmp = final.with_name(TMP_PREFIX + final.name)
+        if writer is not None:
+            writer(tmp)
+        else:
+            tmp.write_bytes(data)
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, final)
+        _fsync_dir(final.parent)
+
+    def write_part(self, rows: list[dict[str, Any]], name: str) -> Path:
+        """Write ``rows`` as part ``name`` (without suffix), atomically."""
+        final = self.path / (name + self.ext)
+        if self.format == "parquet":
+            import pyarrow.parquet as pq
+            table = rows_to_table(rows)
+            self._atomic_write(final, writer=lambda tmp: pq.write_table(table, tmp))
+        else:
+            text = "".join(json.dumps(row_to_record(r), allow_nan=False) + "\n" for r in rows)
+            self._atomic_write(final, text.encode("utf-8"))
+        return final
+
+
+class PartWriter:
+    """Buffers rows and writes them as parts of ``part_rows`` rows, or every ``part_seconds``.
+
+    Rows whose key is already written (or buffered) are dropped and counted in
+    ``duplicates``: what makes each input appear exactly once whatever Ray retried.
+    """
+
+    def __init__(self, folder: ResultsFolder, written: set[str], part_rows: int = 256,
+                 part_seconds: float = 30.0) -> None:
+        self.folder, self.keys = folder, set(written)
+        self.part_rows, self.part_seconds = max(1, int(part_rows)), float(part_seconds)
+        self.run = time.strftime("%Y%m%dT%H%M%S", time.gmtime()) + "-" + uuid.uuid4().hex[:8]
+        self.buffer: list[dict[str, Any]] = []
+        self.parts: list[Path] = []
+        self.rows = self.failed = self.duplicates = 0
+        self._last = time.monotonic()
+
+    def add(self, rows: Iterable[dict[str, Any]]) -> int:
+        """Buffer the new rows among ``rows`` (flushing when due); returns how many were new."""
+        new = 0
+        for row in rows:
+            if row[KEY] in self.keys:
+                self.duplicates += 1
+                continue
+            self.keys.add(row[KEY])
+            self.buffer.append(row)
+            self.failed += not row["ok"]
+            new += 1
+        self.rows += new
+        if len(self.buffer) >= self.part_rows or (self.buffer and time.monotonic() - self._last >= self.part_seconds):
+            self.flush()
+        return new
+
+    def flush(self) -> None:
+        """Write the buffered rows as one part (nothing when empty)."""
+        if self.buffer:
+            self.parts.append(self.folder.write_part(self.buffer, f"part-{self.run}-{len(self.parts):06d}"))
+            self.buffer = []
+        self._last = time.monotonic()
+
+
+def read_table(out: str | Path):
+    """The output folder as one ``pyarrow.Table``: one row per input, ordered by input index, then key."""
+    folder = ResultsFolder(out)
+    if not folder.path.is_dir():
+        raise CollectionError(f"no results folder at {out}.")
+    rows, seen = [], set()
+    for part in folder.part_files():
+        for row in folder.read_part(part):
+            if row[KEY] not in seen:
+                seen.add(row[KEY])
+                rows.append(row)
+    return rows_to_table(rows).sort_by([("index", "ascending"), (KEY, "ascending")])

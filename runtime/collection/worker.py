@@ -1,0 +1,119 @@
+"""The calibrator actor of a collection run: opens the model once, turns batches of inputs into rows.
+
+Ray Data constructs one ``CalibratorWorker`` per actor of the pool and calls it on
+batches (``{"index", "input", "path"[, "bytes"]}`` columns). Decoding and line
+detection happen here, on the worker. Each input gets exactly one row: a bad input
+(unreadable, no segments, no vanishing points, or anything else raised while
+calibrating it) becomes an error row and the rest of the batch goes on — the same
+per-input outcome as ``sofi-edge calibrate`` without ``--ray``.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from runtime.collection.rows import error_row, result_row, rows_to_table
+from runtime.errors import CollectionError, ImageReadError, SofiEdgeError
+from runtime.pipeline.image import load_bgr
+
+# What the single-process CLI reports per input; anything else is an unexpected error (still one row).
+INPUT_ERRORS = (SofiEdgeError, cv2.error, OSError, ValueError)
+MODEL_CACHE = "sofi-edge-models"
+
+
+def decode_bytes(key: str, data: bytes | None) -> np.ndarray:
+    """BGR image from encoded bytes, with ``load_bgr``'s message for a file that does not decode."""
+    buf = np.frombuffer(data or b"", dtype=np.uint8)
+    bgr = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
+    if bgr is None:
+        raise ImageReadError(
+            f"{key}: not a readable image (OpenCV cannot decode it); pass a JPEG, PNG, BMP, TIFF or WebP file.")
+    return load_bgr(bgr)
+
+
+def materialise_model(data: bytes, digest: str) -> Path:
+    """The shipped model's bytes as a file in this node's temp folder, named by digest (written once)."""
+    folder = Path(tempfile.gettempdir()) / MODEL_CACHE
+    folder.mkdir(parents=True, exist_ok=True)
+    final = folder / f"{digest}.onnx"
+    if not final.is_file() or final.stat().st_size != len(data):
+        if hashlib.sha256(data).hexdigest() != digest:
+            raise CollectionError("the shipped model bytes do not match their digest; rerun the job.")
+        tmp = folder / f".{digest}.{os.getpid()}.tmp"
+        tmp.write_bytes(data)
+        os.replace(tmp, final)             # actors on the same node may race; each rename is whole
+    return final
+
+
+def make_calibrator(model: str | None, model_path: Path | None, threads: int, options: dict[str, Any]):
+    """The classical calibrator (``model`` None) or ``Calibrator`` on ``model_path`` with ``threads``."""
+    if model is None:
+        from runtime.classical.calibrator import ClassicalCalibrator
+        opts = {"on_unreliable": "raise"} | options       # as the CLI: an unreliable image is a failed input
+        return ClassicalCalibrator(**opts)
+    from runtime.pipeline.calibrator import Calibrator
+    opts = dict(options)
+    providers = opts.pop("providers", None)
+    return Calibrator(model_path, providers, threads, **opts)
+
+
+class CalibratorWorker:
+    """Callable class for ``Dataset.map_batches``: a batch of inputs → a ``pyarrow.Table`` of rows.
+
+    ``model``: the model path as the user gave it (None: classical), recorded in the rows;
+    ``model_ref``: ``(ObjectRef of the bytes, sha256)`` when the model is shipped through the
+    object store, else None (the path must then exist on every node).
+    """
+
+    def __init__(self, model: str | None, model_ref: tuple | None, threads: int, options: dict[str, Any],
+                 include_lines: bool) -> None:
+        cv2.setNumThreads(max(1, int(threads)))       # OpenCV's pool would otherwise use every core
+        path = None
+        if model is not None:
+            if model_ref is not None:
+                import ray
+                ref, digest = model_ref
+                path = materialise_model(ray.get(ref), digest)
+            else:
+                path = Path(model)
+        self.model = model
+        self.include_lines = include_lines
+        self.calibrator = make_calibrator(model, path, threads, options)
+
+    def _row(self, key: str, index: int | None, result) -> dict[str, Any]:
+        if isinstance(result, BaseException):
+            return error_row(key, index, result)
+        d = result.to_dict(include_lines=self.include_lines)
+        if self.model is not None:
+            d["model"]["file"] = self.model            # the user's path, not a shipped copy's
+        return result_row(key, index, d)
+
+    def __call__(self, batch: dict[str, np.ndarray]):
+        keys = [str(k) for k in batch["input"]]
+        indices = [None if int(i) < 0 else int(i) for i in batch["index"]]
+        blobs = batch.get("bytes")
+        images: list = []
+        for j, key in enumerate(keys):
+            try:
+                images.append(decode_bytes(key, blobs[j]) if blobs is not None else load_bgr(batch["path"][j]))
+            except INPUT_ERRORS as exc:
+                images.append(exc)
+        good = [j for j, img in enumerate(images) if not isinstance(img, BaseException)]
+        results: list = list(images)
+        try:
+            for j, res in zip(good, self.calibrator.calibrate_batch([images[j] for j in good], errors="return")):
+                results[j] = res
+        except Exception:
+            # Something outside the calibrators' per-input errors: isolate it to the input that raised it.
+            for j in good:
+                try:
+                    results[j] = self.calibrator.calibrate_batch([images[j]], errors="return")[0]
+                except Exception as exc:        # noqa: BLE001 — one row per input, whatever went wrong
+                    results[j] = exc
+        return rows_to_table([self._row(k, i, r) for k, i, r in zip(keys, indices, results)])
