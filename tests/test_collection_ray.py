@@ -1,0 +1,278 @@
+"""Collection runs on Ray (local mode, 2 CPUs): same rows as the single-process CLI, faults, resume.
+
+One Ray session serves the whole module (starting one costs seconds). The reference is
+``sofi-edge calibrate --json`` itself, run in a subprocess on the same files.
+"""
+from __future__ import annotations
+
+import gc
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+ray = pytest.importorskip("ray", reason="the ray extra (pip install 'sofi-edge[ray]') is not installed")
+
+from runtime.collection.inputs import VIDEO_UNSUPPORTED, list_work                     # noqa: E402
+from runtime.collection.ray_calibrate import calibrate_dataset, source_tree_env       # noqa: E402
+from runtime.collection.results import TMP_PREFIX, read_table                         # noqa: E402
+from runtime.collection.rows import error_row, result_row, row_to_record, rows_to_table  # noqa: E402
+from runtime.errors import CollectionError                                           # noqa: E402
+from runtime_models import perfect_outputs, toy_model                                 # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+N_IMAGES, BAD = 60, ("synth_000010b.jpg", "synth_000030b.png", "synth_000050b.jpg")
+CAMERA = {k: v[0] for k, v in perfect_outputs("ctrlc", 4.0, -2.0, 300.0, 320, 240).items()
+          if k in ("pred_zvp", "pred_fovy", "pred_hl")}
+
+
+@pytest.fixture(scope="module")
+def ray_session():
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, runtime_env=source_tree_env())
+    yield ray.get_runtime_context().gcs_address
+    ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def collection(tmp_path_factory) -> Path:
+    """60 renderer images (320x240 JPEG) with 3 unreadable files mixed in among them."""
+    from runtime.evaluation.synth import sample
+
+    folder = tmp_path_factory.mktemp("collection") / "images"
+    folder.mkdir()
+    for i in range(N_IMAGES):
+        cv2.imwrite(str(folder / f"synth_{i:06d}.jpg"), sample(7, i, 320, 240).image)
+    (folder / BAD[0]).write_text("not an image")
+    (folder / BAD[1]).write_bytes(b"")
+    (folder / BAD[2]).write_bytes((folder / "synth_000050.jpg").read_bytes()[:300])   # a truncated JPEG
+    return folder
+
+
+def cli(args: list, timeout: float = 180, env: dict | None = None) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONPATH": str(REPO), **(env or {})}
+    return subprocess.run([sys.executable, "-m", "runtime.cli", "calibrate", *map(str, args)], capture_output=True,
+                          text=True, cwd=REPO, env=env, timeout=timeout)
+
+
+def single_process(args: list) -> tuple[list[dict], str]:
+    """The ``--json`` records (in output order) and stderr of today's single-process command."""
+    res = cli([*args, "--json"])
+    assert res.returncode == 1, res.stderr           # the unreadable files fail
+    return [json.loads(line) for line in res.stdout.splitlines()], res.stderr
+
+
+@pytest.fixture(scope="module")
+def reference(collection):
+    return single_process([collection])
+
+
+@pytest.fixture(scope="module")
+def classical_table(ray_session, collection, tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs") / "classical.parquet"
+    summary = calibrate_dataset([collection], out=out, actors=2, batch_size=4, part_rows=16, progress=False)
+    return summary, read_table(out)
+
+
+def records(table) -> list[dict]:
+    return [row_to_record(r) for r in table.to_pylist()]
+
+
+def assert_same_as_single_process(table, reference, bad_names=BAD):
+    """Row for row: the CLI's successes in its order, and a row with the error for each failure."""
+    refs, stderr = reference
+    recs = records(table)
+    keys = [r["input"] for r in recs]
+    assert len(keys) == len(set(keys)) == N_IMAGES + len(BAD)
+    ok = [r for r in recs if r["error"] is None]
+    assert [r["input"] for r in ok] == [r["input"] for r in refs]
+    for got, want in zip(ok, refs):
+        assert {k: v for k, v in got.items() if k not in ("index", "error", "error_type")} == want
+    failed = {Path(r["input"]).name: r for r in recs if r["error"] is not None}
+    assert set(bad_names) <= set(failed)
+    assert len(failed) == len(keys) - len(refs)
+    for name, r in failed.items():
+        assert r["error"].split(";")[0] in stderr       # the CLI's message for that input
+    for name in bad_names:
+        assert failed[name]["error_type"] == "ImageReadError" and "not a readable image" in failed[name]["error"]
+    assert [r["index"] for r in recs] == list(range(len(recs)))
+
+
+# ------------------------------------------------------------------ no Ray needed
+
+def test_row_round_trip_is_exact():
+    from runtime.classical.calibrator import ClassicalCalibrator
+    from runtime.evaluation.synth import sample
+
+    cal = ClassicalCalibrator().calibrate(sample(7, 1, 320, 240).image)
+    d = cal.to_dict(include_lines=True)
+    row = result_row("a.jpg", 4, d)
+    table = rows_to_table([row, error_row("b.jpg", 5, ValueError("b.jpg: bad"))])
+    back = [row_to_record(r) for r in table.to_pylist()]
+    assert {k: v for k, v in back[0].items() if k not in ("input", "index", "error", "error_type")} == d
+    assert back[1] == {"input": "b.jpg", "index": 5, "error": "b.jpg: bad", "error_type": "ValueError"}
+    assert len(json.loads(table.column("lines_detail")[0].as_py())["segments"]) == d["lines"]["count"]
+
+
+def test_videos_and_missing_paths_are_error_rows(tmp_path):
+    video = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, (64, 48))
+    writer.write(np.zeros((48, 64, 3), np.uint8))
+    writer.release()
+    image = tmp_path / "a.png"
+    cv2.imwrite(str(image), np.zeros((8, 8, 3), np.uint8))
+    items, failed = list_work([str(tmp_path / "missing.jpg"), str(video), str(image), str(image)])
+    assert [w.key for w in items] == [str(image)]                       # listed twice, calibrated once
+    assert [r["input"] for r in failed] == [str(tmp_path / "missing.jpg"), str(video)]
+    assert "no such file or folder" in failed[0]["error"] and VIDEO_UNSUPPORTED in failed[1]["error"]
+
+
+def test_without_the_extra_ray_says_what_to_install(tmp_path, collection):
+    blocker = tmp_path / "blocked"
+    (blocker / "ray").mkdir(parents=True)
+    (blocker / "ray" / "__init__.py").write_text("raise ImportError('ray is blocked in this test')\n")
+    env = {"PYTHONPATH": os.pathsep.join([str(blocker), str(REPO)])}
+    res = cli([collection / "synth_000001.jpg", "--ray", "--out", tmp_path / "r.parquet"], env=env)
+    assert res.returncode == 2 and "pip install 'sofi-edge[ray]'" in res.stderr
+    res = cli([collection / "synth_000001.jpg", "--json"], env=env)             # without --ray: unchanged
+    assert res.returncode == 0 and json.loads(res.stdout)["model"]["arch"] == "classical"
+
+
+# ------------------------------------------------------------------ Ray, local mode
+
+def test_ray_rows_equal_single_process_classical(classical_table, reference):
+    summary, table = classical_table
+    assert_same_as_single_process(table, reference)
+    assert summary.computed == N_IMAGES + len(BAD) and summary.skipped == 0 and not summary.pending
+    assert summary.failed_total == len(BAD) + N_IMAGES - len(reference[0]) and summary.duplicates == 0
+    assert len(summary.parts) == 4                                      # 63 rows, 16 per part
+
+
+def test_ray_rows_equal_single_process_with_a_model(ray_session, collection, tmp_path):
+    model = toy_model(tmp_path / "toy.onnx", "ctrlc", camera=CAMERA)
+    refs = single_process([collection, "--model", model, "--provider", "cpu"])
+    out = tmp_path / "model.jsonl"                                      # the JSON Lines format
+    summary = calibrate_dataset([collection], model, out=out, actors=2, batch_size=8, progress=False,
+                                options={"providers": "cpu"})
+    table = read_table(out)
+    assert_same_as_single_process(table, refs)
+    assert summary.failed_total == len(BAD)
+    assert {r["model_file"] for r in table.to_pylist() if r["ok"]} == {str(model)}     # the user's path
+    lines = [json.loads(x) for p in sorted(out.glob("part-*.jsonl")) for x in p.read_text().splitlines()]
+    assert len(lines) == N_IMAGES + len(BAD) and {x["model"]["arch"] for x in lines if x["error"] is None} == {"ctrlc"}
+
+
+def _map_workers() -> list:
+    """Handles of the running Ray Data calibrator actors (held by the executor in this process)."""
+    return [o for o in gc.get_objects() if isinstance(o, ray.actor.ActorHandle)
+            and "CalibratorWorker" in o._ray_actor_creation_function_descriptor.class_name]
+
+
+@pytest.mark.parametrize("no_restart", [False, True], ids=["restarted", "killed-for-good"])
+def test_an_actor_killed_mid_run(ray_session, collection, reference, tmp_path, no_restart):
+    killed = []
+    gc.collect()
+    earlier = {h._ray_actor_id for h in _map_workers()}         # handles of finished runs may linger
+
+    def kill_one(summary):
+        if not killed and summary.computed >= 4:
+            handles = [h for h in _map_workers() if h._ray_actor_id not in earlier]
+            assert handles
+            ray.kill(handles[0], no_restart=no_restart)
+            killed.append(summary.computed)
+
+    out = tmp_path / "killed.parquet"
+    summary = calibrate_dataset([collection], out=out, actors=2, batch_size=4, part_rows=8, progress=False,
+                                on_batch=kill_one)
+    assert killed and killed[0] < N_IMAGES + len(BAD)
+    assert not summary.pending
+    assert_same_as_single_process(read_table(out), reference)          # every input exactly once
+    if no_restart:
+        assert summary.attempts >= 2        # the execution failed; the rest ran in a new one
+
+
+def test_resume_recomputes_nothing_written(ray_session, collection, classical_table, tmp_path):
+    out = tmp_path / "resumed.parquet"
+
+    def interrupt(summary):
+        if len(summary.parts) >= 2:
+            raise KeyboardInterrupt       # as Ctrl-C would, mid-run
+
+    with pytest.raises(KeyboardInterrupt):
+        calibrate_dataset([collection], out=out, actors=2, batch_size=4, part_rows=8, progress=False,
+                          on_batch=interrupt)
+    first = {p: (p.stat().st_mtime_ns, p.read_bytes()) for p in out.glob("part-*.parquet")}
+    done = set(read_table(out).column("input").to_pylist())
+    assert 16 <= len(done) < N_IMAGES
+    (out / f"{TMP_PREFIX}part-crashed.parquet").write_bytes(b"half a part")   # what a crash mid-write leaves
+
+    summary = calibrate_dataset([collection], out=out, actors=2, batch_size=4, part_rows=8, progress=False)
+    assert summary.skipped == len(done) and summary.computed == N_IMAGES + len(BAD) - len(done)
+    for part, (mtime, data) in first.items():                         # written parts untouched
+        assert part.stat().st_mtime_ns == mtime and part.read_bytes() == data
+    new_keys = {k for p in summary.parts for k in read_table_part(p)}
+    assert not new_keys & done and len(new_keys) == summary.computed
+    assert not list(out.glob(TMP_PREFIX + "*"))
+    assert read_table(out).to_pylist() == classical_table[1].to_pylist()   # = the uninterrupted run
+
+
+def read_table_part(part: Path) -> list[str]:
+    import pyarrow.parquet as pq
+    return pq.read_table(part, columns=["input"]).column("input").to_pylist()
+
+
+def test_cli_killed_then_rerun(ray_session, collection, classical_table, tmp_path):
+    """A real crash: the CLI (joining this cluster by address) is SIGKILLed after its first part."""
+    out = tmp_path / "cli.parquet"
+    args = [collection, "--ray", ray_session, "--out", out, "--actors", "1", "--batch-size", "2", "--part-rows", "6"]
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    proc = subprocess.Popen([sys.executable, "-m", "runtime.cli", "calibrate", *map(str, args)], cwd=REPO, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while not list(out.glob("part-*.parquet")) and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    done = set(read_table(out).column("input").to_pylist())
+    assert 0 < len(done) < N_IMAGES, proc.stderr.read()
+    res = cli(args)
+    assert res.returncode == 1, res.stderr                              # the unreadable files
+    failed = classical_table[0].failed_total
+    assert f"{len(done)} already done (skipped)" in res.stderr and f"{failed} input(s) failed" in res.stderr
+    assert read_table(out).to_pylist() == classical_table[1].to_pylist()
+
+
+def test_a_dataset_of_image_bytes(ray_session, collection, classical_table, tmp_path):
+    ds = ray.data.read_binary_files(str(collection), include_paths=True)
+    out = tmp_path / "bytes.parquet"
+    summary = calibrate_dataset(ds, out=out, actors=1, batch_size=4, progress=False)
+    got = {r["input"]: r for r in read_table(out).to_pylist()}
+    want = {r["input"]: r for r in classical_table[1].to_pylist()}
+    assert set(got) == set(want) and summary.computed == len(want)
+    for key, row in got.items():
+        assert row["index"] is None
+        assert {k: v for k, v in row.items() if k != "index"} == {k: v for k, v in want[key].items() if k != "index"}
+
+
+def test_resuming_with_another_calibrator_is_refused(ray_session, collection, classical_table, tmp_path):
+    model = toy_model(tmp_path / "toy.onnx", "ctrlc", camera=CAMERA)
+    with pytest.raises(CollectionError, match="another run configuration"):
+        calibrate_dataset([collection], model, out=classical_table[0].out, progress=False)
+
+
+def test_the_lazy_dataset_of_rows(ray_session, collection, reference):
+    from runtime.collection.ray_calibrate import calibration_dataset
+
+    ds = calibration_dataset([collection / "synth_000001.jpg", collection / "missing.jpg"], actors=1)
+    rows = {r["input"]: r for r in ds.take_all()}
+    assert set(rows) == {str(collection / "synth_000001.jpg"), str(collection / "missing.jpg")}
+    assert "no such file or folder" in rows[str(collection / "missing.jpg")]["error"]
+    want = next(r for r in reference[0] if r["input"].endswith("synth_000001.jpg"))
+    got = row_to_record(rows[str(collection / "synth_000001.jpg")])
+    assert {k: v for k, v in got.items() if k not in ("index", "error", "error_type")} == want
