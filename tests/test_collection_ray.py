@@ -168,6 +168,17 @@ def test_ray_rows_equal_single_process_with_a_model(ray_session, collection, tmp
     assert len(lines) == N_IMAGES + len(BAD) and {x["model"]["arch"] for x in lines if x["error"] is None} == {"ctrlc"}
 
 
+def test_a_model_on_a_shared_path_is_not_shipped(ray_session, collection, tmp_path):
+    model = toy_model(tmp_path / "toy.onnx", "ctrlc", camera=CAMERA)
+    files = [collection / f"synth_{i:06d}.jpg" for i in range(4)]
+    tables = []
+    for ship in (False, True):
+        out = tmp_path / f"ship_{ship}.parquet"
+        calibrate_dataset(files, model, out=out, actors=1, ship_model=ship, progress=False)
+        tables.append(read_table(out).to_pylist())
+    assert tables[0] == tables[1] and all(r["ok"] and r["model_file"] == str(model) for r in tables[0])
+
+
 def _map_workers() -> list:
     """Handles of the running Ray Data calibrator actors (held by the executor in this process)."""
     return [o for o in gc.get_objects() if isinstance(o, ray.actor.ActorHandle)

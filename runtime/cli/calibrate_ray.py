@@ -8,6 +8,7 @@ without a row after repeated worker failures), 2 the run could not start.
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 
 from runtime.errors import SofiEdgeError
@@ -63,6 +64,9 @@ def run(args: argparse.Namespace) -> int:
     if args.every != 1:
         print(f"{PROG}: error: --every is not available with --ray (videos are not expanded there)", file=sys.stderr)
         return 2
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter(f"\n{PROG}: %(message)s"))
+    logging.getLogger("sofi_edge.collection").addHandler(handler)     # worker failures and restarts
     try:
         from runtime.collection.ray_calibrate import calibrate_dataset, connect, require_ray
         from runtime.collection.results import output_format
@@ -82,6 +86,10 @@ def run(args: argparse.Namespace) -> int:
     except SofiEdgeError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"\n{PROG}: interrupted; the rows received so far are in {args.out}: rerun the same command to "
+              "complete it", file=sys.stderr)
+        return 130
     finally:
         if started:
             ray.shutdown()
@@ -92,4 +100,4 @@ def run(args: argparse.Namespace) -> int:
               f"({shown}); rerun the same command to retry them", file=sys.stderr)
     if summary.failed_total:
         print(f"{PROG}: {summary.failed_total} input(s) failed (rows with an error in {summary.out})", file=sys.stderr)
-    return 1 if (summary.failed_total or summary.pending) else 0
+    return 1 if (summary.failed_total or summary.pending or not summary.complete) else 0

@@ -22,6 +22,7 @@ class Summary:
     seconds: float = 0.0
     parts: list[Path] = field(default_factory=list)
     pending: list[str] = field(default_factory=list)   # inputs left without a row (workers kept failing)
+    complete: bool = False      # the last execution went through every pending input
 
     @property
     def rows_per_s(self) -> float:

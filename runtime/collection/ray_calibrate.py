@@ -35,7 +35,6 @@ from __future__ import annotations
 import hashlib
 import logging
 import math
-import sys
 import time
 import warnings
 from pathlib import Path
@@ -55,6 +54,7 @@ DEFAULT_BATCH = 8
 SHIP_MAX_BYTES = 1 << 30          # "auto" ships models up to 1 GiB through the object store
 MAX_BLOCKS = 10_000               # input blocks of the path list (a block is about one batch)
 TASK_RETRIES = 2                  # Ray reruns of a batch whose actor died (then our own restart)
+log = logging.getLogger("sofi_edge.collection")
 RESULT_OPTIONS = ("protocol", "selection", "seed", "lines", "on_unreliable", "params")
 
 
@@ -214,6 +214,10 @@ def _map(ds, model: _Model, *, actors: int, threads: int, batch_size: int, optio
 def _resolve(inputs, ray):
     """(work items or the user's Dataset, error rows for bad paths)."""
     if isinstance(inputs, ray.data.Dataset):
+        columns = inputs.columns()
+        if "path" not in columns:
+            raise CollectionError(f"the input Dataset needs a 'path' column (the key of each input), not {columns}; "
+                                  "e.g. ray.data.read_binary_files(..., include_paths=True).")
         return inputs, []
     if isinstance(inputs, (str, Path)):
         inputs = [inputs]
@@ -227,7 +231,7 @@ def calibration_dataset(inputs, model: str | Path | None = None, *, actors: int 
     """The lazy ``ray.data.Dataset`` of result rows (``rows.COLUMNS``) of ``inputs``; nothing is written.
 
     Same inputs and options as ``calibrate_dataset``. Bad paths and videos are error rows
-    of the dataset too. Keep the dataset referenced while it runs (it holds the shipped model).
+    of the dataset too. The plan holds the shipped model's ObjectRef, so it lives as long as the dataset.
     """
     ray = require_ray()
     connect(ray_address)
@@ -239,7 +243,6 @@ def calibration_dataset(inputs, model: str | Path | None = None, *, actors: int 
     ds = _map(ds, m, actors=_cluster_check(ray, actors, threads_per_actor, gpus_per_actor),
               threads=threads_per_actor, batch_size=size, options=options, include_lines=include_lines,
               gpus=gpus_per_actor)
-    ds._sofi_edge_model = m          # keeps the shipped model's ObjectRef alive with the dataset
     return ds.union(ray.data.from_arrow(rows_to_table(failed))) if failed else ds
 
 
@@ -275,66 +278,86 @@ def calibrate_dataset(inputs, model: str | Path | None = None, *, out: str | Pat
     n_actors = _cluster_check(ray, actors, threads_per_actor, gpus_per_actor)
     folder = ResultsFolder(out)
     folder.open(m.identity(options, include_lines))
-    start = time.monotonic()
-    writer = None
+    run = None
     try:
-        written, failed_before = folder.scan()
-        writer = PartWriter(folder, written, part_rows, part_seconds)
-        is_list = not isinstance(work, ray.data.Dataset)
-        total = len(work) + len(failed_rows) if is_list else None
-        listed = {w.key for w in work} | {r[KEY] for r in failed_rows} if is_list else None
-        summary = Summary(out=folder.path, total=total if is_list else len(written),
-                          skipped=len(written & listed) if is_list else len(written))
-        failed_old = len(failed_before & listed) if is_list else len(failed_before)
-        bar = Progress(summary.total if is_list else None, progress)
+        run = _Run(folder, work, failed_rows, part_rows, part_seconds, progress, on_batch)
 
-        def checkpoint() -> None:
-            summary.computed, summary.failed = writer.rows, writer.failed
-            summary.duplicates, summary.parts = writer.duplicates, list(writer.parts)
-            summary.failed_total = failed_old + writer.failed
-            summary.seconds = time.monotonic() - start
-            bar.update(summary.skipped + writer.rows, summary.failed_total)
+        def mapped(batch: int):
+            return _map(_source(ray, work, run.writer.keys, batch)[0], m, actors=n_actors, threads=threads_per_actor,
+                        batch_size=batch, options=options, include_lines=include_lines, gpus=gpus_per_actor)
 
-        writer.add(failed_rows)                   # bad paths and videos: rows without a worker
         for attempt in range(1, max_attempts + 1):
-            ds, pending = _source(ray, work, writer.keys, size if attempt == 1 else 1)
-            if pending == 0:
+            if run.is_list and not _missing(work, run.writer.keys):
+                run.summary.complete = True
                 break
-            summary.attempts = attempt
-            ds = _map(ds, m, actors=n_actors, threads=threads_per_actor, batch_size=size if attempt == 1 else 1,
-                      options=options, include_lines=include_lines, gpus=gpus_per_actor)
-            batches = ds.iter_batches(batch_size=None, batch_format="pyarrow")
+            run.summary.attempts = attempt
+            # After a failed execution, batches of one: an input that crashes its worker holds back only itself.
             try:
-                for batch in batches:
-                    writer.add(batch.to_pylist())
-                    checkpoint()
-                    if on_batch is not None:
-                        on_batch(summary)
+                run.execute(mapped(size if attempt == 1 else 1))
                 break
             except ray.exceptions.RayError as exc:
-                writer.flush()
-                left = "" if pending is None else f" for the {len(_missing(work, writer.keys))} input(s) not yet written"
-                if attempt < max_attempts:
-                    print(f"\nsofi-edge calibrate --ray: a worker failed ({type(exc).__name__}: "
-                          f"{str(exc).splitlines()[0][:200]}); starting again{left}", file=sys.stderr, flush=True)
-                else:
-                    print(f"\nsofi-edge calibrate --ray: a worker failed {max_attempts} times "
-                          f"({type(exc).__name__}); giving up{left}", file=sys.stderr, flush=True)
-            finally:
-                close = getattr(batches, "close", None)
-                if close is not None:
-                    close()               # stops the executor (and its actors) when we leave early
-        writer.flush()
-        checkpoint()
-        bar.close()
-        summary.pending = _missing(work, writer.keys) if is_list else []
-        if not is_list:
-            summary.total = summary.skipped + summary.computed
-        return summary
+                run.writer.flush()
+                left = f"; {len(_missing(work, run.writer.keys))} input(s) not yet written" if run.is_list else ""
+                again = "starting again" if attempt < max_attempts else f"giving up after {max_attempts} executions"
+                log.warning("a Ray worker failed (%s: %s)%s; %s", type(exc).__name__,
+                            str(exc).splitlines()[0][:200], left, again)
+        return run.finish()
     finally:
-        if writer is not None:
-            writer.flush()                # complete rows are kept even on Ctrl-C
+        if run is not None:
+            run.writer.flush()            # complete rows are kept, even on Ctrl-C
         folder.close()
+
+
+class _Run:
+    """The driver side of one ``calibrate_dataset`` call: the writer, the counts, the progress line."""
+
+    def __init__(self, folder: ResultsFolder, work, failed_rows: list[dict], part_rows: int, part_seconds: float,
+                 progress: bool, on_batch: Callable[[Summary], None] | None) -> None:
+        self.work, self.on_batch, self.start = work, on_batch, time.monotonic()
+        self.is_list = isinstance(work, list)
+        written, failed_before = folder.scan()
+        self.writer = PartWriter(folder, written, part_rows, part_seconds)
+        if self.is_list:
+            listed = {w.key for w in work} | {r[KEY] for r in failed_rows}
+            written, failed_before = written & listed, failed_before & listed
+        total = len(work) + len(failed_rows) if self.is_list else None
+        self.summary = Summary(out=folder.path, total=total or 0, skipped=len(written))
+        self.failed_before = len(failed_before)
+        self.bar = Progress(total, progress)
+        self.writer.add(failed_rows)              # bad paths and videos: rows without a worker
+        self._count()
+
+    def _count(self) -> None:
+        s, w = self.summary, self.writer
+        s.computed, s.failed, s.duplicates, s.parts = w.rows, w.failed, w.duplicates, list(w.parts)
+        s.failed_total = self.failed_before + w.failed
+        s.seconds = time.monotonic() - self.start
+
+    def execute(self, ds) -> None:
+        """Drain one execution of ``ds`` into the writer (raises the RayError that stops it)."""
+        batches = ds.iter_batches(batch_size=None, batch_format="pyarrow")
+        try:
+            for batch in batches:
+                self.writer.add(batch.to_pylist())
+                self._count()
+                self.bar.update(self.summary.skipped + self.writer.rows, self.summary.failed_total)
+                if self.on_batch is not None:
+                    self.on_batch(self.summary)
+            self.summary.complete = True
+        finally:
+            close = getattr(batches, "close", None)
+            if close is not None:
+                close()                   # stops the executor and its actors when we leave early
+
+    def finish(self) -> Summary:
+        self.writer.flush()
+        self._count()
+        self.bar.close()
+        s = self.summary
+        s.pending = _missing(self.work, self.writer.keys)
+        if not self.is_list:
+            s.total = s.skipped + s.computed
+        return s
 
 
 def _missing(work, keys: set[str]) -> list[str]:
