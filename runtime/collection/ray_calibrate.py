@@ -93,7 +93,7 @@ def connect(address: str | None = None) -> bool:
     try:
         ray.init(**kwargs)
     except (ConnectionError, RuntimeError, ValueError) as exc:
-        raise CollectionError(f"cannot join the Ray cluster at {address!r}: {exc}. Start one with "
+        raise CollectionError(f"cannot join the Ray cluster at {address!r}: {str(exc).rstrip('.')}. Start one with "
                               "`ray start --head`, or use --ray local for a one-machine run.") from exc
     return True
 
