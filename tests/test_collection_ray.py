@@ -206,6 +206,8 @@ def test_an_actor_killed_mid_run(ray_session, collection, reference, tmp_path, n
     assert_same_as_single_process(read_table(out), reference)          # every input exactly once
     if no_restart:
         assert summary.attempts >= 2        # the execution failed; the rest ran in a new one
+    else:
+        assert summary.attempts == 1        # Ray restarted the actor and reran its batch
 
 
 def test_resume_recomputes_nothing_written(ray_session, collection, classical_table, tmp_path):
