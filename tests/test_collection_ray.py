@@ -271,6 +271,8 @@ def test_a_dataset_of_image_bytes(ray_session, collection, classical_table, tmp_
     for key, row in got.items():
         assert row["index"] is None
         assert {k: v for k, v in row.items() if k != "index"} == {k: v for k, v in want[key].items() if k != "index"}
+    with pytest.raises(CollectionError, match="needs a 'path' column"):
+        calibrate_dataset(ray.data.from_items([{"file": "a.jpg"}]), out=tmp_path / "nopath.parquet", progress=False)
 
 
 def test_resuming_with_another_calibrator_is_refused(ray_session, collection, classical_table, tmp_path):

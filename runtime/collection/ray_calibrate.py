@@ -173,10 +173,8 @@ def _cluster_check(ray, actors: int | None, threads: int, gpus: float) -> int:
 
 
 def _keyed(batch: dict[str, np.ndarray], done: frozenset) -> dict[str, np.ndarray]:
-    """A user Dataset's batch → the worker's columns, without the inputs already done."""
-    if "path" not in batch:
-        raise CollectionError(f"the input Dataset needs a 'path' column (the key of each input), not "
-                              f"{sorted(batch)}; e.g. ray.data.read_binary_files(..., include_paths=True).")
+    """A user Dataset's batch (its ``path`` column checked by ``_resolve``) → the worker's columns,
+    without the inputs already done."""
     paths = np.array([str(p) for p in batch["path"]], dtype=object)
     keep = np.array([p not in done for p in paths], dtype=bool)
     out = {"index": np.full(int(keep.sum()), -1, np.int64), "input": paths[keep], "path": paths[keep]}
