@@ -5,13 +5,16 @@
 
 The same interface and result as ``runtime.Calibrator`` (``calibrate``,
 ``calibrate_batch``, a ``Calibration``), with no model file: the vanishing points
-come from ``runtime.classical.vanishing.fit_manhattan``, and the camera is built by
+come from ``runtime.classical.vanishing.fit_manhattan``, the horizon (and with it the
+pitch and the focal) from the zenith and every horizontal VP found
+(``runtime.classical.horizon.fit_horizon``), and the camera is built by
 ``decode_outputs`` from the equivalent "network outputs" (zenith VP, FoV across the
 short side, horizon), so every sign convention is the one of ``calibration.py``.
 
 Reliability. The up direction is *reliable* when the zenith vanishing point is
 supported beyond chance, or both horizontal ones are and they fix the focal. The
-focal comes from the vanishing points when two finite orthogonal ones fix it
+focal comes from the vanishing points when two finite orthogonal ones fix it, or a
+finite zenith and the horizon of the horizontal VPs (f² = −d_z·h)
 (``focal_source="vanishing points"``), else it is the prior FoV
 (``focal_source="default"``, e.g. a level camera whose vertical VP is at infinity
 and a single horizontal VP). Without a reliable up direction the result is the
@@ -22,11 +25,12 @@ camera looking down a road) with the default FoV — flagged ``reliable=False``,
 ``NoVanishingPointsError`` is raised instead (what the CLI wants: it reports the
 image and goes on).
 
-``confidence`` in [0, 1] is a heuristic: ``e(S)·exp(−σ_up/2°)·(1 or 0.6)`` with
-``e(S) = min(S, 20)/20`` the evidence (S = −log10 NFA of the zenith VP, or of the
-weaker horizontal VP when the up direction comes from those), σ_up the up
-direction's formal 1-σ from the refinement (with, when the focal is the default, the
-tilt a ±35 % focal error gives a finite zenith VP), and 0.6 when the focal is the default.
+``confidence`` in [0, 1] is a heuristic: ``e(S)·exp(−σ_h/0.02)·(1 − rival)·(1 or 0.6)`` with
+``e(S) = min(S, 20)/20`` the evidence (S = −log10 NFA of the zenith VP, or of the weaker
+horizontal VP when the up direction comes from those), σ_h the horizon's 1-σ as a fraction of the
+image height and ``rival`` the support of the best disagreeing horizon over the winner's (both from
+``horizon.py``), and 0.6 when the focal is the default. On Eurasian Cities the least confident 20 %
+hold all the errors above 0.1 of the height (docs/classical.md).
 """
 from __future__ import annotations
 
@@ -116,7 +120,7 @@ def _turn_frame(frame: np.ndarray, up: np.ndarray) -> np.ndarray:
     """``frame`` ``[3, 3]`` (rows, zenith first) turned by the smallest rotation that takes its zenith to ``up``."""
     a, b = frame[0], up / np.linalg.norm(up)
     v, c = np.cross(a, b), float(a @ b)
-    if np.linalg.norm(v) < 1e-15:
+    if np.linalg.norm(v) < 1e-15 or c < -0.5:         # same direction (or, never here, far apart)
         return frame.copy()
     vx = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
     R = np.eye(3) + vx + vx @ vx / (1 + c)
@@ -162,7 +166,8 @@ class ClassicalCalibrator:
     """Calibrates images from their vanishing points; no model file, deterministic (seeded RANSAC).
 
     ``lines``: the line-detector backend ("auto", "native", "pylsd", "opencv");
-    ``params``: the vanishing-point search's tuning; ``on_unreliable``: "flag"
+    ``params``: the vanishing-point search's tuning; ``horizon``: the horizon step's
+    (``HorizonParams``); ``on_unreliable``: "flag"
     (default: return the prior camera marked ``reliable=False``) or "raise"
     (``NoVanishingPointsError``).
     """
