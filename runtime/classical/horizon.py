@@ -268,8 +268,9 @@ def _consensus(h: np.ndarray, s_vote: np.ndarray, s_noise: np.ndarray, w: np.nda
 
     Each vote is a Gaussian of σ ``s_vote`` or an outlier of density ρ; the candidate with the largest
     weighted log-likelihood wins, the votes within ``consensus_sigmas`` of it are averaged by their
-    measurement precision ``w/s_noise²``. σ: the agreeing votes' scatter, at least their noise; a lone
-    vote cannot be checked and keeps its vote σ.
+    measurement precision ``w/s_noise²`` — or, when they disagree beyond that noise (χ² test at 1 %),
+    by ``w/s_vote²``. σ: the agreeing votes' scatter, at least their noise; a lone vote cannot be
+    checked and keeps its vote σ.
     """
     s2 = s_vote ** 2
     dens = np.exp(-0.5 * (h[:, None] - h[None, :]) ** 2 / s2[None, :]) / np.sqrt(2 * math.pi * s2)[None, :]
@@ -280,12 +281,25 @@ def _consensus(h: np.ndarray, s_vote: np.ndarray, s_noise: np.ndarray, w: np.nda
     noise2 = np.maximum(s_noise[agree] ** 2, 1e-24)
     prec = w[agree] / noise2
     mean = float((prec * h[agree]).sum() / prec.sum())
-    if agree.sum() >= 2:
-        scatter2 = float((prec * (h[agree] - mean) ** 2).sum() / prec.sum()) / (agree.sum() - 1)
+    k = int(agree.sum())
+    if k >= 2 and float(((h[agree] - mean) ** 2 / noise2).sum()) > _chi2_99(k - 1):
+        # The votes disagree beyond their noise: the scene is not an exact Atlanta/Manhattan world
+        # (directions off level, a biased focal), so each counts at its vote σ, model error included.
+        noise2 = s2[agree]
+        prec = w[agree] / noise2
+        mean = float((prec * h[agree]).sum() / prec.sum())
+    if k >= 2:
+        scatter2 = float((prec * (h[agree] - mean) ** 2).sum() / prec.sum()) / (k - 1)
         sigma = math.sqrt(max(scatter2, 1.0 / float((1.0 / noise2).sum())))
     else:
         sigma = float(s_vote[agree][0])
     return mean, sigma, agree, max(rival, 0.0)
+
+
+def _chi2_99(dof: int) -> float:
+    """The 99 % quantile of χ² with ``dof`` degrees of freedom (Wilson–Hilferty)."""
+    a = 2.0 / (9.0 * dof)
+    return dof * (1.0 - a + 2.3263 * math.sqrt(a)) ** 3
 
 
 def estimate_horizon(fit: ManhattanFit, geo: dict, zen_label: np.ndarray, tau2: float, vp: VPParams,
