@@ -326,7 +326,7 @@ def estimate_horizon(fit: ManhattanFit, geo: dict, zen_label: np.ndarray, tau2: 
     # The Manhattan vote h = −f²/d_z: 1/d_z from the zenith (0 for a level camera, < 0 looking down);
     # it votes with a focal σ of at least min_focal_sigma (a wrong horizontal pair fits a wrong focal
     # tightly) and is averaged at its fitted precision.
-    r = float(np.linalg.norm(zen[:2]))
+    r = max(float(np.linalg.norm(zen[:2])), 1e-12)    # > 0: the zenith is the frame axis nearest the image vertical
     inv_dz = float(zen[2]) / r
     sig_inv_dz = 0.0
     if zen_cov is not None:
@@ -340,7 +340,11 @@ def estimate_horizon(fit: ManhattanFit, geo: dict, zen_label: np.ndarray, tau2: 
     sv_all = np.concatenate([s_vote, [math.hypot(2 * abs(h_m) * f_vote, s_z)]])
     sn_all = np.concatenate([s_noise, [math.hypot(2 * abs(h_m) * f_fit, s_z)]])
     w_all = np.concatenate([np.minimum(-nfas, hp.evidence_cap), [hp.evidence_cap if fit.significant[0] else 1.0]])
-    ok = np.isfinite(h_all) & np.isfinite(sv_all)
+    ok = np.isfinite(h_all) & np.isfinite(sv_all) & np.isfinite(sn_all)
+    if not ok.any():                                  # nothing to vote with: the Manhattan camera as it is
+        return Horizon(normal=n, offset=h_m, offset_sigma=math.inf, focal_n=f_m, focal_sigma=f_fit, up=up.copy(),
+                       vps=vps, vp_offsets=offs, vp_sigmas=s_vote, vp_log10_nfa=nfas, votes=0, label=label,
+                       rival=1.0, focal_observed=bool(fit.focal_observed))
     h, h_sig, agree, rival = _consensus(h_all[ok], sv_all[ok], sn_all[ok], w_all[ok], hp)
     from_vps = bool((np.flatnonzero(ok)[agree] < len(vps)).any())
 
