@@ -64,3 +64,11 @@ class ArgumentError(SofiEdgeError, ValueError):
 
 class InvalidSegmentsError(SofiEdgeError, ValueError):
     """Segments given to a calibrator are not a finite numeric ``[N, 4]`` array."""
+
+
+class MissingExtraError(SofiEdgeError):
+    """An optional part (e.g. Ray for ``calibrate --ray``) is not installed; the message names the extra."""
+
+
+class CollectionError(SofiEdgeError):
+    """A collection run cannot start or go on (bad output folder, cluster too small, inconsistent resume)."""

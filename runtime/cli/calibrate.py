@@ -154,12 +154,13 @@ class DrawWriter:
 
 def run(args: argparse.Namespace) -> int:
     from runtime.pipeline.calibrator import Calibrator
-    from runtime.pipeline.image import load_bgr
-
-    from runtime.pipeline.image import OPENCV_PIXELS_ENV
+    from runtime.pipeline.image import OPENCV_PIXELS_ENV, load_bgr
     from runtime.pipeline.limits import check_max_pixels, check_threads
 
     prog = "sofi-edge calibrate"
+    from runtime.cli import calibrate_ray
+    if calibrate_ray.wants_ray(args):
+        return calibrate_ray.run(args)
     if args.every < 1:
         print(f"{prog}: error: --every must be >= 1", file=sys.stderr)
         return 2
@@ -274,4 +275,6 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of --selection official")
     p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
                    help="progress bar on stderr (default: when stderr is a terminal and there are many inputs)")
+    from runtime.cli.calibrate_ray import add_arguments as add_ray_arguments
+    add_ray_arguments(p)
     p.set_defaults(func=run)
