@@ -348,6 +348,10 @@ def test_truncated_video_is_a_failed_input_with_its_frame_count(files, tmp_path)
     assert 0 < len(read) < 6 and rows[-1]["input"].endswith("rocket.jpg")
     assert f"cut.avi: the video is truncated or corrupt: {len(read)} of the 6 frames" in res.stderr
     assert "1 input(s) failed" in res.stderr
+    # Frames over the pixel limit: refused from the container's frame size, before any is decoded.
+    res = cli(["calibrate", video, "--model", files["model"], "--json", "--max-pixels", "5e4"])
+    assert res.returncode == 1 and res.stdout == ""
+    assert "clip.avi: each video frame is 320x240 = 0.1 MP, over the limit of 0.05 MP" in res.stderr
 
 
 # --------------------------------------------------------------------------- given segments
