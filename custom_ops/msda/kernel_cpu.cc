@@ -40,6 +40,8 @@ inline bool bilinear_corners(float x, float y, int64_t H, int64_t W, const float
   const int64_t y0 = static_cast<int64_t>(yf);
   const float fx = x - xf, fy = y - yf;
   const float gx = 1.f - fx, gy = 1.f - fy;
+  // x < float(W) gives x0 <= W - 1 even where float(W) rounds above W (the float just below
+  // float(W) is then below W), and likewise for y: x0 < W and y0 < H hold without a test.
   const bool x0in = x0 >= 0, x1in = x0 + 1 < W;
   const bool y0in = y0 >= 0, y1in = y0 + 1 < H;
   const int64_t at00 = (y0 * W + x0) * stride;  // offsets only; a pointer is formed for valid corners alone
@@ -65,6 +67,9 @@ inline int64_t item_of(const MsdaDims& d, int64_t j) {
 
 // DC > 0 fixes D at compile time (fully unrolled, accumulator in registers);
 // DC == 0 handles any D, accumulating straight into the output row.
+// Index bounds: validate.h has checked that N*S*M*D, N*Lq*M*L*P*2 and N*Lq*M*D fit (with
+// room) in int64, and that every level satisfies start + H*W <= S; so every offset below
+// (head slice, level start, corner, loc/attn row, output row) lies inside its tensor.
 template <int DC>
 __attribute__((always_inline)) inline void sample_item(const MsdaCpuJob& job, int64_t j) {
   const MsdaDims& d = job.dims;
