@@ -3,3 +3,5 @@ end-to-end stage timing, onnxruntime variants. ``sofi-edge bench`` runs them all
 
 Nothing here imports torch at module import: the PyTorch column and the exports load it when asked.
 """
+
+PARTS: tuple[str, ...] = ("models", "profile", "e2e", "variants")   # the suite's parts, in the order they run

@@ -9,7 +9,7 @@ rounds is kept; the table gives the median, p90 and max over the images.
 Images: ``--n`` synthetic street scenes (``runtime.evaluation.synth``, JPEG-compressed as
 ``sofi-edge synth`` writes them) and scikit-image's photos resized to 640×480.
 
-    python benchmarks/bench_classical.py [--n 40] [--repeats 5]
+    python -m benchmarks.bench_classical [--n 40] [--repeats 5]
 """
 from __future__ import annotations
 
@@ -28,7 +28,6 @@ from pathlib import Path  # noqa: E402
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from runtime.classical.calibrator import ClassicalCalibrator  # noqa: E402
 from runtime.pipeline.lines import detect_segments, resolve_backend  # noqa: E402

@@ -15,6 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from runtime.archs import IMAGE
 from runtime.pipeline.calibrator import Calibrator
 from runtime.pipeline.decode import decode_outputs
 from runtime.pipeline.image import load_bgr, network_input
@@ -44,7 +45,7 @@ def staged_calibrate(cal: Calibrator, path: Path) -> tuple[dict[str, float], int
 
     start = time.perf_counter()
     tensor = network_input(bgr, spec.input_size, spec.mean, spec.std, cal.protocol)
-    feeds = {"image": np.stack([tensor]), **stack_queries([queries])}
+    feeds = {IMAGE.name: np.stack([tensor]), **stack_queries([queries])}
     t["preprocess"] = time.perf_counter() - start
 
     start = time.perf_counter()

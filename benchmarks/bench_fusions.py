@@ -7,7 +7,7 @@ fusion disabled, interleaved, for 1 and 2 threads, and prints both times, the
 ratio and the largest output difference. ``sofi-edge bench`` shows the effect on
 whole models (variant ``…/all-ort-fusions``).
 
-    python benchmarks/bench_fusions.py [--repeats 50]
+    python -m benchmarks.bench_fusions [--repeats 50]
 """
 from __future__ import annotations
 
@@ -23,7 +23,6 @@ import onnx
 import onnxruntime as ort
 from onnx import TensorProto, helper, numpy_helper
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from runtime.pipeline.session import CPU, disabled_optimizers  # noqa: E402
 

@@ -6,7 +6,7 @@ prints the median time per image of each, the speed-up, the count ratio and
 the fraction of pylsd's segments that the native detector finds with both
 endpoints within 1 px (and within 1e-5 px: pylsd's output has 6 decimals).
 
-    python benchmarks/bench_lsd.py [--repeats 15]
+    python -m benchmarks.bench_lsd [--repeats 15]
 """
 from __future__ import annotations
 
@@ -28,7 +28,6 @@ import numpy as np  # noqa: E402
 from pylsd import lsd as pylsd_lsd  # noqa: E402
 from skimage import data  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from custom_ops.build import LSD_DIR, build_library  # noqa: E402
 from runtime import constants as C  # noqa: E402

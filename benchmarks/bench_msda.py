@@ -6,7 +6,7 @@ size (Lq = 515, P = 8), for 1 and 2 intra-op threads, and prints per-call
 times and the speed-up. Calls of the two models are interleaved so that load
 from other processes hits both alike.
 
-    python benchmarks/bench_msda.py [--repeats 5] [--pattern deformable|local|uniform]
+    python -m benchmarks.bench_msda [--repeats 5] [--pattern deformable|local|uniform]
 """
 from __future__ import annotations
 
@@ -19,11 +19,11 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from custom_ops import msda as custom_ops  # noqa: E402
 from custom_ops.build import build_msda  # noqa: E402
 from custom_ops.msda.graphs import grid_sample_model, level_table, msda_model  # noqa: E402
+from runtime.pipeline.session import open_session  # noqa: E402
 
 LEVELS = [(64, 64), (32, 32)]     # SOFI at 512x512: strides 8 and 16
 M, D = 8, 32
@@ -82,12 +82,8 @@ def make_inputs(Lq: int, P: int, pattern: str, seed: int = 0) -> dict[str, np.nd
 
 
 def session(model: bytes, threads: int, custom: bool) -> ort.InferenceSession:
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = threads
-    so.inter_op_num_threads = 1
-    if custom:
-        custom_ops.register(so)
-    return ort.InferenceSession(model, so, providers=["CPUExecutionProvider"])
+    library = custom_ops.library_path() if custom else None
+    return open_session(model, providers="cpu", threads=threads, custom_ops=library)
 
 
 def timed(sess: ort.InferenceSession, feed: dict) -> float:

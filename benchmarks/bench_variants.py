@@ -11,8 +11,9 @@ from pathlib import Path
 
 from runtime.pipeline.decode import decode_outputs
 from runtime.pipeline.metadata import OUTPUT_SEMANTICS
+from runtime.pipeline.session import OPT_LEVELS
 
-from .common import OPT_LEVELS, Budget, fps, measure_interleaved, ort_session, session_runner
+from .common import Budget, fps, measure_interleaved, ort_session, session_runner
 from .exports import ensure_fp16, ensure_int8
 
 REFERENCE = "decomposed/all"

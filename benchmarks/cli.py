@@ -1,8 +1,8 @@
 """``sofi-edge bench``: PyTorch vs onnxruntime exports, FLOPs against the GEMM limit, end to end, variants.
 
-The work lives in ``benchmarks/`` (a source-checkout folder beside ``runtime/``);
-this module only parses arguments and imports it on use, so ``sofi-edge --help``
-never loads torch. The PyTorch column appears only when torch is importable.
+Contributed to ``sofi-edge`` by this package (entry point ``bench``); this module only
+parses arguments and imports the suite on use, so ``sofi-edge --help`` never loads
+torch. The PyTorch column appears only when torch is importable.
 """
 from __future__ import annotations
 
@@ -10,20 +10,17 @@ import argparse
 import sys
 from pathlib import Path
 
-from runtime.constants import ARCHS, DEFAULT_OPSET
+from runtime.archs import ARCHS
+from runtime.constants import DEFAULT_OPSET
 from runtime.errors import SofiEdgeError
 
-_REPO = Path(__file__).resolve().parents[1]
-PARTS: tuple[str, ...] = ("models", "profile", "e2e", "variants")   # in the order they run
+from benchmarks import PARTS
+
+RESULTS = Path(__file__).resolve().parent / "results"
 
 
 def _benchmarks():
-    """The ``benchmarks`` package of the source checkout this runtime comes from."""
-    if not (_REPO / "benchmarks" / "suite.py").is_file():
-        raise SofiEdgeError(f"sofi-edge bench needs the source checkout's benchmarks/ folder (looked in {_REPO}); "
-                            "run it from a clone of sofi-edge installed with `pip install -e .`.")
-    if str(_REPO) not in sys.path:
-        sys.path.insert(0, str(_REPO))
+    """The suite and the report writer, imported on use (they load onnxruntime and, when asked, torch)."""
     import benchmarks.report as report
     import benchmarks.suite as suite
     return suite, report
@@ -54,7 +51,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-torch", dest="use_torch", action="store_false", help="leave out the PyTorch column")
     p.add_argument("--cache", help="folder for exported models (default $SOFI_EDGE_CACHE/bench or "
                                    "~/.cache/sofi-edge/bench)")
-    p.add_argument("--out", default=str(_REPO / "benchmarks" / "results"), help="folder for bench.json/.md/.png")
+    p.add_argument("--out", default=str(RESULTS), help="folder for bench.json/.md/.png")
     p.add_argument("--fixtures", help="folder of the official fixture cases (default ../shared/fixtures/official)")
     p.add_argument("--opset", type=int, default=DEFAULT_OPSET)
     p.add_argument("--quiet", action="store_true", help="no progress lines")

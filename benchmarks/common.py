@@ -17,7 +17,6 @@ from pathlib import Path
 import numpy as np
 
 CACHE_ENV = "SOFI_EDGE_CACHE"          # the same root custom_ops uses for build/ and headers/
-OPT_LEVELS: tuple[str, ...] = ("disable", "basic", "extended", "all")
 
 
 @dataclass(frozen=True)
@@ -83,50 +82,21 @@ def fps(stats: Stats, batch: int) -> float:
 
 # --------------------------------------------------------------------------- onnxruntime sessions
 
-def graph_level(name: str):
-    import onnxruntime as ort
-
-    levels = {"disable": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
-              "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,
-              "extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
-              "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL}
-    if name not in levels:
-        raise ValueError(f"unknown graph optimisation level {name!r}; choose one of {OPT_LEVELS}.")
-    return levels[name]
-
-
 def ort_session(path: str | Path, threads: int, level: str = "all", *, custom: bool | None = None,
                 profile_prefix: str | None = None, ort_fusions: bool = False):
-    """A CPU ``InferenceSession`` with ``threads`` intra-op threads (one inter-op), optimisation ``level``.
+    """A CPU session made by the runtime's factory, with ``threads`` intra-op threads and optimisation ``level``.
 
     The fusions the runtime turns off on CPU stay off, as in ``Calibrator``, unless
     ``ort_fusions`` asks for onnxruntime's own full set.
     ``custom`` None registers the MSDeformAttn library whenever it is built (as the runtime
     does: a model without the node does not mind), True requires it, False leaves it out.
     """
-    import onnxruntime as ort
+    from custom_ops import msda
+    from runtime.pipeline.session import open_session
 
-    from runtime.pipeline.session import custom_op_library, disabled_optimizers
-
-    so = ort.SessionOptions()
-    so.log_severity_level = 3
-    so.intra_op_num_threads = int(threads)
-    so.inter_op_num_threads = 1
-    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    so.graph_optimization_level = graph_level(level)
-    if custom is True:
-        from custom_ops import msda as custom_ops
-
-        custom_ops.register(so)
-    elif custom is None and (library := custom_op_library()) is not None:
-        so.register_custom_ops_library(str(library))
-    if profile_prefix:
-        so.enable_profiling = True
-        so.profile_file_prefix = str(profile_prefix)
-    providers = ["CPUExecutionProvider"]
-    # The fusions exist from level "extended" on.
-    disabled = disabled_optimizers(providers) if level in ("extended", "all") and not ort_fusions else []
-    return ort.InferenceSession(str(path), so, providers=providers, disabled_optimizers=disabled)
+    library = "auto" if custom is None else (msda.library_path() if custom else None)
+    return open_session(path, providers="cpu", threads=int(threads), custom_ops=library, optimize=level,
+                        ort_fusions=ort_fusions, profile_prefix=profile_prefix)
 
 
 def session_runner(sess, feeds: dict[str, np.ndarray]) -> Callable[[], object]:

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from runtime.archs import IMAGE, get_arch
 from runtime.evaluation import synth
 from runtime.pipeline.image import network_input
 from runtime.pipeline.lines import detect_segments
@@ -19,7 +20,7 @@ from runtime.pipeline.queries import build_queries, stack_queries
 
 FIXTURES = Path(__file__).resolve().parents[1] / "tests" / "fixtures" / "official"
 CASES: tuple[str, ...] = ("street", "mosaic")
-_TENSORS = {"image": "input_image", "lines": "input_lines", "line_mask": "input_line_mask", "segs": "input_segs"}
+_TENSORS = {name: f"input_{name}" for name in get_arch("sofi").input_names}   # the fixtures' array names
 
 
 @dataclass
@@ -51,7 +52,7 @@ def _synth_case(name: str, seed: int) -> Case:
     bgr = synth.sample(seed, 0, 640, 480).image            # a rendered street with real LSD structure
     segs = detect_segments(bgr)
     q = build_queries(segs, bgr.shape[1], bgr.shape[0])
-    feeds = {"image": network_input(bgr, protocol="resize")[None], **stack_queries([q])}
+    feeds = {IMAGE.name: network_input(bgr, protocol="resize")[None], **stack_queries([q])}
     return Case(name, bgr, segs[q.index], feeds, source="synth")
 
 

@@ -19,9 +19,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from runtime.archs import ARCH_SPECS
+
 from .bench_models import BACKENDS as BACKEND_ORDER
 
-ARCH_NAMES = {"sofi": "SOFI", "ctrlc": "CTRL-C", "mscc": "MSCC"}
+ARCH_NAMES = {name: spec.display for name, spec in ARCH_SPECS.items()}
 STAGE_COLORS = {"decode": (180, 119, 31), "lsd": (14, 127, 255), "queries": (44, 160, 44),
                 "preprocess": (40, 39, 214), "model": (189, 103, 148), "postprocess": (75, 86, 140)}  # BGR
 BACKEND_COLORS = {"pytorch": (40, 39, 214), "ort-decomposed": (14, 127, 255), "ort-custom": (44, 160, 44)}

@@ -11,9 +11,10 @@ import statistics
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from benchmarks.cli import PARTS           # the CLI's --only choices: one list
-from runtime.constants import ARCHS, DEFAULT_OPSET
-from runtime.pipeline.metadata import read_spec
+from benchmarks import PARTS
+from runtime.archs import ARCHS
+from runtime.constants import DEFAULT_OPSET
+from runtime.pipeline.session import read_spec
 
 from . import gemm
 from .bench_e2e import bench_e2e

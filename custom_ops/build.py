@@ -25,8 +25,8 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from custom_ops.paths import PACKAGE_DIR, build_dir, library_file
-from runtime.constants import MSDA_DOMAIN, MSDA_OP
-from runtime.errors import CustomOpBuildError
+from custom_ops.errors import CustomOpBuildError
+from custom_ops.msda.constants import DOMAIN as MSDA_DOMAIN, OP as MSDA_OP
 
 # No -march=native: the library must run on any x86-64 it is copied to; hot
 # loops pick their instruction set at load time (target_clones) instead.

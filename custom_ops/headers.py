@@ -24,7 +24,7 @@ import tempfile
 from pathlib import Path
 
 from custom_ops.paths import headers_dir
-from runtime.errors import CustomOpBuildError
+from custom_ops.errors import CustomOpBuildError
 
 INCLUDE_ENV: str = "ONNXRUNTIME_INCLUDE_DIR"
 DEBIAN_SUITE: str = "trixie"

@@ -1,5 +1,7 @@
 """Torch side of sofi-edge: exact PyTorch models of SOFI, CTRL-C and MSCC, checkpoints, ONNX export.
 
+The architectures themselves are declared torch-free in ``runtime.archs``.
+
 Names are imported on first use, so ``export.cli_export`` (the ``sofi-edge export`` command's
 parser) loads without torch, and the exporter's onnx/onnxscript only when asked for.
 """
@@ -9,7 +11,6 @@ import importlib
 from typing import Any
 
 _EXPORTS = {
-    "ARCH_CONFIGS": ".archs", "get_arch": ".archs",
     "CheckpointError": ".checkpoint", "convert_checkpoint": ".checkpoint", "load_checkpoint": ".checkpoint",
     "load_state_dict_file": ".checkpoint",
     "build_model": ".build", "export_onnx": ".onnx_export",

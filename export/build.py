@@ -3,7 +3,8 @@ from __future__ import annotations
 
 from torch import nn
 
-from .archs import get_arch
+from runtime.archs import get_arch
+
 from .models.ctrlc import CTRLC
 from .models.mscc import MSCC
 from .models.sofi import SOFI

@@ -20,9 +20,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from runtime.archs import ARCH_SPECS, guess_arch
 from runtime.errors import SofiEdgeError
-
-from .archs import ARCH_CONFIGS
 
 STATE_DICT_KEYS = ("model", "state_dict", "model_state_dict")
 IGNORED_SUFFIXES = ("total_ops", "total_params")     # thop leftovers the official loader drops too
@@ -125,18 +124,6 @@ def _normalise(sd: dict) -> dict[str, torch.Tensor]:
     return out
 
 
-def guess_arch(keys) -> str | None:
-    """Which official architecture a set of state-dict keys belongs to, if any."""
-    keys = set(keys)
-    if any(k.startswith("ctrlc.transformer.") for k in keys):
-        return "mscc"
-    if "transformer.level_embed" in keys or any(k.startswith("line_class_embed.") for k in keys):
-        return "sofi"
-    if "input_line_proj.weight" in keys and "transformer.decoder.norm.weight" in keys:
-        return "ctrlc"
-    return None
-
-
 def _fill_aliases(model: nn.Module, sd: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """Complete keys that name one shared tensor (MSCC's two backbone prefixes) from whichever is present."""
     groups: dict[int, list[str]] = {}
@@ -173,11 +160,13 @@ def load_state_dict_into(model: nn.Module, sd: dict[str, torch.Tensor], source: 
              if k in sd and sd[k].shape != v.shape]
     if missing or unexpected or wrong:
         looks = guess_arch(sd)
-        want = ARCH_CONFIGS[arch].display if arch else type(model).__name__
+        want = ARCH_SPECS[arch].display if arch else type(model).__name__
         if looks and looks != arch:
-            head = f"{source}: this checkpoint is {ARCH_CONFIGS[looks].display}, not {want}; use --arch {looks}."
+            head = f"{source}: this checkpoint is {ARCH_SPECS[looks].display}, not {want}; use --arch {looks}."
         elif looks is None:
-            head = f"{source}: this checkpoint is not SOFI, CTRL-C or MSCC (its keys match none of them)."
+            names = [s.display for s in ARCH_SPECS.values()]
+            head = (f"{source}: this checkpoint is not {', '.join(names[:-1])} or {names[-1]} "
+                    "(its keys match none of them).")
         else:
             head = f"{source}: the checkpoint does not fit {want}."
         parts = [head]

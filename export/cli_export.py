@@ -4,7 +4,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from runtime.constants import ARCHS, DEFAULT_OPSET
+from runtime.archs import ARCHS
+from runtime.constants import DEFAULT_OPSET
 from runtime.errors import SofiEdgeError
 
 NEEDS_TORCH = ("sofi-edge {cmd} needs PyTorch and onnx: install the export extra, "

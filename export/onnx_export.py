@@ -15,12 +15,14 @@ import onnx
 import torch
 from torch import nn
 
+from custom_ops import msda as msda_op
 from runtime.constants import DEFAULT_OPSET, IMAGENET_MEAN, IMAGENET_STD, INPUT_SIZE, MSDA_DOMAIN, NUM_LINES
 from runtime.errors import SofiEdgeError
+from runtime.archs import ArchSpec, get_arch
 from runtime.pipeline.metadata import ModelSpec
+from runtime.pipeline.session import open_session
 
 from .build import build_model
-from .archs import ArchConfig, get_arch
 from .checkpoint import file_sha256, load_checkpoint
 from .models.msda import CORES, MSDeformAttn
 from .sample_input import sample_inputs
@@ -44,23 +46,20 @@ class ExportResult:
 class ExportWrapper(nn.Module):
     """Positional inputs in the declared order → a flat tuple of outputs (final, then aux layers)."""
 
-    def __init__(self, model: nn.Module, cfg: ArchConfig, aux: bool) -> None:
+    def __init__(self, model: nn.Module, cfg: ArchSpec, aux: bool) -> None:
         super().__init__()
         self.model, self.cfg, self.aux = model, cfg, aux
 
     def forward(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, ...]:
         out = self.model(*inputs, aux=self.aux)
-        flat = [out[k] for k in self.cfg.outputs]
+        flat = [out[k] for k in self.cfg.output_keys]
         if self.aux:
-            flat += [layer[k] for layer in out["aux_outputs"] for k in self.cfg.outputs]
+            flat += [layer[k] for layer in out["aux_outputs"] for k in self.cfg.output_keys]
         return tuple(flat)
 
 
-def output_names(cfg: ArchConfig, aux: bool) -> list[str]:
-    names = list(cfg.outputs)
-    if aux:
-        names += [f"{k}_aux{i}" for i in range(cfg.num_aux) for k in cfg.outputs]
-    return names
+def output_names(cfg: ArchSpec, aux: bool) -> list[str]:
+    return list(cfg.output_names(aux))
 
 
 @contextlib.contextmanager
@@ -86,7 +85,7 @@ def _package_version() -> str:
         return "0+unknown"
 
 
-def _check_args(arch: str, checkpoint, random_init: bool, msda: str, opset: int, out: Path) -> ArchConfig:
+def _check_args(arch: str, checkpoint, random_init: bool, msda: str, opset: int, out: Path) -> ArchSpec:
     cfg = get_arch(arch)
     if checkpoint is None and not random_init:
         raise ExportError("no weights given: pass --checkpoint PATH, or --random-init to export random weights "
@@ -132,22 +131,22 @@ def export_onnx(arch: str, out_path: str | Path, *, checkpoint: str | Path | Non
     start = time.perf_counter()
     model = prepare_model(arch, checkpoint, trust_pickle, msda)
     wrapper = ExportWrapper(model, cfg, aux).eval()
-    example = sample_inputs(cfg.inputs, batch=batch or 2)
-    args = tuple(torch.from_numpy(example[k]) for k in cfg.inputs)
+    example = sample_inputs(cfg.input_names, batch=batch or 2)
+    args = tuple(torch.from_numpy(example[k]) for k in cfg.input_names)
     dynamic = None
     if batch is None:
         dim = torch.export.Dim("batch", min=1, max=1024)
-        dynamic = (tuple({0: dim} for _ in cfg.inputs),)     # one entry: the *inputs tuple
+        dynamic = (tuple({0: dim} for _ in cfg.input_names),)     # one entry: the *inputs tuple
     names = output_names(cfg, aux)
     with _quiet_exporter(), torch.no_grad():
         program = torch.onnx.export(wrapper, args, dynamo=True, opset_version=opset, external_data=False,
-                                    input_names=list(cfg.inputs), output_names=names,
+                                    input_names=list(cfg.input_names), output_names=names,
                                     dynamic_shapes=dynamic, verbose=False, report=False)
     proto = program.model_proto
     if msda == "custom" and cfg.has_msda and not any(o.domain == MSDA_DOMAIN for o in proto.opset_import):
-        proto.opset_import.append(onnx.helper.make_opsetid(MSDA_DOMAIN, 1))
+        proto.opset_import.append(onnx.helper.make_opsetid(MSDA_DOMAIN, msda_op.OP_VERSION))
     spec = ModelSpec(
-        arch=arch, inputs=tuple(cfg.inputs), outputs=tuple(names), input_size=INPUT_SIZE,
+        arch=arch, inputs=cfg.input_names, outputs=tuple(names), input_size=INPUT_SIZE,
         mean=IMAGENET_MEAN, std=IMAGENET_STD, num_lines=NUM_LINES,
         msda=msda if cfg.has_msda else "none", opset=opset, exporter_version=_package_version(),
         checkpoint_sha256=file_sha256(checkpoint) if checkpoint is not None else "",
@@ -166,7 +165,7 @@ def export_onnx(arch: str, out_path: str | Path, *, checkpoint: str | Path | Non
     return ExportResult(out, spec, time.perf_counter() - start, diff)
 
 
-def _check_graph(proto: onnx.ModelProto, cfg: ArchConfig) -> None:
+def _check_graph(proto: onnx.ModelProto, cfg: ArchSpec) -> None:
     onnx.checker.check_model(proto)
     used = {name for node in proto.graph.node for name in node.input}
     for sub in (a.g for node in proto.graph.node for a in node.attribute if a.g.node):
@@ -176,24 +175,19 @@ def _check_graph(proto: onnx.ModelProto, cfg: ArchConfig) -> None:
         raise ExportError(f"exported graph has unused inputs {dead}; this is a bug in sofi-edge's exporter.")
 
 
-def verify_export(path: Path, model: nn.Module, cfg: ArchConfig, aux: bool, seed: int = 7,
+def verify_export(path: Path, model: nn.Module, cfg: ArchSpec, aux: bool, seed: int = 7,
                   tol: float = VERIFY_TOL) -> float:
     """Run the file in onnxruntime and the torch model on a fresh input; fail beyond ``tol`` max abs."""
-    import onnxruntime as ort
-
-    so = ort.SessionOptions()
-    spec_needs_op = any(n.domain == MSDA_DOMAIN for n in onnx.load(str(path), load_external_data=False).graph.node)
-    if spec_needs_op:
-        from custom_ops import msda as custom_ops
-        custom_ops.register(so)
-    sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
-    feeds = sample_inputs(cfg.inputs, batch=1, seed=seed)
+    # The runtime's own factory: the same providers, fusions and custom-op library as users' sessions,
+    # so the graph verified is the graph that runs.
+    sess = open_session(path, providers="cpu")
+    feeds = sample_inputs(cfg.input_names, batch=1, seed=seed)
     got = sess.run(None, feeds)
     for m in model.modules():              # torch reference always uses the grid_sample core
         if isinstance(m, MSDeformAttn):
             m.core = "grid_sample"
     with torch.no_grad():
-        want = ExportWrapper(model, cfg, aux)(*(torch.from_numpy(feeds[k]) for k in cfg.inputs))
+        want = ExportWrapper(model, cfg, aux)(*(torch.from_numpy(feeds[k]) for k in cfg.input_names))
     worst = max(float(np.abs(g - w.numpy()).max()) for g, w in zip(got, want))
     if not worst <= tol:
         raise ExportError(f"verification failed: onnxruntime differs from torch by {worst:.3g} (> {tol}) on "

@@ -9,6 +9,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from runtime.archs import IMAGE
 from runtime.constants import INPUT_SIZE
 from runtime.pipeline.image import network_input
 from runtime.pipeline.queries import build_queries, stack_queries
@@ -43,5 +44,5 @@ def sample_inputs(arch_inputs: tuple[str, ...], batch: int = 1, seed: int = 0) -
         bgr, segs_px = _scene(seed + b)
         images.append(network_input(bgr))
         queries.append(build_queries(segs_px, INPUT_SIZE, INPUT_SIZE))
-    out = {"image": np.stack(images), **stack_queries(queries)}
+    out = {IMAGE.name: np.stack(images), **stack_queries(queries)}
     return {k: out[k] for k in arch_inputs}

@@ -13,16 +13,9 @@ NUM_LINES: int = 512                       # line-query slots
 MIN_LINE_LENGTH: float = 10.0              # px, strict ">" as in the official loaders
 SAMPLES_PER_SEGMENT: int = 16              # SOFI's points sampled along each segment
 DEFAULT_OPSET: int = 18
-MSDA_DOMAIN: str = "sofi_edge"
-MSDA_OP: str = "MSDeformAttn"
-ARCHS: tuple[str, ...] = ("sofi", "ctrlc", "mscc")
 
-# pylsd-nova defaults used at training time: lsd(gray, scale=0.5)
-LSD_SCALE: float = 0.5
-LSD_SIGMA_SCALE: float = 0.6
-LSD_ANG_TH: float = 22.5
-LSD_QUANT: float = 2.0
-LSD_EPS: float = 0.0
-LSD_DENSITY_TH: float = 0.7
-LSD_N_BINS: int = 1024
-LSD_MAX_GRAD: float = 255.0                # gradient norm of pylsd's top pseudo-ordering bin
+# Defined with their kernels (custom_ops imports nothing of the project), re-exported here so
+# the runtime and the exporter read every shared constant from one module.
+from custom_ops.lsd.defaults import (LSD_ANG_TH, LSD_DENSITY_TH, LSD_EPS, LSD_MAX_GRAD,  # noqa: E402,F401
+                                     LSD_N_BINS, LSD_QUANT, LSD_SCALE, LSD_SIGMA_SCALE)
+from custom_ops.msda.constants import DOMAIN as MSDA_DOMAIN, OP as MSDA_OP  # noqa: E402,F401

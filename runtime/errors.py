@@ -1,9 +1,15 @@
-"""The runtime's exception family: every message says what went wrong and what to do."""
+"""The runtime's exception family: every message says what went wrong and what to do.
+
+The base class and the native libraries' errors come from ``custom_ops.errors``.
+"""
 from __future__ import annotations
 
+from custom_ops.errors import CustomOpBuildError, CustomOpLibraryError, LineDetectorError, SofiEdgeError
 
-class SofiEdgeError(Exception):
-    """Base class of all sofi-edge errors."""
+__all__ = ["SofiEdgeError", "CustomOpLibraryError", "CustomOpBuildError", "LineDetectorError", "ImageReadError",
+           "NoSegmentsError", "ModelMetadataError", "ModelLoadError", "ProviderError", "NoVanishingPointsError",
+           "DatasetError", "EvaluationError", "UnknownArchError", "ModelOutputError",
+           "InvalidOptionError"]
 
 
 class ImageReadError(SofiEdgeError):
@@ -18,24 +24,12 @@ class ModelMetadataError(SofiEdgeError):
     """An ONNX model lacks the metadata written by ``sofi-edge export``."""
 
 
-class CustomOpLibraryError(SofiEdgeError):
-    """A model needs the native MSDeformAttn library and it is not available."""
-
-
-class CustomOpBuildError(SofiEdgeError):
-    """A native custom-op library could not be built (compiler or headers missing, compile error)."""
-
-
 class ModelLoadError(SofiEdgeError):
     """onnxruntime could not load a model file (missing, corrupt or not ONNX)."""
 
 
 class ProviderError(SofiEdgeError):
     """A requested onnxruntime execution provider (e.g. CUDA) is not usable here."""
-
-
-class LineDetectorError(SofiEdgeError):
-    """A requested line-detector backend is not available on this machine."""
 
 
 class NoVanishingPointsError(SofiEdgeError):
@@ -48,3 +42,18 @@ class DatasetError(SofiEdgeError):
 
 class EvaluationError(SofiEdgeError):
     """An evaluation cannot run as asked (e.g. a decoder layer the model was not exported with)."""
+
+
+class UnknownArchError(SofiEdgeError):
+    """An architecture name that is none of the declared ones (``runtime.archs.ARCHS``)."""
+
+
+class ModelOutputError(SofiEdgeError):
+    """A model's outputs lack a head, or declare semantics, that decoding needs (re-export the model)."""
+
+
+class InvalidOptionError(SofiEdgeError, ValueError):
+    """An option has a value the library does not accept; the message names the choices.
+
+    Also a ``ValueError``, so code written against the earlier plain ``ValueError`` keeps working.
+    """

@@ -8,8 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
+from runtime.archs import ARCHS, aux_name, get_arch  # noqa: F401 - ARCHS: the archs the fixtures cover
+
 FIXTURES = Path(__file__).resolve().parent / "fixtures" / "official"  # a copy of ../shared/fixtures/official
-ARCHS = ("sofi", "ctrlc", "mscc")
 CASES = ("street", "mosaic")
 
 
@@ -46,10 +47,7 @@ def save_official_checkpoint(arch: str, seed: int, path: Path, **extra) -> Path:
 
 def model_inputs(arch: str, case: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """The network inputs of a case, named as the exported graph names them."""
-    names = {"image": "input_image", "lines": "input_lines", "line_mask": "input_line_mask"}
-    if arch == "sofi":
-        names["segs"] = "input_segs"
-    return {k: case[v] for k, v in names.items()}
+    return {k: case[f"input_{k}"] for k in get_arch(arch).input_names}
 
 
 def expected_outputs(case: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -59,5 +57,5 @@ def expected_outputs(case: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         if not k.startswith("out."):
             continue
         parts = k.split(".")
-        out[parts[1] if len(parts) == 2 else f"{parts[2]}_{parts[1]}"] = v
+        out[parts[1] if len(parts) == 2 else aux_name(parts[2], int(parts[1].removeprefix("aux")))] = v
     return out

@@ -16,15 +16,12 @@ import onnx
 from onnx import TensorProto, helper, numpy_helper
 
 from runtime import constants as C
+from runtime.archs import ARCH_SPECS
 from runtime.pipeline.metadata import OUTPUT_SEMANTICS, ModelSpec
 
-INPUTS = {"sofi": ("image", "lines", "line_mask", "segs"), "ctrlc": ("image", "lines", "line_mask"),
-          "mscc": ("image", "lines", "line_mask")}
-LINE_OUTPUTS = {"sofi": ("pred_line_score_logits", "pred_line_class_logits"),
-                "ctrlc": ("pred_vline_logits", "pred_hline_logits"),
-                "mscc": ("pred_vline_logits", "pred_hline_logits")}
-INPUT_SHAPES = {"image": [3, C.INPUT_SIZE, C.INPUT_SIZE], "lines": [C.NUM_LINES, 3],
-                "line_mask": [C.NUM_LINES, 1], "segs": [C.NUM_LINES, 4]}
+INPUTS = {name: spec.input_names for name, spec in ARCH_SPECS.items()}
+LINE_OUTPUTS = {name: tuple(t.name for t in spec.line_heads) for name, spec in ARCH_SPECS.items()}
+INPUT_SHAPES = {t.name: list(t.shape[1:]) for spec in ARCH_SPECS.values() for t in spec.inputs}
 
 
 def csv_up(pitch_deg: float, roll_csv_deg: float) -> np.ndarray:

@@ -22,6 +22,7 @@ from custom_ops.msda.graphs import level_table, msda_model
 from custom_ops.headers import REQUIRED_HEADERS, debian_archive, fetch_debian_headers, ort_include_dir
 from custom_ops.msda.reference import ms_deform_attn
 from runtime.errors import CustomOpBuildError, CustomOpLibraryError
+from runtime.pipeline.session import open_session
 
 TOL = 1e-5
 REPO = Path(__file__).resolve().parents[1]
@@ -189,10 +190,10 @@ def test_missing_library_error_names_build_command(msda_library, tmp_path, monke
     monkeypatch.setenv("SOFI_EDGE_CACHE", str(tmp_path))      # an empty cache: nothing built there
     with pytest.raises(CustomOpLibraryError, match=r"python -m custom_ops\.build"):
         custom_ops.library_path()
-    with pytest.raises(CustomOpLibraryError, match=r"uses sofi_edge::MSDeformAttn.*python -m custom_ops\.build"):
-        custom_ops.inference_session(msda_model(2, 4, 1, 1))
+    with pytest.raises(CustomOpLibraryError, match=r"uses the custom node sofi_edge:MSDeformAttn.*python -m custom_ops\.build"):
+        open_session(msda_model(2, 4, 1, 1))
     monkeypatch.delenv("SOFI_EDGE_CACHE")
-    assert custom_ops.inference_session(msda_model(2, 4, 1, 1)).get_outputs()[0].name == "output"
+    assert open_session(msda_model(2, 4, 1, 1)).get_outputs()[0].name == "output"
 
 
 def test_importing_custom_ops_does_not_import_torch():

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from runtime import decode_outputs
+from runtime.errors import ModelOutputError
 from runtime.pipeline.decode import horizon_border_points, up_from_zvp
 
 from runtime_models import csv_up, perfect_outputs
@@ -121,9 +122,9 @@ def test_to_dict_keys_and_aux_layer():
 
 def test_unknown_semantics_and_missing_outputs_are_clear():
     out = perfect_outputs("ctrlc", 0.0, 0.0, 500.0, 640, 480)
-    with pytest.raises(ValueError, match="fovy semantics"):
+    with pytest.raises(ModelOutputError, match="fovy semantics"):
         decode_outputs("ctrlc", out, 640, 480, semantics={"fovy": "degrees"})
-    with pytest.raises(KeyError, match="pred_hl"):
+    with pytest.raises(ModelOutputError, match="pred_hl"):
         decode_outputs("ctrlc", {k: v for k, v in out.items() if k != "pred_hl"}, 640, 480)
 
 

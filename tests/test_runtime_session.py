@@ -11,8 +11,7 @@ import pytest
 from onnx import numpy_helper
 
 from runtime.errors import CustomOpLibraryError, ModelLoadError, ModelMetadataError, ProviderError
-from runtime.pipeline.metadata import read_spec
-from runtime.pipeline.session import CPU, CUDA, disabled_optimizers, open_model, resolve_providers
+from runtime.pipeline.session import CPU, CUDA, disabled_optimizers, open_model, read_spec, resolve_providers
 
 from runtime_models import toy_model
 

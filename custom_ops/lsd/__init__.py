@@ -12,8 +12,8 @@ import ctypes
 
 import numpy as np
 
-from runtime import constants as C
-from runtime.errors import CustomOpLibraryError, LineDetectorError
+from custom_ops.errors import CustomOpLibraryError, LineDetectorError
+from custom_ops.lsd import defaults as C
 
 _LIB_NAME = "lsd"
 _ERR_INVALID, _ERR_MEMORY, _ERR_TOO_LARGE = 1, 2, 3

@@ -1,30 +1,31 @@
-"""Native onnxruntime kernels of sofi-edge (C++ custom-op libraries).
+"""The MSDeformAttn custom-op library for onnxruntime: where it is, and registering it.
 
-The MSDeformAttn library registers ``sofi_edge::MSDeformAttn`` (opset 1) for
-onnxruntime's CPU execution provider (and CUDA where it was built with it).
-Build it with ``python -m custom_ops.build``; ``pip install`` builds it too.
-Importing this package needs neither torch nor onnxruntime.
+The library registers ``sofi_edge::MSDeformAttn`` (opset 1) for onnxruntime's CPU
+execution provider (and CUDA where it was built with it). Build it with
+``python -m custom_ops.build``; ``pip install`` builds it too. Importing this
+package needs neither torch nor onnxruntime, and nothing else of sofi-edge:
+sessions are made by ``runtime.pipeline.session.open_session``, which registers it.
 """
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
+from custom_ops.errors import CustomOpLibraryError
+from custom_ops.msda.constants import DOMAIN, OP, OP_VERSION
 from custom_ops.paths import BUILD_COMMAND, library_file
-from runtime.constants import MSDA_DOMAIN, MSDA_OP
-from runtime.errors import CustomOpLibraryError
 
 if TYPE_CHECKING:
     import onnxruntime
 
-__all__ = ["BUILD_COMMAND", "library_path", "register", "inference_session"]
+__all__ = ["BUILD_COMMAND", "DOMAIN", "OP", "OP_VERSION", "library_path", "register"]
 
 
 def library_path(name: str = "msda") -> Path:
     """Path of the built shared library ``name``; raises ``CustomOpLibraryError`` if missing."""
     path = library_file(name)
     if not path.is_file():
-        what = f"{MSDA_DOMAIN}::{MSDA_OP} custom-op" if name == "msda" else f"`{name}`"
+        what = f"{DOMAIN}::{OP} custom-op" if name == "msda" else f"`{name}`"
         raise CustomOpLibraryError(
             f"the native {what} library is not built ({path} does not exist). "
             f"Build it from the sofi-edge source tree with `{BUILD_COMMAND}` (or reinstall with "
@@ -36,32 +37,3 @@ def library_path(name: str = "msda") -> Path:
 def register(session_options: "onnxruntime.SessionOptions") -> None:
     """Register the MSDeformAttn library with ``session_options`` (before creating the session)."""
     session_options.register_custom_ops_library(str(library_path("msda")))
-
-
-def inference_session(model: str | Path | bytes, sess_options: "onnxruntime.SessionOptions | None" = None,
-                      providers: list[Any] | None = None) -> "onnxruntime.InferenceSession":
-    """An ``InferenceSession`` with the MSDeformAttn library registered when it is built, and the
-    runtime's CPU choice of onnxruntime fusions (``runtime.pipeline.session.disabled_optimizers``).
-
-    A model without the custom op loads either way; one that needs it while
-    the library is missing raises ``CustomOpLibraryError`` saying how to build it.
-    """
-    import onnxruntime
-
-    options = sess_options if sess_options is not None else onnxruntime.SessionOptions()
-    missing: CustomOpLibraryError | None = None
-    try:
-        register(options)
-    except CustomOpLibraryError as exc:
-        missing = exc
-    from runtime.pipeline.session import disabled_optimizers
-
-    source = str(model) if isinstance(model, Path) else model
-    wanted = providers or ["CPUExecutionProvider"]
-    try:
-        return onnxruntime.InferenceSession(source, options, providers=wanted,
-                                            disabled_optimizers=disabled_optimizers(wanted))
-    except Exception as exc:  # onnxruntime raises its own pybind exception types
-        if missing is not None and MSDA_OP in str(exc):
-            raise CustomOpLibraryError(f"this model uses {MSDA_DOMAIN}::{MSDA_OP}, but {missing}") from exc
-        raise

@@ -10,7 +10,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from runtime.constants import DEFAULT_OPSET, MSDA_DOMAIN, MSDA_OP
+from custom_ops.msda.constants import DOMAIN as MSDA_DOMAIN, OP as MSDA_OP
+
+DEFAULT_OPSET = 18                  # standard-domain opset of these hand-built graphs (the exporter's default)
 
 INPUT_NAMES: tuple[str, ...] = (
     "value", "spatial_shapes", "level_start_index", "sampling_locations", "attention_weights")

@@ -5,6 +5,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from runtime.archs import FOVY, HL, VERTICAL_HORIZONTAL_LINES, ZVP
+
 
 def shared_linear(in_features: int, out_features: int, times: int) -> nn.ModuleList:
     """One Linear registered ``times`` times, as SOFI does (keys ``name.{0..5}.*``, one parameter)."""
@@ -34,10 +36,11 @@ def add_ctrlc_heads(module: nn.Module, hidden_dim: int) -> None:
 
 def ctrlc_heads(hs: torch.Tensor, module: nn.Module) -> dict[str, torch.Tensor]:
     """CTRL-C / MSCC heads of ``module`` on hs [layers,B,Q,C]: unit zvp and hl, fovy = sigmoid·π (radians)."""
+    vline, hline = VERTICAL_HORIZONTAL_LINES
     return {
-        "pred_zvp": F.normalize(module.zvp_embed(hs[:, :, 0]), p=2, dim=-1),
-        "pred_fovy": module.fovy_embed(hs[:, :, 1]).sigmoid() * torch.pi,
-        "pred_hl": F.normalize(module.hl_embed(hs[:, :, 2]), p=2, dim=-1),
-        "pred_vline_logits": module.vline_class_embed(hs[:, :, 3:]),
-        "pred_hline_logits": module.hline_class_embed(hs[:, :, 3:]),
+        ZVP.name: F.normalize(module.zvp_embed(hs[:, :, 0]), p=2, dim=-1),
+        FOVY.name: module.fovy_embed(hs[:, :, 1]).sigmoid() * torch.pi,
+        HL.name: F.normalize(module.hl_embed(hs[:, :, 2]), p=2, dim=-1),
+        vline.name: module.vline_class_embed(hs[:, :, 3:]),
+        hline.name: module.hline_class_embed(hs[:, :, 3:]),
     }

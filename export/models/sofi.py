@@ -4,6 +4,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from runtime.archs import FOVY, HL, SCORE_CLASS_LINES, ZVP
 from runtime.constants import INPUT_SIZE, NUM_LINES, SAMPLES_PER_SEGMENT
 
 from .attention import key_padding_bias
@@ -61,11 +62,12 @@ class SOFI(nn.Module):
         cam_pad = torch.zeros_like(padded[:, :3])
         bias = key_padding_bias(torch.cat([cam_pad, padded], 1))
         hs = self.transformer.decode(memory, self.spatial_shapes, self.query_embed.weight, l_geo, l_con, bias)
+        score, cls = SCORE_CLASS_LINES
         per_layer = {
-            "pred_zvp": torch.stack([h(x[:, 0]) for h, x in zip(self.zvp_embed, hs)]),
-            "pred_fovy": torch.stack([h(x[:, 1]) for h, x in zip(self.fovy_embed, hs)]),
-            "pred_hl": torch.stack([h(x[:, 2]) for h, x in zip(self.hl_embed, hs)]),
-            "pred_line_score_logits": torch.stack([h(x[:, 3:]) for h, x in zip(self.line_score_embed, hs)]),
-            "pred_line_class_logits": torch.stack([h(x[:, 3:]) for h, x in zip(self.line_class_embed, hs)]),
+            ZVP.name: torch.stack([h(x[:, 0]) for h, x in zip(self.zvp_embed, hs)]),
+            FOVY.name: torch.stack([h(x[:, 1]) for h, x in zip(self.fovy_embed, hs)]),
+            HL.name: torch.stack([h(x[:, 2]) for h, x in zip(self.hl_embed, hs)]),
+            score.name: torch.stack([h(x[:, 3:]) for h, x in zip(self.line_score_embed, hs)]),
+            cls.name: torch.stack([h(x[:, 3:]) for h, x in zip(self.line_class_embed, hs)]),
         }
         return split_layers(per_layer, aux)

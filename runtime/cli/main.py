@@ -1,52 +1,58 @@
 """The ``sofi-edge`` command line.
 
-Each subcommand lives in its own module (``COMMANDS``) that defines
-``register(subparsers)``; it adds its parser and sets ``func`` to a callable
-taking the parsed args and returning an exit status. Modules are imported
-lazily by name, so a missing optional part (e.g. torch for ``export``) only
-affects its own subcommand.
+The subcommands are contributed by the packages that own them through the entry-point
+group ``sofi_edge.commands`` (``runtime.cli.registry``); each one's ``register(subparsers)``
+adds its parser and sets ``func`` to a callable taking the parsed args and returning an
+exit status. A command whose package or extra is not installed still appears in
+``--help``, saying what to install.
 """
 from __future__ import annotations
 
 import argparse
-import importlib
 import sys
 
-COMMANDS: dict[str, str] = {
-    "calibrate": "runtime.cli.calibrate",
-    "export": "export.cli_export",
-    "bench": "benchmarks.cli",
-    "eval": "runtime.cli.evaluate",
-    "synth": "runtime.cli.synth",
-    "convert": "export.cli_convert",
-}
+from runtime.cli.registry import Command, commands, missing_requirements
+
+_INSTALL = "pip install 'sofi-edge[{extra}]'"
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="sofi-edge",
-        description="Single-image camera calibration (SOFI, CTRL-C, MSCC) on onnxruntime.")
-    sub = parser.add_subparsers(dest="command", required=True)
-    for name, module_name in COMMANDS.items():
+        description="Single-image camera calibration (SOFI, CTRL-C, MSCC) on onnxruntime.",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    notes = []
+    for command in commands():
         try:
-            module = importlib.import_module(module_name)
+            register = command.load()
         except ModuleNotFoundError as exc:
-            if module_name.startswith("runtime.") or not module_name.startswith(exc.name or "?"):
+            if command.target.startswith("runtime."):
                 raise  # the runtime's own commands must always load; a broken import is a bug
-            _register_unavailable(sub, name, exc)  # that package is not installed
+            _register_unavailable(sub, command, exc)
+            notes.append(f"  {command.name}: {_why(command, exc)}")
             continue
-        module.register(sub)
+        register(sub)
+        if command.extra and missing_requirements(command.extra):
+            notes.append(f"  {command.name}: needs the '{command.extra}' extra ({_INSTALL.format(extra=command.extra)})")
+    if notes:
+        parser.epilog = "not usable in this install:\n" + "\n".join(notes)
     return parser
 
 
-def _register_unavailable(sub: argparse._SubParsersAction, name: str, exc: ImportError) -> None:
+def _why(command: Command, exc: ImportError) -> str:
+    install = _INSTALL.format(extra=command.extra) if command.extra else "pip install -e . from a source checkout"
+    return f"not installed ({exc}); {install}"
+
+
+def _register_unavailable(sub: argparse._SubParsersAction, command: Command, exc: ImportError) -> None:
     """A placeholder for a command whose package (or its extra, e.g. torch) is not installed."""
-    why = f"is not installed ({exc}); it comes with the source tree (pip install -e '.[export]')"
-    p = sub.add_parser(name, help=f"(unavailable: {why})", add_help=False)
+    why = _why(command, exc)
+    p = sub.add_parser(command.name, help=f"(unavailable: {why})", add_help=False)
     p.add_argument("rest", nargs=argparse.REMAINDER)
 
     def unavailable(_args: argparse.Namespace) -> int:
-        print(f"sofi-edge {name}: error: this command {why}", file=sys.stderr)
+        print(f"sofi-edge {command.name}: error: this command is {why}", file=sys.stderr)
         return 2
 
     p.set_defaults(func=unavailable)

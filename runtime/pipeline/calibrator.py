@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from runtime.archs import IMAGE
 from runtime.pipeline.calibration import Calibration, check_batch_args
 from runtime.pipeline.decode import decode_outputs
 from runtime.errors import NoSegmentsError, SofiEdgeError
@@ -67,7 +68,7 @@ class Calibrator:
         return tensor, segs_px[queries.index], queries, backend, (w, h)
 
     def _run(self, tensors: list[np.ndarray], queries: list[LineQueries]) -> dict[str, np.ndarray]:
-        feeds = {"image": np.stack(tensors), **stack_queries(queries)}
+        feeds = {IMAGE.name: np.stack(tensors), **stack_queries(queries)}
         fixed = self.model.batch_size
         if fixed is None or fixed == len(tensors):
             return self.model.run(feeds)

@@ -32,14 +32,16 @@ import math
 
 import numpy as np
 
+from runtime.archs import (FOVY, HL, OUTPUT_SEMANTICS, SCORE_CLASS_LINES, VERTICAL_HORIZONTAL_LINES, ZVP, aux_name,
+                           line_logits_kind)
+from runtime.errors import InvalidOptionError, ModelOutputError, UnknownArchError
 from runtime.pipeline.calibration import Calibration
 from runtime.pipeline.image import PROTOCOLS
-from runtime.pipeline.metadata import OUTPUT_SEMANTICS
 
 _HOMOGENEOUS = ("raw_homogeneous", "unit_homogeneous")
 _FOVY = ("radians", "radians_sigmoid_pi")       # both are radians at the graph output
-_SOFI_LINES = "pred_line_score_logits,pred_line_class_logits"
-_CTRLC_LINES = "pred_vline_logits,pred_hline_logits"
+_SOFI_LINES = line_logits_kind(SCORE_CLASS_LINES)
+_CTRLC_LINES = line_logits_kind(VERTICAL_HORIZONTAL_LINES)
 _FOVY_MIN = 1e-4                                 # rad; keeps tan(fovy/2) finite and positive
 
 
@@ -50,7 +52,7 @@ def _sigmoid(x: np.ndarray) -> np.ndarray:
 def _pick(outputs: dict, key: str, index: int, tail: tuple[int, ...]) -> np.ndarray:
     """``outputs[key]`` for batch item ``index`` as float64 of shape ``tail`` (batched ``[B, *tail]`` or not)."""
     if key not in outputs:
-        raise KeyError(f"network outputs lack {key!r} (have {sorted(outputs)}); re-export the model.")
+        raise ModelOutputError(f"network outputs lack {key!r} (have {sorted(outputs)}); re-export the model.")
     arr = np.asarray(outputs[key], dtype=np.float64)
     if arr.ndim == len(tail) + 1:
         arr = arr[index]
@@ -60,7 +62,7 @@ def _pick(outputs: dict, key: str, index: int, tail: tuple[int, ...]) -> np.ndar
 def fov_reference_height(width: int, height: int, protocol: str = "crop") -> float:
     """Pixel height spanned by the predicted ``fovy``: ``min(W, H)`` for ``crop``, ``H`` for ``resize``."""
     if protocol not in PROTOCOLS:
-        raise ValueError(f"unknown image protocol {protocol!r}; choose one of {PROTOCOLS}.")
+        raise InvalidOptionError(f"unknown image protocol {protocol!r}; choose one of {PROTOCOLS}.")
     return float(min(width, height) if protocol == "crop" else height)
 
 
@@ -112,16 +114,19 @@ def classify_lines(outputs: dict, kind: str, count: int, index: int = 0, suffix:
     if count == 0:
         return np.zeros(0, np.int8), np.zeros(0, np.float32)
     if kind == _SOFI_LINES:
-        probs = _sigmoid(_pick(outputs, "pred_line_class_logits" + suffix, index, (-1, 3))[:count])
-        score = _sigmoid(_pick(outputs, "pred_line_score_logits" + suffix, index, (-1, 1))[:count, 0])
+        score_head, class_head = (t.name + suffix for t in SCORE_CLASS_LINES)
+        probs = _sigmoid(_pick(outputs, class_head, index, (-1, 3))[:count])
+        score = _sigmoid(_pick(outputs, score_head, index, (-1, 1))[:count, 0])
         cls = np.argmax(probs, axis=1)
     elif kind == _CTRLC_LINES:
-        pv = _sigmoid(_pick(outputs, "pred_vline_logits" + suffix, index, (-1, 1))[:count, 0])
-        ph = _sigmoid(_pick(outputs, "pred_hline_logits" + suffix, index, (-1, 1))[:count, 0])
+        v_head, h_head = (t.name + suffix for t in VERTICAL_HORIZONTAL_LINES)
+        pv = _sigmoid(_pick(outputs, v_head, index, (-1, 1))[:count, 0])
+        ph = _sigmoid(_pick(outputs, h_head, index, (-1, 1))[:count, 0])
         score = np.maximum(pv, ph)
         cls = np.where(score < 0.5, 0, np.where(pv >= ph, 1, 2))
     else:
-        raise ValueError(f"unknown line-logit semantics {kind!r}; expected {_SOFI_LINES!r} or {_CTRLC_LINES!r}.")
+        raise ModelOutputError(f"unknown line-logit semantics {kind!r}; expected {_SOFI_LINES!r} or "
+                               f"{_CTRLC_LINES!r}; re-export the model.")
     return cls.astype(np.int8), score.astype(np.float32)
 
 
@@ -136,16 +141,17 @@ def decode_outputs(arch: str, outputs: dict, width: int, height: int, *, protoco
     ``semantics`` overrides ``OUTPUT_SEMANTICS[arch]`` (the model's metadata).
     """
     if arch not in OUTPUT_SEMANTICS and semantics is None:
-        raise ValueError(f"unknown arch {arch!r}; expected one of {tuple(OUTPUT_SEMANTICS)}.")
+        raise UnknownArchError(f"unknown arch {arch!r}; expected one of {tuple(OUTPUT_SEMANTICS)}.")
     sem = {**OUTPUT_SEMANTICS.get(arch, {}), **(semantics or {})}
     for key, allowed in (("zvp", _HOMOGENEOUS), ("hl", _HOMOGENEOUS), ("fovy", _FOVY)):
         if sem.get(key) not in allowed:
-            raise ValueError(f"{arch}: unsupported {key} semantics {sem.get(key)!r}; expected one of {allowed}.")
-    suffix = "" if layer is None else f"_aux{layer}"
+            raise ModelOutputError(f"{arch}: unsupported {key} semantics {sem.get(key)!r}; expected one of "
+                                   f"{allowed}; re-export the model.")
+    suffix = "" if layer is None else aux_name("", layer)
 
-    zvp = _pick(outputs, "pred_zvp" + suffix, index, (3,))
-    fovy = float(_pick(outputs, "pred_fovy" + suffix, index, (1,))[0])
-    hl = _pick(outputs, "pred_hl" + suffix, index, (3,))
+    zvp = _pick(outputs, ZVP.name + suffix, index, (3,))
+    fovy = float(_pick(outputs, FOVY.name + suffix, index, (1,))[0])
+    hl = _pick(outputs, HL.name + suffix, index, (3,))
 
     fovy = min(max(fovy, _FOVY_MIN), math.pi - _FOVY_MIN)
     focal = fov_reference_height(width, height, protocol) / 2 / math.tan(fovy / 2)
@@ -156,7 +162,7 @@ def decode_outputs(arch: str, outputs: dict, width: int, height: int, *, protoco
 
     segs = np.zeros((0, 4), np.float32) if segments is None else np.asarray(segments, np.float32).reshape(-1, 4)
     cls, score = classify_lines(outputs, sem.get("line_logits", ""), len(segs), index, suffix)
-    batched = np.ndim(outputs["pred_zvp" + suffix]) == 2
+    batched = np.ndim(outputs[ZVP.name + suffix]) == 2
     raw = {k: np.asarray(v)[index] if batched else np.asarray(v) for k, v in outputs.items()}
     return Calibration(
         image_size=(int(width), int(height)), up=up,

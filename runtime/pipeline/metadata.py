@@ -11,20 +11,12 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from runtime import constants as C
+from runtime.archs import ARCHS, OUTPUT_SEMANTICS  # noqa: F401 - OUTPUT_SEMANTICS: declared per arch there
 from runtime.errors import ModelMetadataError
 
 PREFIX = "sofi_edge."
 SCHEMA_VERSION = 1
 
-# What each architecture's heads mean (decode.py acts on these).
-OUTPUT_SEMANTICS: dict[str, dict[str, str]] = {
-    "sofi": {"zvp": "raw_homogeneous", "fovy": "radians", "hl": "raw_homogeneous",
-             "line_logits": "pred_line_score_logits,pred_line_class_logits"},
-    "ctrlc": {"zvp": "unit_homogeneous", "fovy": "radians_sigmoid_pi", "hl": "unit_homogeneous",
-              "line_logits": "pred_vline_logits,pred_hline_logits"},
-    "mscc": {"zvp": "unit_homogeneous", "fovy": "radians_sigmoid_pi", "hl": "unit_homogeneous",
-             "line_logits": "pred_vline_logits,pred_hline_logits"},
-}
 
 
 @dataclass(frozen=True)
@@ -82,35 +74,13 @@ class ModelSpec:
             spec = cls(**kwargs)
         except TypeError as exc:
             raise ModelMetadataError(f"{source}: incomplete sofi-edge metadata ({exc}); re-export the model.") from exc
-        if spec.arch not in C.ARCHS:
-            raise ModelMetadataError(f"{source}: unknown arch {spec.arch!r} in metadata; expected one of {C.ARCHS}.")
+        if spec.arch not in ARCHS:
+            raise ModelMetadataError(f"{source}: unknown arch {spec.arch!r} in metadata; expected one of {ARCHS}.")
         if spec.schema_version > SCHEMA_VERSION:
             raise ModelMetadataError(
                 f"{source} was exported by a newer sofi-edge (metadata schema {spec.schema_version} > "
                 f"{SCHEMA_VERSION}); upgrade sofi-edge.")
         return spec
-
-
-def read_spec(model_path: str | Path) -> ModelSpec:
-    """Read the spec of an ONNX file through onnxruntime (no onnx package needed).
-
-    The session is created as the runtime creates it (custom-op library registered
-    when built), without graph optimisations. A model with the custom node and no
-    library falls back to the onnx package when installed, else raises
-    ``CustomOpLibraryError``. To run the model too, use ``runtime.pipeline.session.open_model``
-    (one session for both).
-    """
-    import importlib.util
-
-    from runtime.errors import CustomOpLibraryError
-    from runtime.pipeline.session import open_model
-
-    try:
-        return open_model(model_path, providers="cpu", optimize=False).spec
-    except CustomOpLibraryError:
-        if importlib.util.find_spec("onnx") is None:       # runtime-only install: nothing else reads it
-            raise
-        return ModelSpec.from_props(read_props_raw(Path(model_path)), source=str(model_path))
 
 
 def read_props_raw(path: Path) -> dict[str, str]:

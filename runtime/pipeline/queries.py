@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from runtime import constants as C
+from runtime.archs import LINE_MASK, LINES, SEGS
 
 SELECTIONS: tuple[str, ...] = ("longest", "official")
 
@@ -88,6 +89,6 @@ def build_queries(segments_px: np.ndarray, width: int, height: int, num_lines: i
 
 def stack_queries(queries: list[LineQueries]) -> dict[str, np.ndarray]:
     """Batch ``[B, L, ·]`` arrays named as the exported graphs name their inputs."""
-    return {"segs": np.stack([q.segs for q in queries]),
-            "lines": np.stack([q.lines for q in queries]),
-            "line_mask": np.stack([q.line_mask for q in queries])}
+    return {SEGS.name: np.stack([q.segs for q in queries]),
+            LINES.name: np.stack([q.lines for q in queries]),
+            LINE_MASK.name: np.stack([q.line_mask for q in queries])}

@@ -12,13 +12,15 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from runtime import constants as C
+from custom_ops import msda
+from custom_ops.paths import BUILD_COMMAND
 from runtime.errors import CustomOpLibraryError, ModelLoadError, ProviderError
-from runtime.pipeline.metadata import ModelSpec
+from runtime.pipeline.metadata import ModelSpec, read_props_raw
 
 CPU, CUDA = "CPUExecutionProvider", "CUDAExecutionProvider"
 PROVIDER_CHOICES: tuple[str, ...] = ("auto", "cpu", "cuda")
-_BUILD_COMMAND = "python -m custom_ops.build"
+ENGINES: tuple[str, ...] = ("onnxruntime",)
+OPT_LEVELS: tuple[str, ...] = ("disable", "basic", "extended", "all")
 
 # onnxruntime graph fusions that make a CPU session slower. SkipLayerNormFusion turns each residual
 # Add + LayerNormalization into one SkipLayerNormalization, whose CPU kernel (onnxruntime 1.32) takes
@@ -57,20 +59,16 @@ class LoadedModel:
 
 
 def custom_op_library() -> Path | None:
-    """The built MSDeformAttn library, or None where it is not built (or custom_ops is absent)."""
+    """The built MSDeformAttn library, or None where it is not built."""
     try:
-        from custom_ops import msda as custom_ops
-        path = custom_ops.library_path()
-    except Exception:     # not built, not installed or failing to import: all mean "no library"
+        path = msda.library_path()
+    except CustomOpLibraryError:
         return None
-    return Path(path) if path and Path(path).is_file() else None
+    return path if path.is_file() else None
 
 
 def build_command() -> str:
-    try:
-        from custom_ops.paths import BUILD_COMMAND
-    except ImportError:
-        return _BUILD_COMMAND
+    """The command that builds the native libraries (kept for callers of the earlier name)."""
     return BUILD_COMMAND
 
 
@@ -93,16 +91,32 @@ def resolve_providers(providers: str | list[str] | tuple[str, ...] | None = None
     return list(providers)
 
 
-def _session_options(threads: int | None, library: Path | None, optimize: bool = True) -> ort.SessionOptions:
+def graph_level(optimize: bool | str) -> ort.GraphOptimizationLevel:
+    """onnxruntime's graph optimisation level for ``optimize`` (True = "all", False = "disable", or a name)."""
+    name = ("all" if optimize else "disable") if isinstance(optimize, bool) else optimize
+    levels = {"disable": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
+              "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,
+              "extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
+              "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL}
+    if name not in levels:
+        raise ProviderError(f"unknown graph optimisation level {name!r}; choose one of {OPT_LEVELS}.")
+    return levels[name]
+
+
+def session_options(threads: int | None = None, library: Path | None = None, optimize: bool | str = True,
+                    profile_prefix: str | None = None) -> ort.SessionOptions:
+    """The runtime's ``SessionOptions``: quiet log, ``threads`` intra-op threads (one inter-op), the library."""
     so = ort.SessionOptions()
     so.log_severity_level = 3          # ORT's warnings (e.g. CUDA fallbacks) are reported by us instead
-    if not optimize:                   # e.g. only reading metadata: skip the graph optimisations
-        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+    so.graph_optimization_level = graph_level(optimize)
     if threads:
         so.intra_op_num_threads = int(threads)
         so.inter_op_num_threads = 1
+    if profile_prefix:
+        so.enable_profiling = True
+        so.profile_file_prefix = str(profile_prefix)
     if library is not None:
-        # What custom_ops.register(so) does, for the default library or an explicitly given one.
+        # What custom_ops.msda.register(so) does, for the default library or an explicitly given one.
         so.register_custom_ops_library(str(library))
     return so
 
@@ -110,7 +124,50 @@ def _session_options(threads: int | None, library: Path | None, optimize: bool =
 def _needs_custom_op(exc: Exception) -> bool:
     # ORT says e.g. "Fatal error: sofi_edge:MSDeformAttn(-1) is not a registered function/op".
     text = str(exc)
-    return C.MSDA_OP in text and C.MSDA_DOMAIN in text
+    return msda.OP in text and msda.DOMAIN in text
+
+
+def open_session(model: str | Path | bytes, *, providers: str | list | None = None, threads: int | None = None,
+                 custom_ops: str | Path | None = "auto", optimize: bool | str = True, ort_fusions: bool = False,
+                 profile_prefix: str | None = None, engine: str = "onnxruntime") -> ort.InferenceSession:
+    """The one place a session is made: the runtime, the benchmarks and ``sofi-edge export --verify`` use it.
+
+    ``model``: a file or serialised ONNX bytes. ``providers``: see :func:`resolve_providers`.
+    ``custom_ops``: "auto" registers the built MSDeformAttn library when there is one,
+    a path registers that file, None registers nothing. ``optimize``: True/False or a
+    level name (``OPT_LEVELS``). The fusions that are slow on CPU (:func:`disabled_optimizers`)
+    stay off unless ``ort_fusions`` asks for onnxruntime's own full set. ``engine`` picks
+    the inference engine (``ENGINES``).
+    """
+    if engine not in ENGINES:
+        raise ProviderError(f"unknown inference engine {engine!r}; choose one of {ENGINES}.")
+    source = model if isinstance(model, bytes) else Path(model)
+    name = "the model" if isinstance(source, bytes) else str(source)
+    if isinstance(source, Path) and not source.is_file():
+        raise ModelLoadError(f"model file not found: {source}; export one with `sofi-edge export`.")
+    library = custom_op_library() if custom_ops == "auto" else (Path(custom_ops) if custom_ops else None)
+    wanted = resolve_providers(providers)
+    level = graph_level(optimize)
+    try:
+        options = session_options(threads, library, optimize, profile_prefix)
+    except Exception as exc:
+        raise CustomOpLibraryError(f"cannot load the custom-op library {library}: {exc}. Rebuild it with "
+                                   f"`{BUILD_COMMAND}`.") from exc
+    # The fusions exist from level "extended" on; below it there is nothing to turn off.
+    fused = int(level) >= int(ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED) and not ort_fusions
+    disabled = disabled_optimizers(wanted) if fused else []
+    try:
+        return ort.InferenceSession(source if isinstance(source, bytes) else str(source), options,
+                                    providers=wanted, disabled_optimizers=disabled)
+    except Exception as exc:         # onnxruntime raises its own pybind exception types
+        if _needs_custom_op(exc):
+            found = "is not registered" if library is None else f"did not load from {library}"
+            raise CustomOpLibraryError(
+                f"{name} uses the custom node {msda.DOMAIN}:{msda.OP}, and its library {found}. Build it "
+                f"with `{BUILD_COMMAND}`, or re-export the model with `--msda grid_sample` "
+                f"(plain ONNX ops).") from exc
+        raise ModelLoadError(f"onnxruntime cannot load {name}: {exc}. Check that it is an ONNX model written "
+                             "by `sofi-edge export`.") from exc
 
 
 def open_model(model_path: str | Path, providers: str | list[str] | None = None, threads: int | None = None,
@@ -122,27 +179,7 @@ def open_model(model_path: str | Path, providers: str | list[str] | None = None,
     graph optimisations (quicker to open, slower to run).
     """
     path = Path(model_path)
-    if not path.is_file():
-        raise ModelLoadError(f"model file not found: {path}; export one with `sofi-edge export`.")
-    library = custom_op_library() if custom_ops == "auto" else (Path(custom_ops) if custom_ops else None)
-    wanted = resolve_providers(providers)
-    try:
-        options = _session_options(threads, library, optimize)
-    except Exception as exc:
-        raise CustomOpLibraryError(f"cannot load the custom-op library {library}: {exc}. Rebuild it with "
-                                   f"`{build_command()}`.") from exc
-    try:
-        session = ort.InferenceSession(str(path), options, providers=wanted,
-                                       disabled_optimizers=disabled_optimizers(wanted))
-    except Exception as exc:
-        if _needs_custom_op(exc):
-            found = "is not registered" if library is None else f"did not load from {library}"
-            raise CustomOpLibraryError(
-                f"{path} uses the custom node {C.MSDA_DOMAIN}:{C.MSDA_OP}, and its library {found}. Build it "
-                f"with `{build_command()}`, or re-export the model with `--msda grid_sample` "
-                f"(plain ONNX ops).") from exc
-        raise ModelLoadError(f"onnxruntime cannot load {path}: {exc}. Check that it is an ONNX model written "
-                             "by `sofi-edge export`.") from exc
+    session = open_session(path, providers=providers, threads=threads, custom_ops=custom_ops, optimize=optimize)
     spec = ModelSpec.from_props(dict(session.get_modelmeta().custom_metadata_map), source=str(path))
     used = session.get_providers()
     if providers == "cuda" and CUDA not in used:
@@ -153,3 +190,22 @@ def open_model(model_path: str | Path, providers: str | list[str] | None = None,
     if missing:
         raise ModelLoadError(f"{path}: metadata declares inputs {missing} the graph lacks; re-export the model.")
     return LoadedModel(path=path, session=session, spec=spec, providers=used)
+
+
+def read_spec(model_path: str | Path) -> ModelSpec:
+    """Read the spec of an ONNX file through onnxruntime (no onnx package needed).
+
+    The session is created as the runtime creates it (custom-op library registered
+    when built), without graph optimisations. A model with the custom node and no
+    library falls back to the onnx package when installed, else raises
+    ``CustomOpLibraryError``. To run the model too, use :func:`open_model`
+    (one session for both).
+    """
+    import importlib.util
+
+    try:
+        return open_model(model_path, providers="cpu", optimize=False).spec
+    except CustomOpLibraryError:
+        if importlib.util.find_spec("onnx") is None:       # runtime-only install: nothing else reads it
+            raise
+        return ModelSpec.from_props(read_props_raw(Path(model_path)), source=str(model_path))
