@@ -1,9 +1,43 @@
-"""Session-wide fixtures shared by the test modules."""
+"""Session-wide fixtures shared by the test modules, and the rule on skips.
+
+Skips: a plain ``pip install -e '.[test]'`` (no torch) skips the tests that need the
+``export`` extra, saying so. CI (``.ci/run``) sets ``SOFI_EDGE_NO_SKIP=1``: then any skip
+is a failure, except a test marked ``gpu`` (it needs a GPU or its CUDA toolchain).
+"""
 from __future__ import annotations
+
+import os
 
 import pytest
 
-from official_fixtures import load_case, save_official_checkpoint
+from tests.support.official_fixtures import load_case, save_official_checkpoint
+
+NO_SKIP_ENV = "SOFI_EDGE_NO_SKIP"
+NEEDS_TORCH = "needs PyTorch: install the export extra, pip install -e '.[export,test]'"
+
+
+def _no_skip() -> bool:
+    return os.environ.get(NO_SKIP_ENV, "") not in ("", "0")
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    """Under ``SOFI_EDGE_NO_SKIP``, a skipped test that is not marked ``gpu`` fails, with the skip's reason."""
+    outcome = yield
+    report = outcome.get_result()
+    if _no_skip() and report.skipped and not hasattr(report, "wasxfail") and item.get_closest_marker("gpu") is None:
+        report.outcome = "failed"
+        report.longrepr = f"skipped under {NO_SKIP_ENV}=1 (only tests marked gpu may skip): {report.longrepr}"
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_make_collect_report(collector):
+    """Under ``SOFI_EDGE_NO_SKIP``, a module skipped at import (e.g. torch missing) fails the run."""
+    outcome = yield
+    report = outcome.get_result()
+    if _no_skip() and report.skipped:
+        report.outcome = "failed"
+        report.longrepr = f"module skipped under {NO_SKIP_ENV}=1: {report.longrepr}"
 
 
 @pytest.fixture(scope="session")
@@ -19,6 +53,7 @@ def exported(tmp_path_factory, msda_library):
 
     Exports are the slow part of the suite (20–40 s each), so each is made once per session.
     """
+    pytest.importorskip("torch", reason=NEEDS_TORCH)
     from export import export_onnx
 
     folder = tmp_path_factory.mktemp("exports")

@@ -15,8 +15,9 @@ from custom_ops.build import LSD_DIR, build_library
 from runtime import constants as C
 from custom_ops import lsd as lsd_native
 from runtime.errors import LineDetectorError
+from tests.support import REPO
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = REPO
 PHOTOS = ("rocket", "motorcycle_left", "brick", "camera", "coffee")
 # pylsd writes its segments through a text file with 6 decimals
 PYLSD_ROUNDING = 1e-6

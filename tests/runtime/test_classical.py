@@ -14,7 +14,7 @@ from runtime.errors import NoVanishingPointsError
 from runtime.evaluation.synth import JPEG_QUALITY, sample
 from runtime.classical.vanishing import VPParams, fit_manhattan, log10_binomial_tail, segment_geometry, sin2_to_points
 
-from runtime_models import csv_up
+from tests.support.runtime_models import csv_up
 
 BLANK = np.zeros((480, 640, 3), np.uint8)
 

@@ -13,18 +13,12 @@ from runtime import constants as C
 from runtime import detect_segments
 from runtime.errors import ImageReadError, LineDetectorError
 from runtime.pipeline.lines import available_backends, gaussian_subsample, lsd_opencv, resolve_backend
+from tests.support.photos import photo
 
 PHOTOS = ("rocket", "motorcycle_left", "brick", "camera", "coffee")
 # Measured (see README "Runtime and CLI"): the fraction of pylsd's segments that the opencv
 # backend finds with both endpoints within 1 px, per photo; the test holds each photo to it.
 OPENCV_RECALL_FLOOR = {"rocket": 0.48, "motorcycle_left": 0.49, "brick": 0.82, "camera": 0.52, "coffee": 0.33}
-
-
-@lru_cache(maxsize=None)
-def photo(name: str) -> np.ndarray:
-    """A scikit-image photo as cv2.imread would give it (BGR, or 2-D gray)."""
-    img = data.stereo_motorcycle()[0] if name == "motorcycle_left" else getattr(data, name)()
-    return img if img.ndim == 2 else np.ascontiguousarray(img[:, :, ::-1])
 
 
 def gray(name: str) -> np.ndarray:

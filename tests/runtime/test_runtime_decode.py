@@ -11,7 +11,7 @@ from runtime import decode_outputs
 from runtime.errors import ModelOutputError
 from runtime.pipeline.decode import horizon_border_points, up_from_zvp
 
-from runtime_models import csv_up, perfect_outputs
+from tests.support.runtime_models import csv_up, perfect_outputs
 
 SIZES = [(640, 640), (1200, 900), (480, 800)]          # square, landscape, portrait
 CAMERAS = [(0.0, 0.0, 500.0), (12.5, -7.0, 350.0), (-25.0, 18.0, 900.0), (3.0, 0.5, 2500.0)]  # pitch, CSV roll, focal

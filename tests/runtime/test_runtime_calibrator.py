@@ -10,8 +10,8 @@ import pytest
 from runtime import Calibration, Calibrator, decode_outputs, detect_segments
 from runtime.errors import NoSegmentsError
 
-from runtime_models import perfect_outputs, toy_model
-from test_runtime_lines import photo
+from tests.support.runtime_models import perfect_outputs, toy_model
+from tests.support.photos import photo
 
 CAMERA = {k: v[0] for k, v in perfect_outputs("sofi", -9.0, 6.0, 420.0, 640, 640).items()
           if k in ("pred_zvp", "pred_fovy", "pred_hl")}

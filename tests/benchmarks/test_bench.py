@@ -19,8 +19,7 @@ import onnx
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))          # benchmarks/ is a source-tree folder, not an installed package
+from tests.support import REPO
 
 from benchmarks.common import Budget, Stats, measure_interleaved  # noqa: E402
 from benchmarks.flops import count_flops  # noqa: E402
@@ -143,6 +142,7 @@ def test_inputs_are_the_fixtures_or_synthetic_scenes(tmp_path):
 @pytest.fixture(scope="module")
 def bench_run(tmp_path_factory, msda_library):
     """One tiny ``sofi-edge bench`` run on CTRL-C: (results dict, output folder, cache folder)."""
+    pytest.importorskip("torch", reason="the bench exports its models with PyTorch: pip install -e '.[export,test]'")
     out, cache = tmp_path_factory.mktemp("bench_out"), tmp_path_factory.mktemp("bench_cache")
     code = cli.main(["bench", "--arch", "ctrlc", *TINY, "--out", str(out), "--cache", str(cache), "--quiet"])
     assert code == 0

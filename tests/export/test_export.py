@@ -6,14 +6,16 @@ import onnx
 import onnxruntime as ort
 import pytest
 
-from custom_ops import msda as custom_ops
-from export import export_onnx
-from export.checkpoint import CheckpointError
-from export.onnx_export import ExportError
-from official_fixtures import ARCHS, CASES, expected_outputs, load_case, model_inputs, save_official_checkpoint
-from runtime.cli import main as cli
-from runtime.constants import MSDA_DOMAIN
-from runtime.pipeline.metadata import ModelSpec
+pytest.importorskip("torch", reason="needs PyTorch: install the export extra, pip install -e '.[export,test]'")
+
+from custom_ops import msda as custom_ops  # noqa: E402
+from export import export_onnx  # noqa: E402
+from export.checkpoint import CheckpointError  # noqa: E402
+from export.onnx_export import ExportError  # noqa: E402
+from tests.support.official_fixtures import ARCHS, CASES, expected_outputs, load_case, model_inputs, save_official_checkpoint  # noqa: E402
+from runtime.cli import main as cli  # noqa: E402
+from runtime.constants import MSDA_DOMAIN  # noqa: E402
+from runtime.pipeline.metadata import ModelSpec  # noqa: E402
 
 TOL = 1e-4
 MODES = ("grid_sample", "custom")

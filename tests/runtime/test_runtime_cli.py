@@ -11,10 +11,10 @@ import cv2
 import numpy as np
 import pytest
 
-from runtime_models import perfect_outputs, toy_model
-from test_runtime_lines import photo
+from tests.support.runtime_models import perfect_outputs, toy_model
+from tests.support.photos import photo
+from tests.support import REPO
 
-REPO = Path(__file__).resolve().parents[1]
 CAMERA = {k: v[0] for k, v in perfect_outputs("ctrlc", 5.0, -3.0, 480.0, 640, 640).items()
           if k in ("pred_zvp", "pred_fovy", "pred_hl")}
 

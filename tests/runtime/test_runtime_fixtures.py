@@ -13,7 +13,7 @@ import pytest
 
 from runtime import Calibrator, decode_outputs
 
-from official_fixtures import expected_outputs, load_case
+from tests.support.official_fixtures import expected_outputs, load_case
 
 CASES = [("sofi", "street", "custom"), ("ctrlc", "mosaic", "grid_sample"), ("mscc", "street", "grid_sample")]
 TOL = 1e-4

@@ -13,11 +13,9 @@ from onnx import numpy_helper
 from runtime.errors import CustomOpLibraryError, ModelLoadError, ModelMetadataError, ProviderError
 from runtime.pipeline.session import CPU, CUDA, disabled_optimizers, open_model, read_spec, resolve_providers
 
-from runtime_models import toy_model
+from tests.support.runtime_models import toy_model
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))          # benchmarks/ is a source-tree folder, not an installed package
-from benchmarks.bench_fusions import optimized_op_types, residual_norm_model, session  # noqa: E402
+from benchmarks.bench_fusions import optimized_op_types, residual_norm_model, session
 
 
 def test_spec_is_read_from_the_session(tmp_path):

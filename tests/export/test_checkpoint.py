@@ -5,11 +5,13 @@ import argparse
 
 import numpy as np
 import pytest
-import torch
 
-import export
-from export.checkpoint import CheckpointError, guess_arch, read_state_dict
-from official_fixtures import save_official_checkpoint, state_dict
+pytest.importorskip("torch", reason="needs PyTorch: install the export extra, pip install -e '.[export,test]'")
+import torch  # noqa: E402
+
+import export  # noqa: E402
+from export.checkpoint import CheckpointError, guess_arch, read_state_dict  # noqa: E402
+from tests.support.official_fixtures import save_official_checkpoint, state_dict  # noqa: E402
 
 
 class FakeCfgNode(dict):

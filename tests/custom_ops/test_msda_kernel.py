@@ -13,8 +13,6 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 import pytest
-import torch
-import torch.nn.functional as F
 
 from custom_ops import msda as custom_ops
 from custom_ops.build import build_library, build_msda, nvcc_path
@@ -23,9 +21,9 @@ from custom_ops.headers import REQUIRED_HEADERS, debian_archive, fetch_debian_he
 from custom_ops.msda.reference import ms_deform_attn
 from runtime.errors import CustomOpBuildError, CustomOpLibraryError
 from runtime.pipeline.session import open_session
+from tests.support import REPO
 
 TOL = 1e-5
-REPO = Path(__file__).resolve().parents[1]
 
 # name: (N, Lq, M, D, level shapes, P). Covers several levels, non-square
 # levels, Lq != S, batch > 1, and D on both the specialised (16/32/64) and the
@@ -84,6 +82,8 @@ def run_op(inputs: dict, threads: int = 1, baked_shapes: list[tuple[int, int]] |
 
 def torch_grid_sample_msda(inputs: dict) -> np.ndarray:
     """The pure-PyTorch formulation (per-level F.grid_sample, zeros, align_corners=False)."""
+    torch = pytest.importorskip("torch", reason="compares with PyTorch's grid_sample: pip install -e '.[export,test]'")
+    F = torch.nn.functional
     value = torch.from_numpy(inputs["value"])
     grids = 2 * torch.from_numpy(inputs["sampling_locations"]) - 1
     attn = torch.from_numpy(inputs["attention_weights"])
@@ -274,6 +274,7 @@ def test_debian_archive_from_apt_sources(tmp_path):
     assert debian_archive(tmp_path / "absent")[0] == "http://deb.debian.org/debian"
 
 
+@pytest.mark.gpu
 @pytest.mark.skipif(nvcc_path() is None, reason="no nvcc: the CUDA kernel cannot be compiled here")
 def test_cuda_variant_compiles_and_loads_for_cpu(tmp_path):
     # No GPU here: this checks that kernel_cuda.cu compiles and links, and that the

@@ -9,7 +9,7 @@ from runtime import constants as C
 from runtime.pipeline.image import center_crop, load_bgr, network_input
 from runtime.pipeline.queries import build_queries, homogeneous_lines, normalise_segments, select_segments, stack_queries
 
-from official_fixtures import ARCHS, CASES, load_case
+from tests.support.official_fixtures import ARCHS, CASES, load_case
 
 
 @pytest.fixture(scope="module", params=[(a, c) for a in ARCHS for c in CASES], ids=lambda p: f"{p[0]}.{p[1]}")

@@ -5,10 +5,12 @@ import json
 
 import numpy as np
 import pytest
-import torch
 
-import export
-from official_fixtures import ARCHS, CASES, key_spec, load_case, save_official_checkpoint
+pytest.importorskip("torch", reason="needs PyTorch: install the export extra, pip install -e '.[export,test]'")
+import torch  # noqa: E402
+
+import export  # noqa: E402
+from tests.support.official_fixtures import ARCHS, CASES, key_spec, load_case, save_official_checkpoint  # noqa: E402
 
 TOL = 1e-4
 
