@@ -10,7 +10,7 @@ import numpy as np
 
 from runtime.archs import ARCHS, aux_name, get_arch  # noqa: F401 - ARCHS: the archs the fixtures cover
 
-FIXTURES = Path(__file__).resolve().parent / "fixtures" / "official"  # a copy of ../shared/fixtures/official
+FIXTURES = Path(__file__).resolve().parents[1] / "fixtures" / "official"  # a copy of ../shared/fixtures/official
 CASES = ("street", "mosaic")
 
 
