@@ -21,7 +21,6 @@ import statistics  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Callable  # noqa: E402
-from pathlib import Path  # noqa: E402
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
@@ -30,6 +29,7 @@ from skimage import data  # noqa: E402
 
 
 from custom_ops.build import LSD_DIR, build_library  # noqa: E402
+from custom_ops.paths import BUILD_COMMAND  # noqa: E402
 from runtime import constants as C  # noqa: E402
 from custom_ops import lsd as lsd_native  # noqa: E402
 
@@ -81,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     build_library("lsd", sorted(LSD_DIR.glob("*.cc")), ort_headers=False)
     if not lsd_native.available():
-        print("error: the native LSD library did not load; run `python -m custom_ops.build`", file=sys.stderr)
+        print(f"error: the native LSD library did not load; run `{BUILD_COMMAND}`", file=sys.stderr)
         return 1
 
     print(f"LSD at scale {C.LSD_SCALE}, one thread, median of {args.repeats} calls per detector")

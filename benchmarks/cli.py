@@ -12,6 +12,7 @@ from pathlib import Path
 
 from runtime.archs import ARCHS
 from runtime.constants import DEFAULT_OPSET
+from runtime.cli.common import error_exit
 from runtime.errors import SofiEdgeError
 
 from benchmarks import PARTS
@@ -75,8 +76,7 @@ def run(args: argparse.Namespace) -> int:
         results = suite.run_suite(opts, log)
         paths = report.write_outputs(results, Path(args.out))
     except SofiEdgeError as exc:
-        print(f"sofi-edge bench: error: {exc}", file=sys.stderr)
-        return 2
+        return error_exit("sofi-edge bench", exc)
     print(report.markdown(results))
     print("wrote " + ", ".join(str(p) for p in paths.values()))
     return 0

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-CACHE_ENV = "SOFI_EDGE_CACHE"          # the same root custom_ops uses for build/ and headers/
+from custom_ops.paths import CACHE_ENV      # the same root custom_ops uses for build/ and headers/
 
 
 @dataclass(frozen=True)

@@ -13,14 +13,17 @@ import logging
 import os
 from collections.abc import Iterator
 from contextlib import contextmanager
-from importlib import metadata as importlib_metadata
 from pathlib import Path
 
 from runtime.constants import DEFAULT_OPSET
 from runtime.errors import SofiEdgeError
+from runtime.provenance import file_sha256, package_version
 
 REPO = Path(__file__).resolve().parents[1]
-_SOURCES = ("export", "runtime/metadata.py", "runtime/constants.py")
+# What an export depends on besides its weights: the exporter and models, and the runtime-side
+# declarations they read (architecture specs, constants, metadata schema, the custom op's names).
+_SOURCES = ("export", "runtime/archs.py", "runtime/constants.py", "runtime/pipeline/metadata.py",
+            "custom_ops/msda/constants.py")
 NEEDS_TORCH = ("no cached export of {what} in {folder}, and exporting one needs PyTorch and onnx: install "
                "the export extra (pip install 'sofi-edge[export]'), or run the benchmark once where they are "
                "installed and copy the cache folder (--cache).")
@@ -30,16 +33,9 @@ class BenchError(SofiEdgeError):
     """A benchmark could not be prepared (model missing, export impossible)."""
 
 
-def _version() -> str:
-    try:
-        return importlib_metadata.version("sofi-edge")
-    except importlib_metadata.PackageNotFoundError:
-        return "0+unknown"
-
-
 def source_digest() -> str:
     """sha256 over the sofi-edge version and the exporter's Python sources (12 hex digits)."""
-    h = hashlib.sha256(_version().encode())
+    h = hashlib.sha256(package_version().encode())
     for item in _SOURCES:
         path = REPO / item
         files = sorted(path.rglob("*.py")) if path.is_dir() else [path]
@@ -50,17 +46,9 @@ def source_digest() -> str:
     return h.hexdigest()[:12]
 
 
-def _file_digest(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()[:12]
-
-
 def weights_tag(checkpoint: str | Path | None) -> str:
     """``random`` or the checkpoint's short sha256."""
-    return "random" if checkpoint is None else "ckpt" + _file_digest(Path(checkpoint))
+    return "random" if checkpoint is None else "ckpt" + file_sha256(checkpoint)[:12]
 
 
 @contextmanager

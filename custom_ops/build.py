@@ -24,7 +24,7 @@ from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 
-from custom_ops.paths import PACKAGE_DIR, build_dir, library_file
+from custom_ops.paths import BUILD_COMMAND, PACKAGE_DIR, build_dir, library_file
 from custom_ops.errors import CustomOpBuildError
 from custom_ops.msda.constants import DOMAIN as MSDA_DOMAIN, OP as MSDA_OP
 
@@ -120,7 +120,7 @@ def _run_compiler(cmd: list[str], what: str) -> None:
         raise CustomOpBuildError(
             f"building {what} failed (exit {proc.returncode}):\n  {' '.join(cmd)}\n"
             f"{(proc.stderr or proc.stdout).strip()[-4000:]}\n"
-            f"Fix the compile error above, or check the compiler and headers, then rerun `python -m custom_ops.build`")
+            f"Fix the compile error above, or check the compiler and headers, then rerun `{BUILD_COMMAND}`")
 
 
 def build_library(name: str, sources: list[Path], *, ort_headers: bool, extra_flags: Sequence[str] = (),
@@ -251,7 +251,7 @@ def build_all(out_dir: Path | None = None, cuda: bool | None = None,
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m custom_ops.build", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog=BUILD_COMMAND, description=__doc__.splitlines()[0])
     parser.add_argument("names", nargs="*", help=f"libraries to build (default: all of {', '.join(available_libraries())})")
     parser.add_argument("--cuda", choices=("auto", "on", "off"), default="auto",
                         help="build the CUDA kernels (auto: where nvcc and a CUDA onnxruntime are present)")

@@ -12,7 +12,6 @@ would need full unpickling, which can run code from the file: that requires ``tr
 from __future__ import annotations
 
 import argparse
-import hashlib
 import pickle
 from pathlib import Path
 
@@ -22,6 +21,7 @@ from torch import nn
 
 from runtime.archs import ARCH_SPECS, guess_arch
 from runtime.errors import SofiEdgeError
+from runtime.provenance import file_sha256  # noqa: F401 - re-exported: onnx_export and callers use it here
 
 STATE_DICT_KEYS = ("model", "state_dict", "model_state_dict")
 IGNORED_SUFFIXES = ("total_ops", "total_params")     # thop leftovers the official loader drops too
@@ -30,14 +30,6 @@ NPZ_ARCH_KEY = "__sofi_edge_arch__"
 
 class CheckpointError(SofiEdgeError):
     """A checkpoint cannot be read or does not fit the model."""
-
-
-def file_sha256(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def _data_only_globals() -> list:

@@ -2,9 +2,9 @@
 from __future__ import annotations
 
 import argparse
-import sys
 
 from export.cli_export import import_export
+from runtime.cli.common import error_exit
 from runtime.errors import SofiEdgeError
 
 
@@ -23,7 +23,6 @@ def run(args: argparse.Namespace) -> int:
         export = import_export("convert")
         path = export.convert_checkpoint(args.checkpoint, args.out, trust_pickle=args.trust_checkpoint)
     except SofiEdgeError as exc:
-        print(f"sofi-edge convert: error: {exc}", file=sys.stderr)
-        return 2
+        return error_exit("sofi-edge convert", exc)
     print(f"wrote {path}")
     return 0

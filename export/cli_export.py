@@ -2,10 +2,10 @@
 from __future__ import annotations
 
 import argparse
-import sys
 
 from runtime.archs import ARCHS
 from runtime.constants import DEFAULT_OPSET
+from runtime.cli.common import error_exit
 from runtime.errors import SofiEdgeError
 
 NEEDS_TORCH = ("sofi-edge {cmd} needs PyTorch and onnx: install the export extra, "
@@ -53,8 +53,7 @@ def run(args: argparse.Namespace) -> int:
             opset=args.opset, aux=args.aux, batch=args.batch, verify=args.verify,
             trust_pickle=args.trust_checkpoint)
     except SofiEdgeError as exc:
-        print(f"sofi-edge export: error: {exc}", file=sys.stderr)
-        return 2
+        return error_exit("sofi-edge export", exc)
     size_mb = result.path.stat().st_size / 2**20
     check = "not verified" if result.max_abs_diff is None else f"verified, max abs diff {result.max_abs_diff:.2e}"
     weights = "RANDOM weights" if result.spec.random_weights else f"checkpoint sha256 {result.spec.checkpoint_sha256[:12]}"

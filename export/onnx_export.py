@@ -7,7 +7,6 @@ import os
 import time
 import warnings
 from dataclasses import dataclass
-from importlib import metadata as importlib_metadata
 from pathlib import Path
 
 import numpy as np
@@ -21,9 +20,10 @@ from runtime.errors import SofiEdgeError
 from runtime.archs import ArchSpec, get_arch
 from runtime.pipeline.metadata import ModelSpec
 from runtime.pipeline.session import open_session
+from runtime.provenance import file_sha256, package_version
 
 from .build import build_model
-from .checkpoint import file_sha256, load_checkpoint
+from .checkpoint import load_checkpoint
 from .models.msda import CORES, MSDeformAttn
 from .sample_input import sample_inputs
 
@@ -76,13 +76,6 @@ def _quiet_exporter():
     finally:
         for lg, level in zip(loggers, levels):
             lg.setLevel(level)
-
-
-def _package_version() -> str:
-    try:
-        return importlib_metadata.version("sofi-edge")
-    except importlib_metadata.PackageNotFoundError:
-        return "0+unknown"
 
 
 def _check_args(arch: str, checkpoint, random_init: bool, msda: str, opset: int, out: Path) -> ArchSpec:
@@ -148,7 +141,7 @@ def export_onnx(arch: str, out_path: str | Path, *, checkpoint: str | Path | Non
     spec = ModelSpec(
         arch=arch, inputs=cfg.input_names, outputs=tuple(names), input_size=INPUT_SIZE,
         mean=IMAGENET_MEAN, std=IMAGENET_STD, num_lines=NUM_LINES,
-        msda=msda if cfg.has_msda else "none", opset=opset, exporter_version=_package_version(),
+        msda=msda if cfg.has_msda else "none", opset=opset, exporter_version=package_version(),
         checkpoint_sha256=file_sha256(checkpoint) if checkpoint is not None else "",
         random_weights=checkpoint is None, aux_layers=cfg.num_aux if aux else 0,
         output_semantics=cfg.semantics)

@@ -14,6 +14,7 @@ import numpy as np
 
 from custom_ops.errors import CustomOpLibraryError, LineDetectorError
 from custom_ops.lsd import defaults as C
+from custom_ops.paths import BUILD_COMMAND
 
 _LIB_NAME = "lsd"
 _ERR_INVALID, _ERR_MEMORY, _ERR_TOO_LARGE = 1, 2, 3
@@ -82,7 +83,7 @@ def detect(gray: np.ndarray, *, scale: float = C.LSD_SCALE, sigma_scale: float =
     """
     lib = _library()
     if lib is None:
-        raise LineDetectorError("the native LSD library is not built; build it with `python -m custom_ops.build` "
+        raise LineDetectorError(f"the native LSD library is not built; build it with `{BUILD_COMMAND}` "
                                 "(needs a C++17 compiler), or use another line-detector backend")
     image = _as_image(gray)
     if not 0 < int(n_bins) < 2**31:

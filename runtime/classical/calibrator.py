@@ -37,9 +37,10 @@ from pathlib import Path
 import numpy as np
 
 from runtime import constants as C
-from runtime.pipeline.calibration import Calibration, check_batch_args
+from runtime.geometry import focal_from_fov, fov_from_focal, intrinsics, pixel_points
+from runtime.pipeline.calibration import Calibration, per_image
 from runtime.pipeline.decode import decode_outputs
-from runtime.errors import NoVanishingPointsError, SofiEdgeError
+from runtime.errors import InvalidOptionError, NoVanishingPointsError, SofiEdgeError
 from runtime.pipeline.image import load_bgr
 from runtime.pipeline.lines import detect_segments, filter_segments, resolve_backend
 from runtime.classical.vanishing import ManhattanFit, VPParams, fit_manhattan, vps_of
@@ -97,19 +98,13 @@ def _long_segments(segments: np.ndarray) -> np.ndarray:
 
 def _pixel_vps(directions: np.ndarray, focal_px: float, width: int, height: int) -> np.ndarray:
     """Camera-frame directions ``[3, 3]`` → pixel VPs ``[3, 3]``: ``(x, y, 1)``, or ``(dx, dy, 0)`` at infinity."""
-    K = np.array([[focal_px, 0.0, width / 2], [0.0, focal_px, height / 2], [0.0, 0.0, 1.0]])
-    vp = directions @ K.T
-    finite = np.abs(vp[:, 2]) > 1e-12 * np.linalg.norm(vp, axis=1)
-    scale = np.where(finite, vp[:, 2], np.linalg.norm(vp[:, :2], axis=1))
-    out = vp / scale[:, None]
-    out[~finite, 2] = 0.0
-    return out
+    return pixel_points(directions @ intrinsics(focal_px, width, height).T)
 
 
 def _camera(up: np.ndarray, focal_n: float, width: int, height: int) -> Calibration:
     """The ``Calibration`` of an up vector and normalised focal, through ``decode_outputs``."""
     outputs = {"pred_zvp": np.array([up[0], up[1], up[2] / focal_n]),
-               "pred_fovy": np.array([2 * math.atan(1 / focal_n)]),      # across min(W, H): the "crop" reference
+               "pred_fovy": np.array([fov_from_focal(focal_n, 2)]),     # across min(W, H): the "crop" reference
                "pred_hl": np.array([up[0], up[1], focal_n * up[2]])}
     return decode_outputs(ARCH, outputs, width, height, protocol="crop", semantics=_SEMANTICS)
 
@@ -152,7 +147,7 @@ class ClassicalCalibrator:
 
     def __init__(self, lines: str = "auto", *, params: VPParams | None = None, on_unreliable: str = "flag") -> None:
         if on_unreliable not in ON_UNRELIABLE:
-            raise ValueError(f"unknown on_unreliable {on_unreliable!r}; choose one of {ON_UNRELIABLE}.")
+            raise InvalidOptionError(f"unknown on_unreliable {on_unreliable!r}; choose one of {ON_UNRELIABLE}.")
         self.lines_backend = resolve_backend(lines)
         self.params = params or VPParams()
         self.on_unreliable = on_unreliable
@@ -174,16 +169,7 @@ class ClassicalCalibrator:
 
         ``errors="return"``: a failed input's slot holds its SofiEdgeError and the others go on.
         """
-        check_batch_args(images, segments, errors)
-        results: list = []
-        for i, img in enumerate(images):
-            try:
-                results.append(self.calibrate(img, None if segments is None else segments[i]))
-            except SofiEdgeError as exc:
-                if errors == "raise":
-                    raise
-                results.append(exc)
-        return results
+        return per_image(images, segments, errors, self.calibrate)
 
     def _from_fit(self, fit: ManhattanFit | None, segs: np.ndarray, w: int, h: int, backend: str | None,
                   where: str) -> ClassicalCalibration:
@@ -200,7 +186,7 @@ class ClassicalCalibrator:
                     f"{UNRELIABLE} in the {w}x{h} image{where}: {why}; the classical calibrator needs straight "
                     "edges in two or three orthogonal directions (buildings, rooms, furniture): use a photo with "
                     "such structure, or a network model (--model MODEL.onnx).")
-            up, focal_n = _prior_up(fit), 1 / math.tan(math.radians(self.params.prior_fov_deg) / 2)
+            up, focal_n = _prior_up(fit), focal_from_fov(math.radians(self.params.prior_fov_deg), 2)
             status = f"{UNRELIABLE}: {why}"
         base = _camera(up, focal_n, w, h)
         values = {f.name: getattr(base, f.name) for f in fields(Calibration)}

@@ -11,6 +11,7 @@ from typing import Iterator
 import cv2
 import numpy as np
 
+from runtime.cli.common import Progress, add_lines_flags, add_progress_flag, add_session_flags, error_exit
 from runtime.errors import ImageReadError, SofiEdgeError
 
 IMAGE_EXTS = frozenset({".jpg", ".jpeg", ".jpe", ".png", ".bmp", ".tif", ".tiff", ".webp", ".jp2",
@@ -74,28 +75,6 @@ def frames(source: Source, every: int) -> Iterator[tuple[int | None, np.ndarray 
         cap.release()
 
 
-class Progress:
-    """A one-line progress bar on stderr, cleared before anything else is printed."""
-
-    def __init__(self, total: int, enabled: bool) -> None:
-        self.total, self.done, self.enabled, self.label = total, 0, enabled and total > 0, ""
-
-    def clear(self) -> None:
-        if self.enabled:
-            sys.stderr.write("\r\033[K")
-
-    def draw(self) -> None:
-        if self.enabled:
-            width = 30
-            filled = int(width * self.done / self.total)
-            sys.stderr.write(f"\r[{'#' * filled}{'.' * (width - filled)}] {self.done}/{self.total} {self.label[-40:]}")
-            sys.stderr.flush()
-
-    def step(self, label: str) -> None:
-        self.done, self.label = min(self.done + 1, self.total), label
-        self.draw()
-
-
 def _row(name: str, d: dict) -> str:
     lines = d["lines"]
     return (f"{d['pitch']:+8.2f} {d['roll']:+8.2f} {d['vfov']:7.2f} {d['hfov']:7.2f} {d['focal_px']:9.1f} "
@@ -133,8 +112,7 @@ def run(args: argparse.Namespace) -> int:
 
     prog = "sofi-edge calibrate"
     if args.every < 1:
-        print(f"{prog}: error: --every must be >= 1", file=sys.stderr)
-        return 2
+        return error_exit(prog, "--every must be >= 1")
     try:
         if args.model in (None, "classical"):
             from runtime.classical.calibrator import ClassicalCalibrator
@@ -144,8 +122,7 @@ def run(args: argparse.Namespace) -> int:
             calibrator = Calibrator(args.model, args.provider, args.threads, protocol=args.protocol,
                                     selection=args.selection, seed=args.seed, lines=args.lines)
     except SofiEdgeError as exc:
-        print(f"{prog}: error: {exc}", file=sys.stderr)
-        return 2
+        return error_exit(prog, exc)
     sources, bad = expand_inputs(args.paths)
     for path, why in bad:
         print(f"{prog}: {path}: {why}; skipped", file=sys.stderr)
@@ -199,9 +176,6 @@ def run(args: argparse.Namespace) -> int:
 
 def register(subparsers) -> None:
     from runtime.pipeline.image import PROTOCOLS
-    from runtime.pipeline.lines import BACKENDS
-    from runtime.pipeline.queries import SELECTIONS
-    from runtime.pipeline.session import PROVIDER_CHOICES
 
     p = subparsers.add_parser(
         "calibrate", help="estimate pitch, roll, FoV and horizon of images and videos",
@@ -214,16 +188,10 @@ def register(subparsers) -> None:
     p.add_argument("--json", action="store_true", help="one JSON object per image on stdout (else a table)")
     p.add_argument("--include-lines", action="store_true", help="with --json: every segment with class and score")
     p.add_argument("--draw", metavar="OUT_DIR", help="write images annotated with horizon, zenith and lines")
-    p.add_argument("--threads", type=int, metavar="N", help="onnxruntime intra-op threads")
-    p.add_argument("--provider", choices=PROVIDER_CHOICES, default="auto",
-                   help="auto: CUDA when onnxruntime-gpu sees a GPU, else CPU")
+    add_session_flags(p)
     p.add_argument("--every", type=int, default=1, metavar="K", help="videos: use every K-th frame (default 1)")
     p.add_argument("--protocol", choices=PROTOCOLS, default="crop",
                    help="crop: centre square for the network (official HLW protocol, default); resize: stretch")
-    p.add_argument("--lines", choices=("auto",) + BACKENDS, default="auto", help="line-detector backend")
-    p.add_argument("--selection", choices=SELECTIONS, default="longest",
-                   help="longest: the 512 longest segments (default); official: 512 drawn by length from --seed")
-    p.add_argument("--seed", type=int, default=0, help="seed of --selection official")
-    p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
-                   help="progress bar on stderr (default: when stderr is a terminal and there are many inputs)")
+    add_lines_flags(p)
+    add_progress_flag(p, "when stderr is a terminal and there are many inputs")
     p.set_defaults(func=run)

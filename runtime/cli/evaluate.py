@@ -5,6 +5,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from runtime.cli.common import Progress, add_lines_flags, add_progress_flag, add_session_flags, error_exit
 from runtime.errors import SofiEdgeError
 
 
@@ -22,7 +23,6 @@ def _print_summary(summary: dict, paths: dict) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from runtime.cli.calibrate import Progress
     from runtime.evaluation.datasets import read_dataset
     from runtime.evaluation.evaluate import DEFAULT_PROTOCOL, evaluate, load_predictor, summarize, write_outputs
 
@@ -37,8 +37,7 @@ def run(args: argparse.Namespace) -> int:
             "selection": args.selection, "seed": args.seed}
         predictor = load_predictor(args.model, args.layer, lines=args.lines, **extra)
     except SofiEdgeError as exc:
-        print(f"{prog}: error: {exc}", file=sys.stderr)
-        return 2
+        return error_exit(prog, exc)
     show = args.progress if args.progress is not None else sys.stderr.isatty()
     progress = Progress(len(items), show)
     run_ = evaluate(items, predictor, official_lines=args.official_lines, progress=progress.step)
@@ -51,8 +50,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         paths = write_outputs(run_, summary, Path(args.out or f"eval-{args.dataset}"))
     except (SofiEdgeError, OSError) as exc:
-        print(f"{prog}: error: {exc}", file=sys.stderr)
-        return 2
+        return error_exit(prog, exc)
     for name, msg in run_.failures:
         print(f"{prog}: {name}: {msg}; skipped", file=sys.stderr)
     _print_summary(summary, paths)
@@ -63,9 +61,6 @@ def register(subparsers) -> None:
     from runtime.evaluation.datasets import DATASETS
     from runtime.evaluation.evaluate import LAYERS
     from runtime.pipeline.image import PROTOCOLS
-    from runtime.pipeline.lines import BACKENDS
-    from runtime.pipeline.queries import SELECTIONS
-    from runtime.pipeline.session import PROVIDER_CHOICES
 
     p = subparsers.add_parser(
         "eval", help="evaluate a model on GSV, HLW, Holicity or a synthetic set (official metrics)",
@@ -88,12 +83,7 @@ def register(subparsers) -> None:
     p.add_argument("--protocol", choices=PROTOCOLS, default=None,
                    help="network input: default resize for gsv/holicity (official), crop for hlw (official) "
                         "and synthetic")
-    p.add_argument("--lines", choices=("auto",) + BACKENDS, default="auto", help="LSD backend")
-    p.add_argument("--selection", choices=SELECTIONS, default="longest",
-                   help="longest: the 512 longest segments (default, deterministic); official: 512 drawn by length")
-    p.add_argument("--seed", type=int, default=0, help="seed of --selection official")
-    p.add_argument("--threads", type=int, metavar="N", help="onnxruntime intra-op threads")
-    p.add_argument("--provider", choices=PROVIDER_CHOICES, default="auto")
-    p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
-                   help="progress bar on stderr (default: when stderr is a terminal)")
+    add_lines_flags(p)
+    add_session_flags(p)
+    add_progress_flag(p)
     p.set_defaults(func=run)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from runtime.cli.common import error_exit
 from runtime.cli.registry import Command, commands, missing_requirements
 
 _INSTALL = "pip install 'sofi-edge[{extra}]'"
@@ -52,8 +53,7 @@ def _register_unavailable(sub: argparse._SubParsersAction, command: Command, exc
     p.add_argument("rest", nargs=argparse.REMAINDER)
 
     def unavailable(_args: argparse.Namespace) -> int:
-        print(f"sofi-edge {command.name}: error: this command is {why}", file=sys.stderr)
-        return 2
+        return error_exit(f"sofi-edge {command.name}", f"this command is {why}")
 
     p.set_defaults(func=unavailable)
 

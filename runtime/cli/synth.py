@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from runtime.cli.common import Progress, add_progress_flag, error_exit
 from runtime.errors import SofiEdgeError
 
 
@@ -19,13 +20,11 @@ def parse_size(text: str) -> tuple[int, int]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from runtime.cli.calibrate import Progress
     from runtime.evaluation.synth import write_dataset
 
     prog = "sofi-edge synth"
     if args.n < 1:
-        print(f"{prog}: error: --n must be >= 1", file=sys.stderr)
-        return 2
+        return error_exit(prog, "--n must be >= 1")
     width, height = args.size
     show = args.progress if args.progress is not None else sys.stderr.isatty()
     progress = Progress(args.n, show)
@@ -33,8 +32,7 @@ def run(args: argparse.Namespace) -> int:
         stats = write_dataset(args.out, args.n, args.seed, width, height, lines=args.lines, progress=progress.step)
     except (SofiEdgeError, OSError) as exc:
         progress.clear()
-        print(f"{prog}: error: {exc}", file=sys.stderr)
-        return 2
+        return error_exit(prog, exc)
     progress.clear()
     print(f"wrote {stats['n']} images ({width}x{height}) to {args.out} in {stats['seconds']:.1f} s "
           f"({stats['images_per_s']:.2f} images/s, LSD included); ground truth in {stats['csv']}")
@@ -55,6 +53,5 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (image i depends on S and i only)")
     p.add_argument("--size", type=parse_size, default=(640, 640), metavar="WxH", help="image size (default 640x640)")
     p.add_argument("--lines", choices=("auto",) + BACKENDS, default="auto", help="LSD backend for the line files")
-    p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
-                   help="progress bar on stderr (default: when stderr is a terminal)")
+    add_progress_flag(p)
     p.set_defaults(func=run)

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from runtime.evaluation import metrics as M
+from runtime.geometry import focal_from_fov
 from runtime.errors import DatasetError
 
 DATASETS: tuple[str, ...] = ("gsv", "hlw", "holicity", "synthetic")
@@ -61,7 +62,7 @@ class GroundTruth:
         up = M.gt_up_vector(self.pitch, self.roll)
         if self.fov is not None:
             fovy = np.radians(self.fov)
-            return up, float(1.0 / np.tan(fovy / 2)), float(fovy)
+            return up, focal_from_fov(float(fovy), 2), float(fovy)
         return up, M.normalised_focal(self.focal_px, width, height), M.gt_fovy(self.focal_px, height)
 
     def horizon_y(self, width: int, height: int) -> np.ndarray:

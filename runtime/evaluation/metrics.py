@@ -24,6 +24,8 @@ import math
 
 import numpy as np
 
+from runtime.geometry import fov_from_focal
+
 THRESHOLDS: tuple[float, ...] = (0.10, 0.15, 0.25)
 ERROR_COLUMNS: tuple[str, ...] = ("angle-err", "pitch-err", "roll-err", "fovy-err", "hl-err")
 _EPS_B = 1e-6            # the official clamp of the horizon's b coefficient
@@ -60,7 +62,7 @@ def gt_zvp(up: np.ndarray, f_n: float) -> np.ndarray:
 
 def gt_fovy(focal_px: float, height: int) -> float:
     """Vertical FoV (radians) of the full image height."""
-    return 2.0 * math.atan(height / (2.0 * focal_px))
+    return fov_from_focal(focal_px, height)
 
 
 # --------------------------------------------------------------------------- per-image errors

@@ -33,6 +33,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from runtime.geometry import focal_from_fov, fov_from_focal
+
 SUPERSAMPLE = 4          # rasterisation resolution factor
 FILL_SHIFT = 4           # fractional bits of the fillPoly coordinates
 ERODE_PX = 0.45          # hi-res px: cv2's plain fill grows a polygon by about ½ px; 0.45 measured unbiased
@@ -78,11 +80,11 @@ class SynthCamera:
 
     @property
     def focal_px(self) -> float:
-        return (self.width / 2) / math.tan(math.radians(self.hfov) / 2)
+        return focal_from_fov(math.radians(self.hfov), self.width)
 
     @property
     def vfov(self) -> float:
-        return math.degrees(2 * math.atan(self.height / (2 * self.focal_px)))
+        return math.degrees(fov_from_focal(self.focal_px, self.height))
 
     @property
     def K(self) -> np.ndarray:

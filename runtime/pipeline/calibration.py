@@ -23,11 +23,14 @@ Conventions (all angles in degrees):
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
 import numpy as np
+
+from runtime.errors import InvalidOptionError, SofiEdgeError
 
 CLASS_NAMES: tuple[str, ...] = ("other", "vertical", "horizontal")
 _COLORS = {0: (150, 150, 150), 1: (60, 200, 60), 2: (255, 140, 40)}   # BGR per class
@@ -112,6 +115,25 @@ class Calibration:
 def check_batch_args(images: list, segments: list | None, errors: str) -> None:
     """Shared argument checks of the calibrators' ``calibrate_batch``."""
     if segments is not None and len(segments) != len(images):
-        raise ValueError(f"{len(images)} images but {len(segments)} segment arrays.")
+        raise InvalidOptionError(f"{len(images)} images but {len(segments)} segment arrays; pass one (or None) "
+                                 "per image.")
     if errors not in ("raise", "return"):
-        raise ValueError(f"errors must be 'raise' or 'return', not {errors!r}.")
+        raise InvalidOptionError(f"errors must be 'raise' or 'return', not {errors!r}.")
+
+
+def per_image(images: list, segments: list | None, errors: str, work: Callable) -> list:
+    """``work(image, segments or None)`` for each image, in order: the calibrators' ``calibrate_batch`` loop.
+
+    ``errors="raise"`` stops at the first SofiEdgeError; ``"return"`` puts it in that image's
+    slot and goes on, so one bad input never loses the others' results.
+    """
+    check_batch_args(images, segments, errors)
+    results: list = []
+    for i, image in enumerate(images):
+        try:
+            results.append(work(image, None if segments is None else segments[i]))
+        except SofiEdgeError as exc:
+            if errors == "raise":
+                raise
+            results.append(exc)
+    return results

@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 
 from runtime.archs import IMAGE
-from runtime.pipeline.calibration import Calibration, check_batch_args
+from runtime.pipeline.calibration import Calibration, per_image
 from runtime.pipeline.decode import decode_outputs
-from runtime.errors import NoSegmentsError, SofiEdgeError
+from runtime.errors import InvalidOptionError, NoSegmentsError, SofiEdgeError
 from runtime.pipeline.image import PROTOCOLS, load_bgr, network_input
 from runtime.pipeline.lines import detect_segments, filter_segments, resolve_backend
 from runtime.pipeline.queries import SELECTIONS, LineQueries, build_queries, stack_queries
@@ -35,9 +35,9 @@ class Calibrator:
                  threads: int | None = None, *, protocol: str = "crop", selection: str = "longest",
                  seed: int | None = 0, lines: str = "auto", custom_ops: str | Path | None = "auto") -> None:
         if protocol not in PROTOCOLS:
-            raise ValueError(f"unknown image protocol {protocol!r}; choose one of {PROTOCOLS}.")
+            raise InvalidOptionError(f"unknown image protocol {protocol!r}; choose one of {PROTOCOLS}.")
         if selection not in SELECTIONS:
-            raise ValueError(f"unknown segment selection {selection!r}; choose one of {SELECTIONS}.")
+            raise InvalidOptionError(f"unknown segment selection {selection!r}; choose one of {SELECTIONS}.")
         self.model: LoadedModel = open_model(model_path, providers, threads, custom_ops)
         self.spec = self.model.spec
         self.protocol, self.selection, self.seed = protocol, selection, seed
@@ -91,15 +91,7 @@ class Calibrator:
         ``errors="return"`` keeps going past a bad input (unreadable file, no segments): its
         slot holds the SofiEdgeError that says why, and the other images are still calibrated.
         """
-        check_batch_args(images, segments, errors)
-        prepared: list = []
-        for i, img in enumerate(images):
-            try:
-                prepared.append(self._prepare(img, None if segments is None else segments[i]))
-            except SofiEdgeError as exc:
-                if errors == "raise":
-                    raise
-                prepared.append(exc)
+        prepared = per_image(images, segments, errors, self._prepare)
         good = [p for p in prepared if not isinstance(p, SofiEdgeError)]
         if not good:
             return prepared

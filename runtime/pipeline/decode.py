@@ -35,6 +35,7 @@ import numpy as np
 from runtime.archs import (FOVY, HL, OUTPUT_SEMANTICS, SCORE_CLASS_LINES, VERTICAL_HORIZONTAL_LINES, ZVP, aux_name,
                            line_logits_kind)
 from runtime.errors import InvalidOptionError, ModelOutputError, UnknownArchError
+from runtime.geometry import focal_from_fov, fov_from_focal, intrinsics, pixel_points
 from runtime.pipeline.calibration import Calibration
 from runtime.pipeline.image import PROTOCOLS
 
@@ -71,14 +72,6 @@ def up_from_zvp(zvp: np.ndarray, f_n: float) -> np.ndarray:
     up = np.array([zvp[0], zvp[1], f_n * zvp[2]], dtype=np.float64)
     sign = -np.sign(up[1]) if up[1] != 0 else (1.0 if up[2] >= 0 else -1.0)
     return sign * up / max(np.linalg.norm(up), 1e-300)
-
-
-def _pixel_point(p: np.ndarray) -> np.ndarray:
-    """Homogeneous point scaled to ``(x, y, 1)``, or to a unit direction ``(dx, dy, 0)`` at infinity."""
-    if abs(p[2]) > 1e-12 * np.linalg.norm(p):
-        return p / p[2]
-    norm = np.linalg.norm(p[:2])
-    return np.array([p[0] / norm, p[1] / norm, 0.0]) if norm > 0 else np.full(3, np.nan)
 
 
 def horizon_to_pixels(hl: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -154,10 +147,10 @@ def decode_outputs(arch: str, outputs: dict, width: int, height: int, *, protoco
     hl = _pick(outputs, HL.name + suffix, index, (3,))
 
     fovy = min(max(fovy, _FOVY_MIN), math.pi - _FOVY_MIN)
-    focal = fov_reference_height(width, height, protocol) / 2 / math.tan(fovy / 2)
+    focal = focal_from_fov(fovy, fov_reference_height(width, height, protocol))
     up = up_from_zvp(zvp, focal / (min(width, height) / 2))
-    K = np.array([[focal, 0.0, width / 2], [0.0, focal, height / 2], [0.0, 0.0, 1.0]])
-    vp = _pixel_point(K @ up)
+    K = intrinsics(focal, width, height)
+    vp = pixel_points(K @ up)
     horizon = horizon_to_pixels(hl, width, height)
 
     segs = np.zeros((0, 4), np.float32) if segments is None else np.asarray(segments, np.float32).reshape(-1, 4)
@@ -168,8 +161,8 @@ def decode_outputs(arch: str, outputs: dict, width: int, height: int, *, protoco
         image_size=(int(width), int(height)), up=up,
         pitch=math.degrees(math.asin(float(np.clip(up[2], -1.0, 1.0)))),
         roll=math.degrees(math.atan2(up[0], -up[1])),
-        vfov=math.degrees(2 * math.atan(height / (2 * focal))),
-        hfov=math.degrees(2 * math.atan(width / (2 * focal))),
+        vfov=math.degrees(fov_from_focal(focal, height)),
+        hfov=math.degrees(fov_from_focal(focal, width)),
         focal_px=focal, K=K, zenith_vp=vp, horizon=horizon,
         horizon_points=horizon_border_points(horizon, width, height),
         segments=segs, line_class=cls, line_score=score,

@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from runtime import constants as C
-from runtime.errors import ImageReadError
+from runtime.errors import ImageReadError, InvalidOptionError
 
 PROTOCOLS: tuple[str, ...] = ("crop", "resize")
 
@@ -69,7 +69,7 @@ def network_input(bgr: np.ndarray, size: int = C.INPUT_SIZE, mean=C.IMAGENET_MEA
                   protocol: str = "crop") -> np.ndarray:
     """``[3, size, size]`` float32: RGB, /255, (x - mean)/std, after the protocol's crop and resize."""
     if protocol not in PROTOCOLS:
-        raise ValueError(f"unknown image protocol {protocol!r}; choose one of {PROTOCOLS}.")
+        raise InvalidOptionError(f"unknown image protocol {protocol!r}; choose one of {PROTOCOLS}.")
     src = center_crop(bgr) if protocol == "crop" else bgr
     # Resizing BGR and flipping afterwards equals the official resize of the RGB image (per-channel op).
     resized = cv2.resize(np.ascontiguousarray(src), (size, size), interpolation=cv2.INTER_LINEAR)

@@ -30,7 +30,8 @@ import cv2
 import numpy as np
 
 from runtime import constants as C
-from runtime.errors import ImageReadError, LineDetectorError
+from custom_ops.paths import BUILD_COMMAND
+from runtime.errors import ImageReadError, InvalidOptionError, LineDetectorError
 from runtime.pipeline.image import load_bgr, to_gray
 
 BACKENDS: tuple[str, ...] = ("native", "pylsd", "opencv")
@@ -69,7 +70,7 @@ def resolve_backend(backend: str = "auto") -> str:
     if backend not in BACKENDS:
         raise LineDetectorError(f"unknown line detector {backend!r}; choose auto or one of {BACKENDS}.")
     if backend not in available_backends():
-        fix = {"native": "build it with `python -m custom_ops.build`",
+        fix = {"native": f"build it with `{BUILD_COMMAND}`",
                "pylsd": "install pylsd-nova==1.2.1 (its bundled liblsd must load on this platform)"}[backend]
         raise LineDetectorError(f"line detector {backend!r} is not available here: {fix}, or use --lines opencv.")
     return backend
@@ -159,7 +160,7 @@ def lsd_native(gray: np.ndarray, scale: float = C.LSD_SCALE) -> np.ndarray:
     """The project's own LSD (``custom_ops.lsd``) → ``[N, 5]`` float64, original pixels."""
     module = _native_module()
     if module is None:
-        raise LineDetectorError("the native LSD is not built; run `python -m custom_ops.build`.")
+        raise LineDetectorError(f"the native LSD is not built; run `{BUILD_COMMAND}`.")
     return module.detect(np.asarray(gray, dtype=np.float64), scale=scale)
 
 
@@ -174,7 +175,7 @@ def filter_segments(raw: np.ndarray, min_length: float = C.MIN_LINE_LENGTH) -> n
     if raw.size == 0:
         return np.zeros((0, 4), np.float32)
     if raw.ndim != 2 or raw.shape[1] < 4:
-        raise ValueError(f"segments must be [N, 4] (x1, y1, x2, y2), got shape {raw.shape}.")
+        raise InvalidOptionError(f"segments must be [N, 4] (x1, y1, x2, y2), got shape {raw.shape}.")
     length = np.hypot(raw[:, 2] - raw[:, 0], raw[:, 3] - raw[:, 1])
     return raw[length > min_length, :4].astype(np.float32)
 

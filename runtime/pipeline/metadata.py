@@ -10,6 +10,7 @@ import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from custom_ops.paths import BUILD_COMMAND
 from runtime import constants as C
 from runtime.archs import ARCHS, OUTPUT_SEMANTICS  # noqa: F401 - OUTPUT_SEMANTICS: declared per arch there
 from runtime.errors import ModelMetadataError
@@ -90,6 +91,6 @@ def read_props_raw(path: Path) -> dict[str, str]:
     except ImportError as exc:  # pragma: no cover - runtime-only installs
         raise ModelMetadataError(
             f"cannot read metadata of {path} without loading it; install the custom-op library "
-            "(python -m custom_ops.build) or the onnx package.") from exc
+            f"({BUILD_COMMAND}) or the onnx package.") from exc
     model = onnx.load(str(path), load_external_data=False)
     return {p.key: p.value for p in model.metadata_props}

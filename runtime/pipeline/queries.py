@@ -13,6 +13,7 @@ import numpy as np
 
 from runtime import constants as C
 from runtime.archs import LINE_MASK, LINES, SEGS
+from runtime.errors import InvalidOptionError
 
 SELECTIONS: tuple[str, ...] = ("longest", "official")
 
@@ -45,7 +46,7 @@ def select_segments(segments: np.ndarray, num_lines: int = C.NUM_LINES, selectio
     """
     n = len(segments)
     if selection not in SELECTIONS:
-        raise ValueError(f"unknown segment selection {selection!r}; choose one of {SELECTIONS}.")
+        raise InvalidOptionError(f"unknown segment selection {selection!r}; choose one of {SELECTIONS}.")
     if num_lines > n:
         return np.arange(n, dtype=np.int64)
     length = segment_lengths(segments)

@@ -1,13 +1,11 @@
 """Line detection: the pylsd backend is pylsd-nova exactly; the opencv fallback's agreement is measured."""
 from __future__ import annotations
 
-from functools import lru_cache
 
 import cv2
 import numpy as np
 import pytest
 from pylsd import lsd
-from skimage import data
 
 from runtime import constants as C
 from runtime import detect_segments

@@ -1,8 +1,6 @@
 """Opening models: metadata, providers, threads, the custom-op library and clear errors."""
 from __future__ import annotations
 
-import sys
-from pathlib import Path
 
 import numpy as np
 import onnx

@@ -1,0 +1,67 @@
+"""What the ``sofi-edge`` commands share: the pipeline flags, the error exit, the progress bar.
+
+Every package's commands use these (``export`` and ``benchmarks`` too), so a flag
+means the same everywhere and every command fails the same way: one line
+``PROG: error: MESSAGE`` on stderr and exit status 2.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+EXIT_UNUSABLE = 2            # nothing could run (bad arguments, unusable model or data)
+
+
+def error_exit(prog: str, message: object) -> int:
+    """Print ``PROG: error: MESSAGE`` on stderr; returns the exit status for "nothing could run"."""
+    print(f"{prog}: error: {message}", file=sys.stderr)
+    return EXIT_UNUSABLE
+
+
+def add_session_flags(p: argparse.ArgumentParser) -> None:
+    """``--threads`` and ``--provider``: how the model's session runs."""
+    from runtime.pipeline.session import PROVIDER_CHOICES
+
+    p.add_argument("--threads", type=int, metavar="N", help="onnxruntime intra-op threads")
+    p.add_argument("--provider", choices=PROVIDER_CHOICES, default="auto",
+                   help="auto: CUDA when onnxruntime-gpu sees a GPU, else CPU")
+
+
+def add_lines_flags(p: argparse.ArgumentParser) -> None:
+    """``--lines``, ``--selection`` and ``--seed``: which segments the network gets."""
+    from runtime.pipeline.lines import BACKENDS
+    from runtime.pipeline.queries import SELECTIONS
+
+    p.add_argument("--lines", choices=("auto",) + BACKENDS, default="auto", help="line-detector (LSD) backend")
+    p.add_argument("--selection", choices=SELECTIONS, default="longest",
+                   help="longest: the 512 longest segments (default, deterministic); official: 512 drawn by "
+                        "length from --seed")
+    p.add_argument("--seed", type=int, default=0, help="seed of --selection official")
+
+
+def add_progress_flag(p: argparse.ArgumentParser, default: str = "when stderr is a terminal") -> None:
+    """``--progress/--no-progress``: a progress bar on stderr (``default`` says when it is on by default)."""
+    p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
+                   help=f"progress bar on stderr (default: {default})")
+
+
+class Progress:
+    """A one-line progress bar on stderr, cleared before anything else is printed."""
+
+    def __init__(self, total: int, enabled: bool) -> None:
+        self.total, self.done, self.enabled, self.label = total, 0, enabled and total > 0, ""
+
+    def clear(self) -> None:
+        if self.enabled:
+            sys.stderr.write("\r\033[K")
+
+    def draw(self) -> None:
+        if self.enabled:
+            width = 30
+            filled = int(width * self.done / self.total)
+            sys.stderr.write(f"\r[{'#' * filled}{'.' * (width - filled)}] {self.done}/{self.total} {self.label[-40:]}")
+            sys.stderr.flush()
+
+    def step(self, label: str) -> None:
+        self.done, self.label = min(self.done + 1, self.total), label
+        self.draw()
