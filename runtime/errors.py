@@ -9,7 +9,7 @@ from custom_ops.errors import CustomOpBuildError, CustomOpLibraryError, LineDete
 __all__ = ["SofiEdgeError", "CustomOpLibraryError", "CustomOpBuildError", "LineDetectorError", "ImageReadError",
            "NoSegmentsError", "ModelMetadataError", "ModelLoadError", "ProviderError", "NoVanishingPointsError",
            "DatasetError", "EvaluationError", "UnknownArchError", "ModelOutputError",
-           "InvalidOptionError"]
+           "InvalidOptionError", "MissingExtraError", "CollectionError"]
 
 
 class ImageReadError(SofiEdgeError):
@@ -57,3 +57,11 @@ class InvalidOptionError(SofiEdgeError, ValueError):
 
     Also a ``ValueError``, so code written against the earlier plain ``ValueError`` keeps working.
     """
+
+
+class MissingExtraError(SofiEdgeError):
+    """An optional part (e.g. Ray for ``calibrate --ray``) is not installed; the message names the extra."""
+
+
+class CollectionError(SofiEdgeError):
+    """A collection run cannot start or go on (bad output folder, cluster too small, inconsistent resume)."""

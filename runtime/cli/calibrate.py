@@ -4,75 +4,15 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
 
 import cv2
-import numpy as np
 
 from runtime.cli.common import Progress, add_lines_flags, add_progress_flag, add_session_flags, error_exit
 from runtime.errors import ImageReadError, SofiEdgeError
+from runtime.pipeline.sources import IMAGE_EXTS, VIDEO_EXTS, Source, expand_inputs, frames  # noqa: F401 - also read from here
 
-IMAGE_EXTS = frozenset({".jpg", ".jpeg", ".jpe", ".png", ".bmp", ".tif", ".tiff", ".webp", ".jp2",
-                        ".pgm", ".ppm", ".pbm", ".pnm"})
-VIDEO_EXTS = frozenset({".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv", ".flv"})
 PROGRESS_MIN_ITEMS = 10      # below this, a progress bar is noise
-
-
-@dataclass(frozen=True)
-class Source:
-    """One input: an image file, or a video of which every ``every``-th frame is used."""
-
-    path: Path
-    video: bool = False
-
-    def count(self, every: int) -> int:
-        if not self.video:
-            return 1
-        cap = cv2.VideoCapture(str(self.path))
-        frames = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) if cap.isOpened() else 0
-        cap.release()
-        return max(1, -(-frames // every))
-
-
-def expand_inputs(paths: list[str]) -> tuple[list[Source], list[tuple[str, str]]]:
-    """Sources from files and folders (recursively, image types only), and ``(path, why)`` for bad paths."""
-    sources, bad = [], []
-    for raw in paths:
-        path = Path(raw)
-        if path.is_dir():
-            found = sorted(p for p in path.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_EXTS)
-            if not found:
-                bad.append((raw, f"folder has no image files ({', '.join(sorted(IMAGE_EXTS))})"))
-            sources.extend(Source(p) for p in found)
-        elif path.is_file():
-            sources.append(Source(path, video=path.suffix.lower() in VIDEO_EXTS))
-        else:
-            bad.append((raw, "no such file or folder"))
-    return sources, bad
-
-
-def frames(source: Source, every: int) -> Iterator[tuple[int | None, np.ndarray | Path]]:
-    """``(frame index or None, image or path)`` items of a source."""
-    if not source.video:
-        yield None, source.path
-        return
-    cap = cv2.VideoCapture(str(source.path))
-    if not cap.isOpened():
-        raise ImageReadError(f"{source.path}: OpenCV cannot open this video; check the file or convert it to MP4.")
-    try:
-        index = 0
-        while cap.grab():
-            if index % every == 0:
-                ok, frame = cap.retrieve()
-                if ok:
-                    yield index, frame
-            index += 1
-        if index == 0:
-            raise ImageReadError(f"{source.path}: the video has no decodable frame.")
-    finally:
-        cap.release()
 
 
 def _row(name: str, d: dict) -> str:
@@ -111,6 +51,9 @@ def run(args: argparse.Namespace) -> int:
     from runtime.pipeline.image import load_bgr
 
     prog = "sofi-edge calibrate"
+    from runtime.cli import calibrate_ray
+    if calibrate_ray.wants_ray(args):
+        return calibrate_ray.run(args)
     if args.every < 1:
         return error_exit(prog, "--every must be >= 1")
     try:
@@ -194,4 +137,6 @@ def register(subparsers) -> None:
                    help="crop: centre square for the network (official HLW protocol, default); resize: stretch")
     add_lines_flags(p)
     add_progress_flag(p, "when stderr is a terminal and there are many inputs")
+    from runtime.cli.calibrate_ray import add_arguments as add_ray_arguments
+    add_ray_arguments(p)
     p.set_defaults(func=run)
