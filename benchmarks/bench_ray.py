@@ -18,7 +18,7 @@ Arrow rows, the driver's writer. In local mode nothing crosses a network; the by
 that would (the path in, the row out) are printed. On a shared machine the load is printed
 too: read ratios, not absolute figures.
 
-    python benchmarks/bench_ray.py [--n 96] [--size 640x480] [--model M.onnx] [--json out.json]
+    python -m benchmarks.bench_ray [--n 96] [--size 640x480] [--model M.onnx] [--json out.json]
 """
 from __future__ import annotations
 
