@@ -29,7 +29,6 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import argparse  # noqa: E402
 import json  # noqa: E402
-import platform  # noqa: E402
 import shutil  # noqa: E402
 import statistics  # noqa: E402
 import subprocess  # noqa: E402
@@ -42,20 +41,11 @@ import cv2  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
+from benchmarks.common import cpu_model  # noqa: E402
 from runtime.collection.ray_calibrate import calibrate_dataset, source_tree_env  # noqa: E402
 from runtime.evaluation.synth import JPEG_QUALITY, sample  # noqa: E402
 from runtime.pipeline.image import load_bgr  # noqa: E402
 from runtime.pipeline.lines import detect_segments, resolve_backend  # noqa: E402
-
-
-def cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def load() -> str:
@@ -145,7 +135,7 @@ def main() -> int:
 
     work = Path(tempfile.mkdtemp(prefix="bench_ray_"))
     try:
-        print(f"CPU: {cpu_name()} ({os.cpu_count()} cores); load average at start {load()}")
+        print(f"CPU: {cpu_model()} ({os.cpu_count()} cores); load average at start {load()}")
         paths = make_images(work / "images", args.n, width, height)
         model = args.model
         if model is None and "model" in args.only:
@@ -162,7 +152,7 @@ def main() -> int:
         t0 = time.perf_counter()
         time_ray(warm, None, 2, work / "warm.parquet", args.batch_size)     # worker processes start, imports
         print(f"first Ray Data execution of the session (4 images, discarded): {time.perf_counter() - t0:.1f} s\n")
-        results = {"cpu": cpu_name(), "ray_init_s": init_s, "n": args.n, "size": args.size, "runs": {}}
+        results = {"cpu": cpu_model(), "ray_init_s": init_s, "n": args.n, "size": args.size, "runs": {}}
         for kind in args.only:
             m = None if kind == "classical" else model
             n = args.n if kind == "classical" else (args.model_n or args.n)
