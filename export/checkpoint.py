@@ -12,7 +12,6 @@ would need full unpickling, which can run code from the file: that requires ``tr
 from __future__ import annotations
 
 import argparse
-import hashlib
 import pickle
 from pathlib import Path
 
@@ -20,9 +19,9 @@ import numpy as np
 import torch
 from torch import nn
 
+from runtime.archs import ARCH_SPECS, guess_arch
 from runtime.errors import SofiEdgeError
-
-from .archs import ARCH_CONFIGS
+from runtime.provenance import file_sha256  # noqa: F401 - re-exported: onnx_export and callers use it here
 
 STATE_DICT_KEYS = ("model", "state_dict", "model_state_dict")
 IGNORED_SUFFIXES = ("total_ops", "total_params")     # thop leftovers the official loader drops too
@@ -31,14 +30,6 @@ NPZ_ARCH_KEY = "__sofi_edge_arch__"
 
 class CheckpointError(SofiEdgeError):
     """A checkpoint cannot be read or does not fit the model."""
-
-
-def file_sha256(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def _data_only_globals() -> list:
@@ -125,18 +116,6 @@ def _normalise(sd: dict) -> dict[str, torch.Tensor]:
     return out
 
 
-def guess_arch(keys) -> str | None:
-    """Which official architecture a set of state-dict keys belongs to, if any."""
-    keys = set(keys)
-    if any(k.startswith("ctrlc.transformer.") for k in keys):
-        return "mscc"
-    if "transformer.level_embed" in keys or any(k.startswith("line_class_embed.") for k in keys):
-        return "sofi"
-    if "input_line_proj.weight" in keys and "transformer.decoder.norm.weight" in keys:
-        return "ctrlc"
-    return None
-
-
 def _fill_aliases(model: nn.Module, sd: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """Complete keys that name one shared tensor (MSCC's two backbone prefixes) from whichever is present."""
     groups: dict[int, list[str]] = {}
@@ -173,11 +152,13 @@ def load_state_dict_into(model: nn.Module, sd: dict[str, torch.Tensor], source: 
              if k in sd and sd[k].shape != v.shape]
     if missing or unexpected or wrong:
         looks = guess_arch(sd)
-        want = ARCH_CONFIGS[arch].display if arch else type(model).__name__
+        want = ARCH_SPECS[arch].display if arch else type(model).__name__
         if looks and looks != arch:
-            head = f"{source}: this checkpoint is {ARCH_CONFIGS[looks].display}, not {want}; use --arch {looks}."
+            head = f"{source}: this checkpoint is {ARCH_SPECS[looks].display}, not {want}; use --arch {looks}."
         elif looks is None:
-            head = f"{source}: this checkpoint is not SOFI, CTRL-C or MSCC (its keys match none of them)."
+            names = [s.display for s in ARCH_SPECS.values()]
+            head = (f"{source}: this checkpoint is not {', '.join(names[:-1])} or {names[-1]} "
+                    "(its keys match none of them).")
         else:
             head = f"{source}: the checkpoint does not fit {want}."
         parts = [head]

@@ -11,8 +11,8 @@ from runtime.classical.horizon import HorizonParams, _consensus, fit_horizon, po
 from runtime.classical.vanishing import VPParams, fit_manhattan, segment_geometry
 from runtime.evaluation import metrics
 
-from runtime_models import csv_up
-from test_classical import BLANK, manhattan_frame, project_segments, random_segments
+from tests.support.runtime_models import csv_up
+from tests.support.manhattan import BLANK, manhattan_frame, project_segments, random_segments
 
 
 def atlanta_frame(pitch: float, roll_csv: float, azimuths: tuple[float, ...]) -> np.ndarray:

@@ -13,8 +13,6 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 import pytest
-import torch
-import torch.nn.functional as F
 
 from custom_ops import msda as custom_ops
 from custom_ops.build import build_library, build_msda, nvcc_path
@@ -22,9 +20,10 @@ from custom_ops.msda.graphs import level_table, msda_model
 from custom_ops.headers import REQUIRED_HEADERS, debian_archive, fetch_debian_headers, ort_include_dir
 from custom_ops.msda.reference import ms_deform_attn
 from runtime.errors import CustomOpBuildError, CustomOpLibraryError
+from runtime.pipeline.session import open_session
+from tests.support import REPO
 
 TOL = 1e-5
-REPO = Path(__file__).resolve().parents[1]
 
 # name: (N, Lq, M, D, level shapes, P). Covers several levels, non-square
 # levels, Lq != S, batch > 1, and D on both the specialised (16/32/64) and the
@@ -83,6 +82,8 @@ def run_op(inputs: dict, threads: int = 1, baked_shapes: list[tuple[int, int]] |
 
 def torch_grid_sample_msda(inputs: dict) -> np.ndarray:
     """The pure-PyTorch formulation (per-level F.grid_sample, zeros, align_corners=False)."""
+    torch = pytest.importorskip("torch", reason="compares with PyTorch's grid_sample: pip install -e '.[export,test]'")
+    F = torch.nn.functional
     value = torch.from_numpy(inputs["value"])
     grids = 2 * torch.from_numpy(inputs["sampling_locations"]) - 1
     attn = torch.from_numpy(inputs["attention_weights"])
@@ -189,10 +190,10 @@ def test_missing_library_error_names_build_command(msda_library, tmp_path, monke
     monkeypatch.setenv("SOFI_EDGE_CACHE", str(tmp_path))      # an empty cache: nothing built there
     with pytest.raises(CustomOpLibraryError, match=r"python -m custom_ops\.build"):
         custom_ops.library_path()
-    with pytest.raises(CustomOpLibraryError, match=r"uses sofi_edge::MSDeformAttn.*python -m custom_ops\.build"):
-        custom_ops.inference_session(msda_model(2, 4, 1, 1))
+    with pytest.raises(CustomOpLibraryError, match=r"uses the custom node sofi_edge:MSDeformAttn.*python -m custom_ops\.build"):
+        open_session(msda_model(2, 4, 1, 1))
     monkeypatch.delenv("SOFI_EDGE_CACHE")
-    assert custom_ops.inference_session(msda_model(2, 4, 1, 1)).get_outputs()[0].name == "output"
+    assert open_session(msda_model(2, 4, 1, 1)).get_outputs()[0].name == "output"
 
 
 def test_importing_custom_ops_does_not_import_torch():
@@ -273,6 +274,7 @@ def test_debian_archive_from_apt_sources(tmp_path):
     assert debian_archive(tmp_path / "absent")[0] == "http://deb.debian.org/debian"
 
 
+@pytest.mark.gpu
 @pytest.mark.skipif(nvcc_path() is None, reason="no nvcc: the CUDA kernel cannot be compiled here")
 def test_cuda_variant_compiles_and_loads_for_cpu(tmp_path):
     # No GPU here: this checks that kernel_cuda.cu compiles and links, and that the
