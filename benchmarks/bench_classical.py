@@ -11,7 +11,7 @@ Images: ``--n`` synthetic street scenes (``runtime.evaluation.synth``, JPEG-comp
 the Eurasian Cities photos at their own size (768×1024 … 1152×768). The "horizon" column is the
 part of the classical time spent on the horizon (zenith + horizontal VPs, ``horizon.py``).
 
-    python benchmarks/bench_classical.py [--n 40] [--repeats 5] [--ecd ../shared/data/ecd]
+    python -m benchmarks.bench_classical [--n 40] [--repeats 5] [--ecd ../shared/data/ecd]
 """
 from __future__ import annotations
 
@@ -30,7 +30,6 @@ from pathlib import Path  # noqa: E402
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from runtime.classical.calibrator import ClassicalCalibrator, _long_segments  # noqa: E402
 from runtime.classical.horizon import fit_horizon  # noqa: E402

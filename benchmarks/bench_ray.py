@@ -18,7 +18,7 @@ Arrow rows, the driver's writer. In local mode nothing crosses a network; the by
 that would (the path in, the row out) are printed. On a shared machine the load is printed
 too: read ratios, not absolute figures.
 
-    python benchmarks/bench_ray.py [--n 96] [--size 640x480] [--model M.onnx] [--json out.json]
+    python -m benchmarks.bench_ray [--n 96] [--size 640x480] [--model M.onnx] [--json out.json]
 """
 from __future__ import annotations
 
@@ -29,7 +29,6 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import argparse  # noqa: E402
 import json  # noqa: E402
-import platform  # noqa: E402
 import shutil  # noqa: E402
 import statistics  # noqa: E402
 import subprocess  # noqa: E402
@@ -41,23 +40,12 @@ from pathlib import Path  # noqa: E402
 import cv2  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "tests"))         # runtime_models: the toy ONNX model, no torch needed
 
+from benchmarks.common import cpu_model  # noqa: E402
 from runtime.collection.ray_calibrate import calibrate_dataset, source_tree_env  # noqa: E402
 from runtime.evaluation.synth import JPEG_QUALITY, sample  # noqa: E402
 from runtime.pipeline.image import load_bgr  # noqa: E402
 from runtime.pipeline.lines import detect_segments, resolve_backend  # noqa: E402
-
-
-def cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def load() -> str:
@@ -147,11 +135,11 @@ def main() -> int:
 
     work = Path(tempfile.mkdtemp(prefix="bench_ray_"))
     try:
-        print(f"CPU: {cpu_name()} ({os.cpu_count()} cores); load average at start {load()}")
+        print(f"CPU: {cpu_model()} ({os.cpu_count()} cores); load average at start {load()}")
         paths = make_images(work / "images", args.n, width, height)
         model = args.model
         if model is None and "model" in args.only:
-            from runtime_models import toy_model
+            from tests.support.runtime_models import toy_model   # the toy ONNX model (source checkout)
             model = toy_model(work / "toy.onnx", "ctrlc")
         t0 = time.perf_counter()
         ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, runtime_env=source_tree_env())
@@ -164,7 +152,7 @@ def main() -> int:
         t0 = time.perf_counter()
         time_ray(warm, None, 2, work / "warm.parquet", args.batch_size)     # worker processes start, imports
         print(f"first Ray Data execution of the session (4 images, discarded): {time.perf_counter() - t0:.1f} s\n")
-        results = {"cpu": cpu_name(), "ray_init_s": init_s, "n": args.n, "size": args.size, "runs": {}}
+        results = {"cpu": cpu_model(), "ray_init_s": init_s, "n": args.n, "size": args.size, "runs": {}}
         for kind in args.only:
             m = None if kind == "classical" else model
             n = args.n if kind == "classical" else (args.model_n or args.n)

@@ -5,120 +5,15 @@ import argparse
 import json
 import os
 import sys
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
 
 import cv2
-import numpy as np
 
+from runtime.cli.common import Progress, add_lines_flags, add_progress_flag, add_session_flags, error_exit
 from runtime.errors import ImageReadError, InputTooLargeError, ModelRunError, SofiEdgeError
+from runtime.pipeline.sources import IMAGE_EXTS, VIDEO_EXTS, Source, expand_inputs, frames  # noqa: F401 - also read from here
 
-IMAGE_EXTS = frozenset({".jpg", ".jpeg", ".jpe", ".png", ".bmp", ".tif", ".tiff", ".webp", ".jp2",
-                        ".pgm", ".ppm", ".pbm", ".pnm"})
-VIDEO_EXTS = frozenset({".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv", ".flv"})
 PROGRESS_MIN_ITEMS = 10      # below this, a progress bar is noise
-# Containers whose frame count is an index (exact); others (MKV, WebM, ...) estimate it from
-# the duration, so a shortfall within VIDEO_COUNT_SLACK of the count is not called truncation.
-EXACT_COUNT_EXTS = frozenset({".avi", ".mp4", ".mov", ".m4v"})
-VIDEO_COUNT_SLACK = 0.02
-
-
-@dataclass(frozen=True)
-class Source:
-    """One input: an image file, or a video of which every ``every``-th frame is used."""
-
-    path: Path
-    video: bool = False
-
-    def count(self, every: int) -> int:
-        if not self.video:
-            return 1
-        cap = cv2.VideoCapture(str(self.path))
-        frames = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) if cap.isOpened() else 0
-        cap.release()
-        return max(1, -(-frames // every))
-
-
-def expand_inputs(paths: list[str]) -> tuple[list[Source], list[tuple[str, str]]]:
-    """Sources from files and folders (recursively, image types only), and ``(path, why)`` for bad paths."""
-    sources, bad = [], []
-    for raw in paths:
-        path = Path(raw)
-        if path.is_dir():
-            found = sorted(p for p in path.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_EXTS)
-            if not found:
-                bad.append((raw, f"folder has no image files ({', '.join(sorted(IMAGE_EXTS))})"))
-            sources.extend(Source(p) for p in found)
-        elif path.is_file():
-            sources.append(Source(path, video=path.suffix.lower() in VIDEO_EXTS))
-        else:
-            bad.append((raw, "no such file or folder"))
-    return sources, bad
-
-
-def _missing_frames(path: Path, read: int, declared: int) -> bool:
-    """Whether ``read`` frames fall short of the ``declared`` count by more than the container's slack."""
-    slack = 0 if path.suffix.lower() in EXACT_COUNT_EXTS else int(declared * VIDEO_COUNT_SLACK) + 1
-    return declared > 0 and read < declared - slack
-
-
-def frames(source: Source, every: int,
-           max_pixels: int | None = None) -> Iterator[tuple[int | None, np.ndarray | Path]]:
-    """``(frame index or None, image or path)`` items of a source.
-
-    A video whose frames exceed ``max_pixels`` is refused before its first frame is decoded;
-    one that ends before the frame count its container declares (truncated, corrupt) yields the
-    frames it has, then raises ImageReadError saying how many were read.
-    """
-    if not source.video:
-        yield None, source.path
-        return
-    from runtime.pipeline.image import check_pixels
-
-    cap = cv2.VideoCapture(str(source.path))
-    if not cap.isOpened():
-        raise ImageReadError(f"{source.path}: OpenCV cannot open this video; check the file or convert it to MP4.")
-    try:
-        width, height = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
-        check_pixels(width, height, max_pixels, f"{source.path}: each video frame")
-        declared = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
-        index = 0
-        while cap.grab():
-            if index % every == 0:
-                ok, frame = cap.retrieve()
-                if ok:
-                    yield index, frame
-            index += 1
-        if index == 0:
-            raise ImageReadError(f"{source.path}: the video has no decodable frame.")
-        if _missing_frames(source.path, index, declared):
-            raise ImageReadError(f"{source.path}: the video is truncated or corrupt: {index} of the {declared} "
-                                 "frames its container declares could be read")
-    finally:
-        cap.release()
-
-
-class Progress:
-    """A one-line progress bar on stderr, cleared before anything else is printed."""
-
-    def __init__(self, total: int, enabled: bool) -> None:
-        self.total, self.done, self.enabled, self.label = total, 0, enabled and total > 0, ""
-
-    def clear(self) -> None:
-        if self.enabled:
-            sys.stderr.write("\r\033[K")
-
-    def draw(self) -> None:
-        if self.enabled:
-            width = 30
-            filled = int(width * self.done / self.total)
-            sys.stderr.write(f"\r[{'#' * filled}{'.' * (width - filled)}] {self.done}/{self.total} {self.label[-40:]}")
-            sys.stderr.flush()
-
-    def step(self, label: str) -> None:
-        self.done, self.label = min(self.done + 1, self.total), label
-        self.draw()
 
 
 def _row(name: str, d: dict) -> str:
@@ -162,8 +57,7 @@ def run(args: argparse.Namespace) -> int:
     if calibrate_ray.wants_ray(args):
         return calibrate_ray.run(args)
     if args.every < 1:
-        print(f"{prog}: error: --every must be >= 1", file=sys.stderr)
-        return 2
+        return error_exit(prog, "--every must be >= 1")
     try:
         threads = check_threads(args.threads)
         max_pixels = check_max_pixels(args.max_pixels)
@@ -179,8 +73,7 @@ def run(args: argparse.Namespace) -> int:
                                     selection=args.selection, seed=args.seed, lines=args.lines,
                                     max_pixels=max_pixels)
     except SofiEdgeError as exc:
-        print(f"{prog}: error: {exc}", file=sys.stderr)
-        return 2
+        return error_exit(prog, exc)
     sources, bad = expand_inputs(args.paths)
     for path, why in bad:
         print(f"{prog}: {path}: {why}; skipped", file=sys.stderr)
@@ -214,8 +107,7 @@ def run(args: argparse.Namespace) -> int:
                 except ModelRunError as exc:
                     # The model, not this input, is broken: every further input would fail alike.
                     progress.clear()
-                    print(f"{prog}: error: {exc}", file=sys.stderr)
-                    return 2
+                    return error_exit(prog, exc)
                 except MemoryError:
                     failed += 1
                     report(name, InputTooLargeError("out of memory while calibrating this input; downscale it or "
@@ -244,9 +136,6 @@ def run(args: argparse.Namespace) -> int:
 def register(subparsers) -> None:
     from runtime import constants as C
     from runtime.pipeline.image import PROTOCOLS
-    from runtime.pipeline.lines import BACKENDS
-    from runtime.pipeline.queries import SELECTIONS
-    from runtime.pipeline.session import PROVIDER_CHOICES
 
     p = subparsers.add_parser(
         "calibrate", help="estimate pitch, roll, FoV and horizon of images and videos",
@@ -259,22 +148,15 @@ def register(subparsers) -> None:
     p.add_argument("--json", action="store_true", help="one JSON object per image on stdout (else a table)")
     p.add_argument("--include-lines", action="store_true", help="with --json: every segment with class and score")
     p.add_argument("--draw", metavar="OUT_DIR", help="write images annotated with horizon, zenith and lines")
-    p.add_argument("--threads", type=int, metavar="N",
-                   help="onnxruntime intra-op threads (1 to 4 per CPU; default: onnxruntime's choice)")
+    add_session_flags(p)
     p.add_argument("--max-pixels", type=float, default=C.MAX_IMAGE_PIXELS, metavar="N",
                    help=f"refuse images and video frames of more pixels, before decoding them "
                         f"(default {C.MAX_IMAGE_PIXELS:.0e} = {C.MAX_IMAGE_PIXELS // 10**6} MP; 0: no limit)")
-    p.add_argument("--provider", choices=PROVIDER_CHOICES, default="auto",
-                   help="auto: CUDA when onnxruntime-gpu sees a GPU, else CPU")
     p.add_argument("--every", type=int, default=1, metavar="K", help="videos: use every K-th frame (default 1)")
     p.add_argument("--protocol", choices=PROTOCOLS, default="crop",
                    help="crop: centre square for the network (official HLW protocol, default); resize: stretch")
-    p.add_argument("--lines", choices=("auto",) + BACKENDS, default="auto", help="line-detector backend")
-    p.add_argument("--selection", choices=SELECTIONS, default="longest",
-                   help="longest: the 512 longest segments (default); official: 512 drawn by length from --seed")
-    p.add_argument("--seed", type=int, default=0, help="seed of --selection official")
-    p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
-                   help="progress bar on stderr (default: when stderr is a terminal and there are many inputs)")
+    add_lines_flags(p)
+    add_progress_flag(p, "when stderr is a terminal and there are many inputs")
     from runtime.cli.calibrate_ray import add_arguments as add_ray_arguments
     add_ray_arguments(p)
     p.set_defaults(func=run)

@@ -11,6 +11,7 @@ import argparse
 import logging
 import sys
 
+from runtime.cli.common import error_exit
 from runtime.errors import SofiEdgeError
 
 PROG = "sofi-edge calibrate"
@@ -52,18 +53,14 @@ def _options(args: argparse.Namespace) -> dict:
 
 def run(args: argparse.Namespace) -> int:
     if args.ray is None:
-        print(f"{PROG}: error: --out is for --ray runs; without --ray, results go to stdout", file=sys.stderr)
-        return 2
+        return error_exit(PROG, "--out is for --ray runs; without --ray, results go to stdout")
     if not args.out:
-        print(f"{PROG}: error: --ray needs --out RESULTS.parquet (or .jsonl)", file=sys.stderr)
-        return 2
+        return error_exit(PROG, "--ray needs --out RESULTS.parquet (or .jsonl)")
     for name, label in _NOT_WITH_RAY.items():
         if getattr(args, name, None):
-            print(f"{PROG}: error: {label} is not available with --ray", file=sys.stderr)
-            return 2
+            return error_exit(PROG, f"{label} is not available with --ray")
     if args.every != 1:
-        print(f"{PROG}: error: --every is not available with --ray (videos are not expanded there)", file=sys.stderr)
-        return 2
+        return error_exit(PROG, "--every is not available with --ray (videos are not expanded there)")
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(logging.Formatter(f"\n{PROG}: %(message)s"))
     logging.getLogger("sofi_edge.collection").addHandler(handler)     # worker failures and restarts
@@ -74,8 +71,7 @@ def run(args: argparse.Namespace) -> int:
         ray = require_ray()
         started = connect(args.ray)
     except SofiEdgeError as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
+        return error_exit(PROG, exc)
     try:
         summary = calibrate_dataset(
             args.paths, None if args.model in (None, "classical") else args.model, out=args.out,
@@ -84,8 +80,7 @@ def run(args: argparse.Namespace) -> int:
             ship_model="auto" if args.ship_model is None else args.ship_model, part_rows=args.part_rows,
             progress=args.progress is not False)
     except SofiEdgeError as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
+        return error_exit(PROG, exc)
     except KeyboardInterrupt:
         print(f"\n{PROG}: interrupted; the rows received so far are in {args.out}: rerun the same command to "
               "complete it", file=sys.stderr)

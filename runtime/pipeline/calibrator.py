@@ -9,9 +9,10 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.pipeline.calibration import Calibration, check_batch_args
+from runtime.archs import IMAGE
+from runtime.pipeline.calibration import Calibration, per_image
 from runtime.pipeline.decode import decode_outputs
-from runtime.errors import InputTooLargeError, ModelRunError, NoSegmentsError, SofiEdgeError
+from runtime.errors import InputTooLargeError, InvalidOptionError, ModelRunError, NoSegmentsError, SofiEdgeError
 from runtime.pipeline.image import MAX_PIXELS, PROTOCOLS, load_bgr, network_input
 from runtime.pipeline.lines import detect_segments, filter_segments, resolve_backend
 from runtime.pipeline.queries import SELECTIONS, LineQueries, build_queries, stack_queries
@@ -37,9 +38,9 @@ class Calibrator:
                  seed: int | None = 0, lines: str = "auto", custom_ops: str | Path | None = "auto",
                  max_pixels: int | None = MAX_PIXELS) -> None:
         if protocol not in PROTOCOLS:
-            raise ValueError(f"unknown image protocol {protocol!r}; choose one of {PROTOCOLS}.")
+            raise InvalidOptionError(f"unknown image protocol {protocol!r}; choose one of {PROTOCOLS}.")
         if selection not in SELECTIONS:
-            raise ValueError(f"unknown segment selection {selection!r}; choose one of {SELECTIONS}.")
+            raise InvalidOptionError(f"unknown segment selection {selection!r}; choose one of {SELECTIONS}.")
         self.max_pixels = check_max_pixels(max_pixels)
         self.model: LoadedModel = open_model(model_path, providers, check_threads(threads), custom_ops)
         self.spec = self.model.spec
@@ -95,7 +96,7 @@ class Calibrator:
                                 "malformed or was not written by `sofi-edge export`: re-export it") from None
 
     def _run_session(self, tensors: list[np.ndarray], queries: list[LineQueries]) -> dict[str, np.ndarray]:
-        feeds = {"image": np.stack(tensors), **stack_queries(queries)}
+        feeds = {IMAGE.name: np.stack(tensors), **stack_queries(queries)}
         fixed = self.model.batch_size
         if fixed is None or fixed == len(tensors):
             return self.model.run(feeds)
@@ -119,15 +120,7 @@ class Calibrator:
         pixels, out of memory): its slot holds the SofiEdgeError that says why, and the other images
         are still calibrated. A model that onnxruntime cannot run raises ModelRunError either way.
         """
-        check_batch_args(images, segments, errors)
-        prepared: list = []
-        for i, img in enumerate(images):
-            try:
-                prepared.append(self._prepare(img, None if segments is None else segments[i]))
-            except SofiEdgeError as exc:
-                if errors == "raise":
-                    raise
-                prepared.append(exc)
+        prepared = per_image(images, segments, errors, self._prepare)
         good = [p for p in prepared if not isinstance(p, SofiEdgeError)]
         if not good:
             return prepared

@@ -10,20 +10,11 @@ import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from custom_ops.paths import BUILD_COMMAND
 from runtime import constants as C
+from runtime.archs import ARCHS, OUTPUT_SEMANTICS  # noqa: F401 - OUTPUT_SEMANTICS: declared per arch there
 from runtime.errors import ModelMetadataError
-from runtime.pipeline.metadata_schema import PREFIX, SCHEMA_VERSION, parse_props
-
-# What each architecture's heads mean (decode.py acts on these).
-OUTPUT_SEMANTICS: dict[str, dict[str, str]] = {
-    "sofi": {"zvp": "raw_homogeneous", "fovy": "radians", "hl": "raw_homogeneous",
-             "line_logits": "pred_line_score_logits,pred_line_class_logits"},
-    "ctrlc": {"zvp": "unit_homogeneous", "fovy": "radians_sigmoid_pi", "hl": "unit_homogeneous",
-              "line_logits": "pred_vline_logits,pred_hline_logits"},
-    "mscc": {"zvp": "unit_homogeneous", "fovy": "radians_sigmoid_pi", "hl": "unit_homogeneous",
-             "line_logits": "pred_vline_logits,pred_hline_logits"},
-}
-
+from runtime.pipeline.metadata_schema import PREFIX, SCHEMA_VERSION, parse_props  # noqa: F401 - PREFIX, SCHEMA_VERSION: read from here
 
 @dataclass(frozen=True)
 class ModelSpec:
@@ -123,28 +114,6 @@ class ModelSpec:
                                         "metadata: re-export the model.")
 
 
-def read_spec(model_path: str | Path) -> ModelSpec:
-    """Read the spec of an ONNX file through onnxruntime (no onnx package needed).
-
-    The session is created as the runtime creates it (custom-op library registered
-    when built), without graph optimisations. A model with the custom node and no
-    library falls back to the onnx package when installed, else raises
-    ``CustomOpLibraryError``. To run the model too, use ``runtime.pipeline.session.open_model``
-    (one session for both).
-    """
-    import importlib.util
-
-    from runtime.errors import CustomOpLibraryError
-    from runtime.pipeline.session import open_model
-
-    try:
-        return open_model(model_path, providers="cpu", optimize=False).spec
-    except CustomOpLibraryError:
-        if importlib.util.find_spec("onnx") is None:       # runtime-only install: nothing else reads it
-            raise
-        return ModelSpec.from_props(read_props_raw(Path(model_path)), source=str(model_path))
-
-
 def read_props_raw(path: Path) -> dict[str, str]:
     """metadata_props straight from the protobuf, via the onnx package if present."""
     try:
@@ -152,6 +121,6 @@ def read_props_raw(path: Path) -> dict[str, str]:
     except ImportError as exc:  # pragma: no cover - runtime-only installs
         raise ModelMetadataError(
             f"cannot read metadata of {path} without loading it; install the custom-op library "
-            "(python -m custom_ops.build) or the onnx package.") from exc
+            f"({BUILD_COMMAND}) or the onnx package.") from exc
     model = onnx.load(str(path), load_external_data=False)
     return {p.key: p.value for p in model.metadata_props}

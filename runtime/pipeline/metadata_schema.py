@@ -14,7 +14,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from runtime import constants as C
+from runtime.archs import ARCHS
 from runtime.errors import ModelMetadataError
 
 PREFIX = "sofi_edge."
@@ -126,7 +126,7 @@ def _sha256(v: str) -> str:
 
 # The declared schema: every field of ModelSpec, its encoding and its rule.
 SCHEMA: dict[str, Key] = {
-    "arch": Key(False, _choice(C.ARCHS), required=True),
+    "arch": Key(False, _choice(ARCHS), required=True),
     "inputs": Key(True, _names(GRAPH_INPUTS, len(GRAPH_INPUTS)), required=True),
     "outputs": Key(True, _names(None, 1024), required=True),
     "input_size": Key(True, _int(32, 4096)),

@@ -23,7 +23,8 @@ from onnx import helper, numpy_helper
 
 from runtime import Calibrator
 from runtime import constants as C
-from runtime.errors import (ArgumentError, ImageReadError, InputTooLargeError, InvalidSegmentsError, ModelLoadError,
+from runtime.archs import ARCHS
+from runtime.errors import (InvalidOptionError, ImageReadError, InputTooLargeError, InvalidSegmentsError, ModelLoadError,
                             ModelMetadataError, ModelRunError)
 from runtime.pipeline.image import load_bgr
 from runtime.pipeline.image_header import declared_size
@@ -32,10 +33,9 @@ from runtime.pipeline.metadata import ModelSpec
 from runtime.pipeline.metadata_schema import SCHEMA
 from runtime.pipeline.session import open_model
 
-from runtime_models import toy_model
-from test_runtime_lines import photo
-
-REPO = Path(__file__).resolve().parents[1]
+from tests.support import REPO
+from tests.support.photos import photo
+from tests.support.runtime_models import toy_model
 
 
 def cli(args: list, **env: str) -> subprocess.CompletedProcess:
@@ -189,7 +189,7 @@ def test_future_schema_version_and_missing_keys(tmp_path):
 
 def test_schema_declares_every_spec_field_and_accepts_what_export_writes():
     assert set(SCHEMA) == set(ModelSpec.__dataclass_fields__)
-    for arch in C.ARCHS:
+    for arch in ARCHS:
         spec = ModelSpec(arch=arch, inputs=("image", "lines", "line_mask"), outputs=("pred_zvp",), aux_layers=5,
                          checkpoint_sha256="ab" * 32, exporter_version="1.0", random_weights=True)
         assert ModelSpec.from_props(spec.to_props()) == spec
@@ -313,13 +313,13 @@ def test_jpeg_with_a_huge_exif_block_and_absurd_orientation_decodes_normally(tmp
 def test_threads_and_pixel_limit_are_range_checked(files):
     assert check_threads(None) is None and check_threads(0) is None and check_threads(2) == 2
     for bad in (-1, max_threads() + 1, 100000, 1.5, True, "4"):
-        with pytest.raises(ArgumentError, match="threads must be"):
+        with pytest.raises(InvalidOptionError, match="threads must be"):
             check_threads(bad)
-    with pytest.raises(ArgumentError, match=r"threads must be between 1 and \d+"):
+    with pytest.raises(InvalidOptionError, match=r"threads must be between 1 and \d+"):
         Calibrator(files["model"], threads=-1)
     assert check_max_pixels(0) is None and check_max_pixels(1e8) == 10**8
     for bad in (-5, 10, float("nan"), float("inf"), True):
-        with pytest.raises(ArgumentError, match="max_pixels must be"):
+        with pytest.raises(InvalidOptionError, match="max_pixels must be"):
             check_max_pixels(bad)
     for flag in (["--threads", "100000"], ["--threads", "-1"], ["--max-pixels", "-3"]):
         res = cli(["calibrate", files["rocket"], "--model", files["model"], *flag])
@@ -443,10 +443,9 @@ _OOM = """
 import resource, sys
 from pathlib import Path
 import cv2, numpy as np
-sys.path.insert(0, "tests")
 from runtime import Calibrator
-from runtime_models import toy_model
-from test_runtime_lines import photo
+from tests.support.photos import photo
+from tests.support.runtime_models import toy_model
 big = Path(sys.argv[2])
 yy, xx = np.mgrid[0:9000, 0:9000]
 cv2.imwrite(str(big), ((xx // 300 + yy // 300) % 2 * 200 + 20).astype(np.uint8))   # 81 MP, under the limit
