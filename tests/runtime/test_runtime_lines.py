@@ -127,12 +127,11 @@ print("alive")
 def test_tiny_and_thin_images_are_refused_per_image_by_every_backend(backend):
     import subprocess
     import sys
-    from pathlib import Path
 
-    if backend not in available_backends():
-        pytest.skip(f"{backend} is not available here")
+    from tests.support import REPO
+
     res = subprocess.run([sys.executable, "-c", _GUARD.format(shapes=_TINY), backend], capture_output=True,
-                         text=True, cwd=Path(__file__).resolve().parents[1], timeout=120)
+                         text=True, cwd=REPO, timeout=120)
     assert res.returncode == 0 and res.stdout.splitlines()[-1] == "alive", res.stdout + res.stderr
     assert "LSD Error" not in res.stderr
     rows = {tuple(map(int, line.split()[:2])): line.split(None, 2)[2] for line in res.stdout.splitlines()[:-1]}

@@ -3,16 +3,13 @@
 Shapes from 1×1 up, gray levels including NaN, ±inf and 1e300, misaligned and strided
 buffers, parameters inside and outside their ranges: every call must return finite
 ``[N, 5]`` segments inside the image or raise LineDetectorError. Run under the
-sanitizer build (tests/sanitize/run.sh). Usage: python tests/sanitize/fuzz_lsd.py -max_total_time=60
+sanitizer build (tests/sanitize/run.sh). Usage (from the checkout's root): python -m tests.sanitize.fuzz_lsd -max_total_time=60
 """
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-
-import atheris  # noqa: E402
+import atheris
 
 import numpy as np  # noqa: E402
 

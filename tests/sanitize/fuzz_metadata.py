@@ -3,17 +3,14 @@
 Random ``sofi_edge.*`` props (known keys with mutated JSON, unknown keys, odd lengths)
 must give a ModelSpec that passes the schema again, or a one-line ModelMetadataError
 naming a key; ``check_graph`` must accept or raise ModelLoadError. Any other
-exception is a bug. Usage: python tests/sanitize/fuzz_metadata.py -max_total_time=60
+exception is a bug. Usage (from the checkout's root): python -m tests.sanitize.fuzz_metadata -max_total_time=60
 """
 from __future__ import annotations
 
 import json
 import sys
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-
-import atheris  # noqa: E402
+import atheris
 
 with atheris.instrument_imports():
     from runtime.errors import ModelLoadError, ModelMetadataError

@@ -5,16 +5,13 @@ is fed straight to the op: every run must either give the numpy reference's outp
 (for a level table that fits) or fail with the op's own INVALID_ARGUMENT message.
 Level tables are drawn from values that wrap int64 products and sums. Run under the
 sanitizer build (tests/sanitize/run.sh) so that an out-of-bounds access aborts.
-Usage: python tests/sanitize/fuzz_msda.py -max_total_time=60
+Usage (from the checkout's root): python -m tests.sanitize.fuzz_msda -max_total_time=60
 """
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-
-import atheris  # noqa: E402
+import atheris
 
 import numpy as np  # noqa: E402
 import onnxruntime as ort  # noqa: E402

@@ -33,14 +33,14 @@ PY
 # Left out: the header-fetching tests (apt and Python only, and they need the network) and the
 # CUDA variant's compile check (nvcc itself crashes with libasan preloaded; the sanitized build
 # is CPU-only, and the CUDA launch shares validate.h with it).
-"$PY" -m pytest -q -p no:cacheprovider tests/test_msda_kernel.py tests/test_lsd_native.py \
+"$PY" -m pytest -q -p no:cacheprovider tests/custom_ops/test_msda_kernel.py tests/custom_ops/test_lsd_native.py \
     -k "not fetch_debian_headers and not debian_archive and not cuda_variant"
 
 artifacts=$(mktemp -d)
 for target in msda lsd metadata; do
     log="$artifacts/$target.log"
     status=0
-    "$PY" "tests/sanitize/fuzz_${target}.py" -max_total_time="$FUZZ_SECONDS" -timeout=30 -rss_limit_mb=4096 \
+    "$PY" -m "tests.sanitize.fuzz_${target}" -max_total_time="$FUZZ_SECONDS" -timeout=30 -rss_limit_mb=4096 \
         -artifact_prefix="$artifacts/" >"$log" 2>&1 || status=$?
     grep -E "^Done [0-9]+ runs" "$log" | sed "s/^/fuzz $target: /" || true
     if [ "$status" -ne 0 ] || ls "$artifacts"/crash-* "$artifacts"/timeout-* "$artifacts"/oom-* >/dev/null 2>&1; then
