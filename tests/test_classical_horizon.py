@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from runtime.classical.calibrator import ClassicalCalibrator
-from runtime.classical.horizon import HorizonParams, _consensus, fit_horizon, point_from_segments
+from runtime.classical.horizon import HorizonParams, _consensus, fit_horizon, line_support, point_from_segments
 from runtime.classical.vanishing import VPParams, fit_manhattan, segment_geometry
 from runtime.evaluation import metrics
 
@@ -94,6 +94,30 @@ def test_consensus_averages_the_agreeing_votes_and_reports_the_rival():
     scatter = math.sqrt(float((prec * (h[:3] - mean) ** 2).sum() / prec.sum()) / 2)
     assert sigma == pytest.approx(max(scatter, 0.02 / math.sqrt(3)), rel=1e-12)
     assert 0 < rival < 1
+
+
+def test_line_support_peaks_on_the_horizon_through_the_vps():
+    # Exact segments of three horizontal directions: on the true horizon each direction's segments meet
+    # at one point of it, so all of them are explained; a line 2 % of the height off scatters them.
+    w, h = 640, 480
+    focal = (h / 2) / math.tan(math.radians(50.0) / 2)
+    up = csv_up(8.0, -3.0)
+    frame = atlanta_frame(8.0, -3.0, (10.0, 65.0, 130.0))
+    geo = segment_geometry(project_segments(frame[1:], focal, w, h, per_direction=30), w, h)
+    line = metrics.gt_horizon(up, 2 * focal / h)          # (a, b, c): a·x + b·y + c = 0, normalised
+    norm = float(np.hypot(line[0], line[1]))
+    n, offset = line[:2] / norm, -line[2] / norm          # n·p = offset, n towards the zenith (y < 0)
+    assert n[1] < 0
+    tau2 = math.sin(math.radians(1.5)) ** 2
+    support = line_support(np.array([offset, offset - 0.04, offset + 0.04]), n, geo, tau2, peaks=6, points=64)
+    # All of them, up to the few lying near the horizon itself: they point at two of its VPs and count,
+    # partly, for the first one found.
+    total = float(geo["length"].sum())
+    assert 0.999 * total < support[0] <= total * (1 + 1e-6)
+    assert support[1] < 0.9 * support[0] and support[2] < 0.9 * support[0]
+    # Three peaks suffice on the true line; one peak explains only one direction.
+    assert line_support(np.array([offset]), n, geo, tau2, peaks=3, points=64)[0] == pytest.approx(support[0], rel=1e-5)
+    assert line_support(np.array([offset]), n, geo, tau2, peaks=1, points=64)[0] < 0.5 * support[0]
 
 
 def test_fit_horizon_without_horizontal_segments_keeps_the_manhattan_horizon():

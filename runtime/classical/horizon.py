@@ -66,6 +66,9 @@ class HorizonParams:
     outlier_density: float = 0.25    # ρ of the votes' outlier class: uniform over ~4 normalised units
     consensus_sigmas: float = 2.5    # a vote counts for the winning candidate within this many σ
     noise_floor_deg: float = 0.15    # smallest angular noise of a segment assumed in a VP's covariance
+    line_peaks: int = 6              # the winning vote is the horizon best supported by this many VPs on it
+                                     # (line_support; 0: by the votes' own robust likelihood)
+    refine_steps: int = 21           # then the offset: the best supported of this many lines within its 1-σ
 
 
 @dataclass
@@ -167,6 +170,11 @@ def _offset(v: np.ndarray, cov: np.ndarray, n: np.ndarray) -> tuple[float, float
     return h, math.sqrt(max(float(g @ cov @ g), 0.0))
 
 
+def _not_vertical(geo: dict, zenith: np.ndarray, hp: HorizonParams) -> np.ndarray:
+    """``[N]`` bool: the segments not within ``vertical_exclusion_deg`` of pointing at ``zenith``."""
+    return sin2_to_points(zenith[None], geo)[0] > math.sin(math.radians(hp.vertical_exclusion_deg)) ** 2
+
+
 def horizontal_vps(geo: dict, zenith: np.ndarray | None, tau2: float, vp: VPParams, hp: HorizonParams,
                    seeds: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Sequential RANSAC of vanishing points among the segments not pointing at ``zenith``.
@@ -176,9 +184,7 @@ def horizontal_vps(geo: dict, zenith: np.ndarray | None, tau2: float, vp: VPPara
     """
     n_all = len(geo["length"])
     label = np.full(n_all, -1, np.int64)
-    cand = np.ones(n_all, bool)
-    if zenith is not None:
-        cand &= sin2_to_points(zenith[None], geo)[0] > math.sin(math.radians(hp.vertical_exclusion_deg)) ** 2
+    cand = np.ones(n_all, bool) if zenith is None else _not_vertical(geo, zenith, hp)
     idx = np.flatnonzero(cand)
     empty = (np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros(0), label)
     if len(idx) < vp.min_inliers:
@@ -262,27 +268,63 @@ def _zenith(fit: ManhattanFit, geo: dict, zen_label: np.ndarray, noise: float) -
     return _unit(zen), cov
 
 
+def line_support(offsets: np.ndarray, n: np.ndarray, geo: dict, tau2: float, peaks: int,
+                 points: int) -> np.ndarray:
+    """How well each candidate horizon ``n·p = h`` (``offsets`` ``[C]``) explains the segments ``geo``
+    as lines through a few vanishing points *on it* ``[C]`` (a horizon-first score, in length units).
+
+    The candidate VPs on a line are where the ``points`` longest segments cross it; each scores the
+    segments' MSAC gain ``length·max(0, 1 − sin²θ/τ²)``, and the ``peaks`` best are taken one after
+    another, each segment counted once (for the first VP that explains it, as in ``horizontal_vps``).
+    On the true horizon the segments of each horizontal direction cross it at their common VP; off it
+    they scatter.
+    """
+    offsets = np.asarray(offsets, np.float64)
+    length = geo["length"].astype(np.float32)
+    if len(length) == 0 or len(offsets) == 0:
+        return np.zeros(len(offsets))
+    top = np.argsort(-geo["length"], kind="stable")[:points]
+    horizons = np.stack([np.full(len(offsets), n[0]), np.full(len(offsets), n[1]), -offsets], axis=1)
+    pts = np.cross(geo["lines"][top][None, :, :], horizons[:, None, :]).reshape(-1, 3)
+    gain = sin2_to_points(pts, geo, fast=True)        # → length·max(0, 1 − sin²/τ²), in place
+    gain *= np.float32(-1.0 / tau2)
+    gain += 1
+    np.maximum(gain, 0, out=gain)
+    gain *= length
+    gain = gain.reshape(len(offsets), len(top), -1)
+    alive = np.ones((len(offsets), len(length)), np.float32)
+    rows = np.arange(len(offsets))
+    out = np.zeros(len(offsets))
+    for _ in range(peaks):
+        scores = np.einsum("cbn,cn->cb", gain, alive)
+        best = np.argmax(scores, axis=1)
+        out += scores[rows, best]
+        alive[gain[rows, best] > 0] = 0
+    return out
+
+
 def _consensus(h: np.ndarray, s_vote: np.ndarray, s_noise: np.ndarray, w: np.ndarray,
-               hp: HorizonParams) -> tuple[float, float, np.ndarray, float]:
+               hp: HorizonParams, line: np.ndarray | None = None) -> tuple[float, float, np.ndarray, float]:
     """Robust vote among offsets ``h`` ``[V]``: (offset, σ, the agreeing votes ``[V]`` bool, rival ratio).
 
     Each vote is a Gaussian of σ ``s_vote`` or an outlier of density ρ; the candidate with the largest
-    weighted log-likelihood wins, the votes within ``consensus_sigmas`` of it are averaged by their
-    measurement precision ``w/s_noise²`` — or, when they disagree beyond that noise (χ² test at 1 %),
+    weighted log-likelihood wins — or, given ``line`` ``[V]`` (``line_support`` of each vote's
+    horizon), the one whose horizon the segments support best; the votes within ``consensus_sigmas``
+    of it are averaged by their measurement precision ``w/s_noise²`` — or, when they disagree beyond that noise (χ² test at 1 %),
     by ``w/s_vote²``. σ: the agreeing votes' scatter, at least their noise; a lone vote cannot be
     checked and keeps its vote σ.
     """
     s2 = s_vote ** 2
     dens = np.exp(-0.5 * (h[:, None] - h[None, :]) ** 2 / s2[None, :]) / np.sqrt(2 * math.pi * s2)[None, :]
     support = (w[None, :] * np.log1p(dens / hp.outlier_density)).sum(1)
-    c = int(np.argmax(support))
+    c = int(np.argmax(support if line is None else line))
     agree = (h - h[c]) ** 2 <= hp.consensus_sigmas ** 2 * (s2 + s2[c])
     rival = float(support[~agree].max() / support[c]) if (~agree).any() and support[c] > 0 else 0.0
     noise2 = np.maximum(s_noise[agree] ** 2, 1e-24)
     prec = w[agree] / noise2
     mean = float((prec * h[agree]).sum() / prec.sum())
     k = int(agree.sum())
-    if k >= 2 and float(((h[agree] - mean) ** 2 / noise2).sum()) > _chi2_99(k - 1):
+    if k >= 2 and not within_noise(h[agree], s_noise[agree], w[agree]):
         # The votes disagree beyond their noise: the scene is not an exact Atlanta/Manhattan world
         # (directions off level, a biased focal), so each counts at its vote σ, model error included.
         noise2 = s2[agree]
@@ -294,6 +336,17 @@ def _consensus(h: np.ndarray, s_vote: np.ndarray, s_noise: np.ndarray, w: np.nda
     else:
         sigma = float(s_vote[agree][0])
     return mean, sigma, agree, max(rival, 0.0)
+
+
+def within_noise(h: np.ndarray, s_noise: np.ndarray, w: np.ndarray) -> bool:
+    """Do two or more offsets ``h`` agree within their measurement σ (χ² about their precision-weighted
+    mean, test at 1 %)? A lone vote cannot be checked: False."""
+    if len(h) < 2:
+        return False
+    noise2 = np.maximum(s_noise ** 2, 1e-24)
+    prec = w / noise2
+    mean = float((prec * h).sum() / prec.sum())
+    return float(((h - mean) ** 2 / noise2).sum()) <= _chi2_99(len(h) - 1)
 
 
 def _chi2_99(dof: int) -> float:
@@ -345,7 +398,20 @@ def estimate_horizon(fit: ManhattanFit, geo: dict, zen_label: np.ndarray, tau2: 
         return Horizon(normal=n, offset=h_m, offset_sigma=math.inf, focal_n=f_m, focal_sigma=f_fit, up=up.copy(),
                        vps=vps, vp_offsets=offs, vp_sigmas=s_vote, vp_log10_nfa=nfas, votes=0, label=label,
                        rival=1.0, focal_observed=bool(fit.focal_observed))
-    h, h_sig, agree, rival = _consensus(h_all[ok], sv_all[ok], sn_all[ok], w_all[ok], hp)
+    # Horizon first: the segments' own support of each candidate line picks the winning vote, and then
+    # the offset within its 1-σ (the votes' average carries the bias of VPs fitted one by one).
+    line, flat = None, _take(geo, _not_vertical(geo, zen, hp))
+    if hp.line_peaks > 0:
+        line = line_support(h_all[ok], n, flat, tau2, hp.line_peaks, hp.pair_segments)
+    h, h_sig, agree, rival = _consensus(h_all[ok], sv_all[ok], sn_all[ok], w_all[ok], hp, line)
+    # (Votes that agree within their noise are an exact Atlanta world: their average is the estimate.)
+    exact = within_noise(h_all[ok][agree], sn_all[ok][agree], w_all[ok][agree])
+    if hp.line_peaks > 0 and hp.refine_steps > 1 and math.isfinite(h_sig) and not exact:
+        steps = np.linspace(-1.0, 1.0, hp.refine_steps)
+        support = line_support(h + steps * h_sig, n, flat, tau2, hp.line_peaks, hp.pair_segments)
+        if support.max() > 0:                         # no support at all, or ties (within 0.01 %: float32
+            tied = support >= support.max() * (1 - 1e-4)  # gains), keep the offset nearest the votes'
+            h = float(h + steps[np.argmin(np.where(tied, np.abs(steps), np.inf))] * h_sig)
     from_vps = bool((np.flatnonzero(ok)[agree] < len(vps)).any())
 
     # Focal, in log f: the Manhattan one (or the prior), and f² = −d_z·h when the horizon comes from
