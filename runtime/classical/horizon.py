@@ -26,14 +26,20 @@ horizon (an Atlanta world: one vertical, many horizontal directions). So:
    its VP by ε·(f² + |p|²)/f, so far VPs (nearly parallel lines) say little.
 3. **Consensus.** The votes — the ``h_k`` and the Manhattan ``−f²/d_z``, whose focal
    counts with σ ≥ ``min_focal_sigma`` (a wrong horizontal pair fits a wrong focal
-   tightly) — are scored by a robust likelihood (each vote a Gaussian of its vote σ or an
-   outlier), the best candidate wins, and the votes within ``consensus_sigmas`` of it are
+   tightly) — are scored *horizon first*: each vote's line by how well the segments are
+   explained by a few VPs on it (``line_support``; a tight cluster of VPs of one sloped roof
+   or ragged façade does not make a line through the others). The best supported wins, and
+   the votes within ``consensus_sigmas`` of it are
    averaged by their measurement precision (the Manhattan one at its fitted σ: on a true
    Manhattan scene the joint fit is the better estimate). VPs of sloped or curved
    structure (stairs, roofs, arches) vote elsewhere and lose. The horizon's σ is the
    agreeing votes' scatter (at least their noise; a lone vote keeps its vote σ), and
    ``rival`` the best disagreeing candidate's support over the winner's: both feed the
-   calibrator's confidence.
+   calibrator's confidence (``rival`` from the votes' robust likelihood, each a Gaussian of
+   its vote σ or an outlier). When the agreeing votes disagree beyond their noise (or one
+   vote cannot be checked), the offset is the best supported of ``refine_steps`` lines within
+   its 1-σ: VPs fitted one by one carry mixed-in segments of other directions, the line's
+   joint support does not.
 4. **Focal.** ``f² = −d_z·h`` when the horizon comes from horizontal VPs and the zenith
    is finite on the other side of the principal point, combined in log f with the
    Manhattan focal (or, when the segments did not fix it, the prior), each by its
