@@ -2,9 +2,10 @@
 from __future__ import annotations
 
 import argparse
-import sys
 
-from runtime.constants import ARCHS, DEFAULT_OPSET
+from runtime.archs import ARCHS, AUX_LAYERS, aux_name
+from runtime.constants import DEFAULT_OPSET
+from runtime.cli.common import error_exit
 from runtime.errors import SofiEdgeError
 
 NEEDS_TORCH = ("sofi-edge {cmd} needs PyTorch and onnx: install the export extra, "
@@ -35,7 +36,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--msda", default="grid_sample", choices=("grid_sample", "custom"),
                    help="deformable attention as standard GridSample ops, or one sofi_edge::MSDeformAttn node")
     p.add_argument("--opset", type=int, default=DEFAULT_OPSET)
-    p.add_argument("--aux", action="store_true", help="also output decoder layers 0-4 as KEY_auxI")
+    p.add_argument("--aux", action="store_true",
+                   help=f"also output decoder layers 0-{AUX_LAYERS - 1} as {aux_name('KEY', 'I')}")
     p.add_argument("--batch", type=int, default=None, help="fixed batch size (default: dynamic)")
     p.add_argument("--no-verify", dest="verify", action="store_false",
                    help="skip the onnxruntime-vs-torch check (max abs diff <= 1e-4)")
@@ -52,8 +54,7 @@ def run(args: argparse.Namespace) -> int:
             opset=args.opset, aux=args.aux, batch=args.batch, verify=args.verify,
             trust_pickle=args.trust_checkpoint)
     except SofiEdgeError as exc:
-        print(f"sofi-edge export: error: {exc}", file=sys.stderr)
-        return 2
+        return error_exit("sofi-edge export", exc)
     size_mb = result.path.stat().st_size / 2**20
     check = "not verified" if result.max_abs_diff is None else f"verified, max abs diff {result.max_abs_diff:.2e}"
     weights = "RANDOM weights" if result.spec.random_weights else f"checkpoint sha256 {result.spec.checkpoint_sha256[:12]}"

@@ -25,9 +25,9 @@ from runtime.collection.ray_calibrate import calibrate_dataset, source_tree_env 
 from runtime.collection.results import TMP_PREFIX, read_table                         # noqa: E402
 from runtime.collection.rows import error_row, result_row, row_to_record, rows_to_table  # noqa: E402
 from runtime.errors import CollectionError                                           # noqa: E402
-from runtime_models import perfect_outputs, toy_model                                 # noqa: E402
+from tests.support import REPO                                                      # noqa: E402
+from tests.support.runtime_models import perfect_outputs, toy_model                   # noqa: E402
 
-REPO = Path(__file__).resolve().parents[1]
 N_IMAGES, BAD = 60, ("synth_000010b.jpg", "synth_000030b.png", "synth_000050b.jpg")
 CAMERA = {k: v[0] for k, v in perfect_outputs("ctrlc", 4.0, -2.0, 300.0, 320, 240).items()
           if k in ("pred_zvp", "pred_fovy", "pred_hl")}
