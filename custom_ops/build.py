@@ -3,7 +3,9 @@
 ``python -m custom_ops.build`` builds every library that has sources:
 ``msda`` (the onnxruntime MSDeformAttn custom op; with its CUDA kernel where
 nvcc and a CUDA-enabled onnxruntime are present) and ``lsd`` (plain C++ from
-``custom_ops/lsd/*.cc``, if that folder has sources).
+``custom_ops/lsd/*.cc``, if that folder has sources) and ``msda_openvino``
+(the same op as an OpenVINO extension, built against the installed openvino
+wheel's SDK; skipped with a message when openvino is not installed).
 
 A library is rebuilt only when its build key changes: the contents of its
 sources and of the headers beside them, the onnxruntime headers, the
@@ -125,14 +127,16 @@ def _run_compiler(cmd: list[str], what: str) -> None:
 
 def build_library(name: str, sources: list[Path], *, ort_headers: bool, extra_flags: Sequence[str] = (),
                   out_dir: Path | None = None, cuda_sources: Sequence[Path] = (),
-                  cuda_flags: Sequence[str] = ()) -> Path:
+                  cuda_flags: Sequence[str] = (), include_dirs_extra: Sequence[Path] = (),
+                  link_extra: Sequence[str] = ()) -> Path:
     """Compile ``sources`` into ``libsofi_edge_<name>.so`` and return its path.
 
     ``ort_headers`` adds onnxruntime's header folder (fetched if needed) to the
     include path; ``cuda_sources`` are compiled by nvcc and linked with cudart.
     The folder of each source is on the include path too. The result goes to
     ``out_dir`` (default :func:`custom_ops.paths.build_dir`) and is reused
-    while the build key is unchanged. Raises ``CustomOpBuildError``.
+    while the build key is unchanged. ``include_dirs_extra`` and ``link_extra``
+    (linker arguments) add another SDK, e.g. OpenVINO's. Raises ``CustomOpBuildError``.
     """
     sources = [Path(s).resolve() for s in sources]
     cuda_sources = [Path(s).resolve() for s in cuda_sources]
@@ -146,11 +150,12 @@ def build_library(name: str, sources: list[Path], *, ort_headers: bool, extra_fl
     if ort_headers:
         from custom_ops.headers import ort_include_dir  # only builds that need them fetch headers
         include_dirs.append(ort_include_dir())
+    include_dirs += [Path(d) for d in include_dirs_extra]
     includes = [f"-I{d}" for d in include_dirs]
     flags = [*BASE_FLAGS, *extra_flags]
     tools = [cxx]
     nvcc = None
-    link: list[str] = []
+    link: list[str] = list(link_extra)
     if cuda_sources:
         nvcc = nvcc_path()
         if nvcc is None:
@@ -158,7 +163,7 @@ def build_library(name: str, sources: list[Path], *, ort_headers: bool, extra_fl
                                      f"put nvcc on PATH or set CUDA_HOME")
         tools.append(nvcc)
         libdir = _cudart_dir(nvcc)
-        link = [f"-L{libdir}", "-lcudart", f"-Wl,-rpath,{libdir}"]
+        link += [f"-L{libdir}", "-lcudart", f"-Wl,-rpath,{libdir}"]
     key = _build_key(name, sources, cuda_sources, include_dirs, [*flags, *cuda_flags, *link], tools)
 
     out_dir = Path(out_dir) if out_dir else build_dir()
@@ -212,6 +217,57 @@ def build_msda(out_dir: Path | None = None, cuda: bool | None = None) -> Path:
                          cuda_sources=[MSDA_DIR / "kernel_cuda.cu"] if cuda else ())
 
 
+OPENVINO_LIB: str = "msda_openvino"
+OPENVINO_EXTRA: str = "pip install 'sofi-edge[openvino]'"
+
+
+class OpenVINONotInstalled(CustomOpBuildError):
+    """The OpenVINO extension was asked for but the openvino package is not installed."""
+
+
+def openvino_sdk() -> tuple[str, Path, Path]:
+    """(version, include folder, library folder) of the installed openvino wheel, found without importing it."""
+    spec = importlib.util.find_spec("openvino")
+    if spec is None or not spec.submodule_search_locations:
+        raise OpenVINONotInstalled(f"openvino is not installed, so its MSDeformAttn extension is not built; "
+                                   f"install it with `{OPENVINO_EXTRA}` and rerun `python -m custom_ops.build`")
+    root = Path(next(iter(spec.submodule_search_locations)))
+    include, libs = root / "include", root / "libs"
+    if not (include / "openvino" / "op" / "op.hpp").is_file() or not libs.is_dir():
+        raise CustomOpBuildError(f"the openvino package at {root} has no C++ SDK (openvino/include, openvino/libs); "
+                                 f"reinstall the wheel with `{OPENVINO_EXTRA}`")
+    from importlib import metadata
+
+    try:
+        version = metadata.version("openvino")
+    except metadata.PackageNotFoundError:
+        version = "unknown"
+    return version, include, libs
+
+
+def _versioned_lib(libs: Path, stem: str) -> Path:
+    """``libs/<stem>.so`` or its one versioned file (the wheel ships only e.g. libopenvino.so.2650)."""
+    found = sorted(p for p in libs.glob(f"{stem}.so*") if p.name == f"{stem}.so" or p.name[len(stem) + 4:].isdigit())
+    if not found:
+        raise CustomOpBuildError(f"{stem}.so not found in {libs}; reinstall openvino with `{OPENVINO_EXTRA}`")
+    return found[0]
+
+
+def build_msda_openvino(out_dir: Path | None = None) -> Path:
+    """Build the OpenVINO extension of MSDeformAttn against the installed openvino wheel.
+
+    Raises ``OpenVINONotInstalled`` (a ``CustomOpBuildError``) when openvino is absent.
+    """
+    version, include, libs = openvino_sdk()
+    link = [str(_versioned_lib(libs, "libopenvino")), str(_versioned_lib(libs, "libtbb")), f"-Wl,-rpath,{libs}"]
+    flags = [f'-DSOFI_EDGE_DOMAIN="{MSDA_DOMAIN}"', f'-DSOFI_EDGE_MSDA_OP="{MSDA_OP}"',
+             f'-DSOFI_EDGE_OPENVINO_VERSION="{version}"',     # in the build key: a new wheel rebuilds
+             "-fvisibility=hidden", "-ffp-contract=fast", "-Wno-deprecated-declarations"]
+    return build_library(OPENVINO_LIB, [MSDA_DIR / "openvino_ext.cc", MSDA_DIR / "kernel_cpu.cc"],
+                         ort_headers=False, extra_flags=flags, out_dir=out_dir, include_dirs_extra=[include],
+                         link_extra=link)
+
+
 def build_lsd(out_dir: Path | None = None) -> Path:
     """Build the plain C++ LSD library from ``custom_ops/lsd/*.cc``."""
     return build_library("lsd", sorted(LSD_DIR.glob("*.cc")), ort_headers=False, out_dir=out_dir)
@@ -219,7 +275,7 @@ def build_lsd(out_dir: Path | None = None) -> Path:
 
 def available_libraries() -> list[str]:
     """Names of the libraries whose sources are present."""
-    names = ["msda"]
+    names = ["msda", OPENVINO_LIB]
     if LSD_DIR.is_dir() and any(LSD_DIR.glob("*.cc")):
         names.append("lsd")
     return names
@@ -232,7 +288,8 @@ def build_all(out_dir: Path | None = None, cuda: bool | None = None,
     Each library is attempted even if another fails; failures are then raised
     together as one ``CustomOpBuildError``.
     """
-    builders = {"msda": lambda: build_msda(out_dir, cuda), "lsd": lambda: build_lsd(out_dir)}
+    builders = {"msda": lambda: build_msda(out_dir, cuda), "lsd": lambda: build_lsd(out_dir),
+                OPENVINO_LIB: lambda: build_msda_openvino(out_dir)}
     present = available_libraries()
     unknown = [n for n in (names or ()) if n not in present]
     if unknown:
@@ -242,6 +299,11 @@ def build_all(out_dir: Path | None = None, cuda: bool | None = None,
     for name, job in jobs.items():
         try:
             built[name] = job()
+        except OpenVINONotInstalled as exc:
+            if names:                      # asked for by name: not having openvino is an error
+                failed.append(f"[{name}] {exc}")
+            else:                          # an optional extra: say why it is skipped, build the rest
+                print(f"skipped {name}: {exc}", file=sys.stderr)
         except CustomOpBuildError as exc:
             failed.append(f"[{name}] {exc}")
     if failed:

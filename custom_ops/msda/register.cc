@@ -14,6 +14,7 @@
 #include <string>
 #include <vector>
 
+#include "cpu_run.h"
 #include "msda.h"
 #include "validate.h"
 
@@ -28,15 +29,6 @@ namespace sofi_edge {
 namespace {
 
 using Ort::Custom::Tensor;
-
-// Work granularity of one thread-pool task: about 64k multiply-adds, small
-// enough to balance two threads on the decoder's 515 queries, large enough to
-// make the per-task dispatch negligible.
-int64_t items_per_task(const MsdaDims& d) {
-  const int64_t per_item = d.L * d.P * (d.D > 0 ? d.D : 1) * 4;
-  const int64_t items = (int64_t{1} << 16) / (per_item > 0 ? per_item : 1);
-  return items > 0 ? items : 1;
-}
 
 std::vector<int64_t> output_shape(const MsdaDims& d) { return {d.N, d.Lq, d.M * d.D}; }
 
@@ -93,27 +85,22 @@ Ort::Status compute_cpu_impl(OrtKernelContext* context, const Tensor<float>& val
       checked_dims(value, spatial_shapes, level_start_index, sampling_locations, attention_weights, dims);
   if (!err.empty()) return Ort::Status(err.c_str(), ORT_INVALID_ARGUMENT);
 
-  MsdaCpuJob job;
-  job.dims = dims;
-  job.t.output = output.Allocate(output_shape(dims));
+  MsdaTensors t;
+  t.output = output.Allocate(output_shape(dims));
   if (dims.items() == 0 || dims.D == 0) return Ort::Status(nullptr);
-  bind_inputs(job.t, value, spatial_shapes, level_start_index, sampling_locations, attention_weights);
-  job.items_per_task = items_per_task(dims);
-  job.positions_per_task = 256;
-  // ORT's intra-op pool (runs inline when intra_op_num_threads == 1); each task
-  // owns whole output rows, so results do not depend on the thread count.
-  Ort::KernelContext ctx(context);
+  bind_inputs(t, value, spatial_shapes, level_start_index, sampling_locations, attention_weights);
   std::unique_ptr<Scratch> scratch;
-  if (dims.M == 1 || dims.S == 0) {  // already head-major, or nothing to sample
-    job.value_head_major = job.t.value;
-  } else {
-    const size_t floats = static_cast<size_t>(dims.N * dims.S * dims.M * dims.D);
+  if (msda_needs_layout(dims)) {
+    size_t floats = 0;
+    if (!msda_layout_floats(dims, floats)) {
+      return Ort::Status("MSDeformAttn: value's size overflows the address space", ORT_INVALID_ARGUMENT);
+    }
     scratch = std::make_unique<Scratch>(context, sizeof(float) * floats);
-    job.layout_buffer = scratch->data();
-    job.value_head_major = job.layout_buffer;
-    ctx.ParallelFor(msda_cpu_layout_task, job.num_layout_tasks(), 0, &job);
   }
-  ctx.ParallelFor(msda_cpu_task, job.num_tasks(), 0, &job);
+  // ORT's intra-op pool (runs inline when intra_op_num_threads == 1).
+  Ort::KernelContext ctx(context);
+  msda_cpu_run(dims, t, scratch ? scratch->data() : nullptr,
+               [&ctx](void (*fn)(void*, size_t), size_t tasks, void* job) { ctx.ParallelFor(fn, tasks, 0, job); });
   return Ort::Status(nullptr);
 }
 
