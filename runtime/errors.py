@@ -48,3 +48,11 @@ class DatasetError(SofiEdgeError):
 
 class EvaluationError(SofiEdgeError):
     """An evaluation cannot run as asked (e.g. a decoder layer the model was not exported with)."""
+
+
+class EngineError(SofiEdgeError):
+    """A requested inference engine (onnxruntime, OpenVINO) is unknown or not usable here."""
+
+
+class PrecisionError(EngineError):
+    """A requested inference precision (e.g. bf16) is not available on this engine or CPU."""

@@ -142,7 +142,9 @@ def run(args: argparse.Namespace) -> int:
             calibrator = ClassicalCalibrator(lines=args.lines, on_unreliable="raise")
         else:
             calibrator = Calibrator(args.model, args.provider, args.threads, protocol=args.protocol,
-                                    selection=args.selection, seed=args.seed, lines=args.lines)
+                                    selection=args.selection, seed=args.seed, lines=args.lines,
+                                    engine=args.engine)
+            print(f"{prog}: engine {calibrator.engine} ({calibrator.engine_reason})", file=sys.stderr)
     except SofiEdgeError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
@@ -197,6 +199,15 @@ def run(args: argparse.Namespace) -> int:
     return 1 if failed else 0
 
 
+def add_engine_argument(parser: argparse.ArgumentParser) -> None:
+    """``--engine`` (shared by calibrate, eval and bench)."""
+    from runtime.engines import ENGINE_CHOICES
+
+    parser.add_argument("--engine", choices=ENGINE_CHOICES, default="auto",
+                        help="inference engine: auto (OpenVINO when installed and able to read the model, else "
+                             "onnxruntime; see docs/engines.md), onnxruntime, or openvino (the openvino extra)")
+
+
 def register(subparsers) -> None:
     from runtime.pipeline.image import PROTOCOLS
     from runtime.pipeline.lines import BACKENDS
@@ -217,6 +228,7 @@ def register(subparsers) -> None:
     p.add_argument("--threads", type=int, metavar="N", help="onnxruntime intra-op threads")
     p.add_argument("--provider", choices=PROVIDER_CHOICES, default="auto",
                    help="auto: CUDA when onnxruntime-gpu sees a GPU, else CPU")
+    add_engine_argument(p)
     p.add_argument("--every", type=int, default=1, metavar="K", help="videos: use every K-th frame (default 1)")
     p.add_argument("--protocol", choices=PROTOCOLS, default="crop",
                    help="crop: centre square for the network (official HLW protocol, default); resize: stretch")

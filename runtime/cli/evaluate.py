@@ -34,8 +34,12 @@ def run(args: argparse.Namespace) -> int:
             items = items[: max(0, args.limit)]
         extra = {} if args.model == "classical" else {
             "providers": args.provider, "threads": args.threads, "protocol": protocol,
-            "selection": args.selection, "seed": args.seed}
+            "selection": args.selection, "seed": args.seed, "engine": args.engine}
         predictor = load_predictor(args.model, args.layer, lines=args.lines, **extra)
+        engine = getattr(getattr(predictor, "calibrator", predictor), "engine", None)
+        if engine:
+            reason = getattr(predictor, "calibrator", predictor).engine_reason
+            print(f"{prog}: engine {engine} ({reason})", file=sys.stderr)
     except SofiEdgeError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
@@ -60,6 +64,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def register(subparsers) -> None:
+    from runtime.cli.calibrate import add_engine_argument
     from runtime.evaluation.datasets import DATASETS
     from runtime.evaluation.evaluate import LAYERS
     from runtime.pipeline.image import PROTOCOLS
@@ -94,6 +99,7 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of --selection official")
     p.add_argument("--threads", type=int, metavar="N", help="onnxruntime intra-op threads")
     p.add_argument("--provider", choices=PROVIDER_CHOICES, default="auto")
+    add_engine_argument(p)
     p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
                    help="progress bar on stderr (default: when stderr is a terminal)")
     p.set_defaults(func=run)

@@ -55,6 +55,7 @@ class Calibration:
     model_file: str | None = None
     protocol: str = "crop"
     lines_backend: str | None = None     # None when the caller passed the segments in
+    engine: str | None = None            # the inference engine that ran the network (None: no network)
     raw: dict[str, np.ndarray] = field(default_factory=dict, repr=False)   # this image's network outputs
 
     def to_dict(self, include_lines: bool = False) -> dict:
@@ -74,7 +75,8 @@ class Calibration:
             "horizon": np.asarray(self.horizon, float).tolist(),
             "horizon_points": np.asarray(self.horizon_points, float).tolist(),
             "image_size": [int(self.image_size[0]), int(self.image_size[1])],
-            "model": {"arch": self.arch, "file": self.model_file},
+            "model": {"arch": self.arch, "file": self.model_file,
+                      **({"engine": self.engine} if self.engine else {})},
             "protocol": self.protocol,
             "lines": lines,
         }

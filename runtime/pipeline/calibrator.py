@@ -15,7 +15,7 @@ from runtime.errors import NoSegmentsError, SofiEdgeError
 from runtime.pipeline.image import PROTOCOLS, load_bgr, network_input
 from runtime.pipeline.lines import detect_segments, filter_segments, resolve_backend
 from runtime.pipeline.queries import SELECTIONS, LineQueries, build_queries, stack_queries
-from runtime.pipeline.session import LoadedModel, open_model
+from runtime.engines import Engine, open_engine
 
 
 class Calibrator:
@@ -28,16 +28,24 @@ class Calibrator:
     segments in detection order, deterministic) or "official" (512 drawn with
     replacement, weighted by length, from ``seed``). ``lines``: the line-detector
     backend ("auto", "native", "pylsd", "opencv"). ``custom_ops``: see ``open_model``.
+    ``engine``: "auto" (the measured rule of ``runtime.engines.choice``), "onnxruntime" or
+    "openvino" (the ``openvino`` extra); ``self.engine`` names the one picked and
+    ``self.engine_reason`` says why. ``precision``: "f32", or "bf16" on OpenVINO where the
+    CPU has AVX512_BF16/AMX (refused elsewhere).
     """
 
     def __init__(self, model_path: str | Path, providers: str | list[str] | None = None,
                  threads: int | None = None, *, protocol: str = "crop", selection: str = "longest",
-                 seed: int | None = 0, lines: str = "auto", custom_ops: str | Path | None = "auto") -> None:
+                 seed: int | None = 0, lines: str = "auto", custom_ops: str | Path | None = "auto",
+                 engine: str = "auto", precision: str = "f32") -> None:
         if protocol not in PROTOCOLS:
             raise ValueError(f"unknown image protocol {protocol!r}; choose one of {PROTOCOLS}.")
         if selection not in SELECTIONS:
             raise ValueError(f"unknown segment selection {selection!r}; choose one of {SELECTIONS}.")
-        self.model: LoadedModel = open_model(model_path, providers, threads, custom_ops)
+        opened = open_engine(model_path, engine, providers, threads, custom_ops, precision)
+        self.model: Engine = opened.engine
+        self.engine: str = opened.engine.name
+        self.engine_reason: str = opened.reason
         self.spec = self.model.spec
         self.protocol, self.selection, self.seed = protocol, selection, seed
         self.lines_backend = resolve_backend(lines)
@@ -113,6 +121,7 @@ class Calibrator:
                 self.spec.arch, outputs, w, h, protocol=self.protocol, segments=segs, index=k,
                 semantics=self.spec.output_semantics or None, model_file=str(self.model.path),
                 lines_backend=backend))
+            results[-1].engine = self.engine
             k += 1
         return results
 

@@ -1,0 +1,67 @@
+"""Which engine opens a model: the caller's choice, or ``auto``'s measured rule.
+
+The rule (docs/engines.md has the measurements behind it): OpenVINO, when it is
+installed, runs on the CPU and can read the model (SOFI's custom-op export needs
+its ``msda_openvino`` extension built); onnxruntime otherwise — always for CUDA,
+which OpenVINO does not drive. A model OpenVINO cannot open under ``auto`` is
+opened by onnxruntime instead, and ``Opened.reason`` says why.
+"""
+from __future__ import annotations
+
+import importlib.util
+from dataclasses import dataclass
+from pathlib import Path
+
+from runtime.engines.base import Engine
+from runtime.errors import EngineError, SofiEdgeError
+
+ENGINE_CHOICES: tuple[str, ...] = ("auto", "onnxruntime", "openvino")
+
+
+@dataclass
+class Opened:
+    """An engine and why it was picked."""
+
+    engine: Engine
+    requested: str
+    reason: str
+
+
+def _wants_cuda(providers) -> bool:
+    if providers in ("cuda",):
+        return True
+    if providers in (None, "auto"):
+        from runtime.pipeline.session import CUDA, resolve_providers
+        return CUDA in resolve_providers(providers)
+    if isinstance(providers, (list, tuple)):
+        return any((p if isinstance(p, str) else p[0]) != "CPUExecutionProvider" for p in providers)
+    return False
+
+
+def _open(name: str, model_path, providers, threads, custom_ops, precision) -> Engine:
+    if name == "openvino":
+        from runtime.engines.openvino_engine import OpenVINOEngine
+        return OpenVINOEngine.open(model_path, providers, threads, custom_ops, precision)
+    from runtime.engines.ort_engine import OnnxRuntimeEngine
+    return OnnxRuntimeEngine.open(model_path, providers, threads, custom_ops, precision)
+
+
+def open_engine(model_path: str | Path, engine: str = "auto", providers=None, threads: int | None = None,
+                custom_ops: str | Path | None = "auto", precision: str = "f32") -> Opened:
+    """Open ``model_path`` on ``engine`` ("auto", "onnxruntime", "openvino"); see the module docstring."""
+    if engine not in ENGINE_CHOICES:
+        raise EngineError(f"unknown engine {engine!r}; choose one of {', '.join(ENGINE_CHOICES)}.")
+    if engine != "auto":
+        return Opened(_open(engine, model_path, providers, threads, custom_ops, precision), engine, "requested")
+    if importlib.util.find_spec("openvino") is None:
+        reason = "auto: openvino is not installed"
+    elif _wants_cuda(providers):
+        reason = "auto: a CUDA provider was asked for or is available (OpenVINO runs on the CPU here)"
+    else:
+        try:
+            opened = _open("openvino", model_path, providers, threads, custom_ops, precision)
+        except SofiEdgeError as exc:
+            reason = f"auto: OpenVINO could not open it ({exc})"
+        else:
+            return Opened(opened, engine, "auto: OpenVINO is installed and was faster on every arch (docs/engines.md)")
+    return Opened(_open("onnxruntime", model_path, providers, threads, custom_ops, precision), engine, reason)

@@ -1,0 +1,173 @@
+"""The OpenVINO engine: the exported ``.onnx`` read directly, compiled for the CPU.
+
+OpenVINO is an optional extra (``pip install 'sofi-edge[openvino]'``); nothing here is
+imported unless this engine is asked for. SOFI's custom-op export needs the
+``msda_openvino`` extension (``python -m custom_ops.build``), which runs the same
+MSDeformAttn kernel as the onnxruntime op.
+"""
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+
+import numpy as np
+
+from runtime import constants as C
+from runtime.errors import CustomOpLibraryError, EngineError, ModelLoadError, PrecisionError, ProviderError
+from runtime.pipeline.metadata import ModelSpec
+
+NAME = "openvino"
+EXTRA = "pip install 'sofi-edge[openvino]'"
+DEVICE = "CPU"
+PRECISIONS: tuple[str, ...] = ("f32", "bf16")
+EXTENSION_LIB = "msda_openvino"
+EXTENSION_BUILD = "python -m custom_ops.build msda_openvino"
+
+
+def openvino_module():
+    """The ``openvino`` package, or EngineError saying which extra installs it."""
+    try:
+        import openvino
+    except ImportError as exc:
+        raise EngineError(f"the OpenVINO engine needs the openvino package, which is not installed ({exc}); "
+                          f"install the extra with `{EXTRA}`, or use --engine onnxruntime.") from None
+    return openvino
+
+
+def extension_path() -> Path | None:
+    """The built OpenVINO MSDeformAttn extension, or None where it is not built (or custom_ops is absent)."""
+    try:
+        from custom_ops.paths import library_file
+    except ImportError:
+        return None
+    path = library_file(EXTENSION_LIB)
+    return path if path.is_file() else None
+
+
+@functools.lru_cache(maxsize=4)
+def _core(extension: str | None):
+    """One ``ov.Core`` per extension file: an extension is added to a core once, for the process."""
+    ov = openvino_module()
+    core = ov.Core()
+    if extension is not None:
+        try:
+            core.add_extension(extension)
+        except Exception as exc:        # OpenVINO raises RuntimeError subclasses of its own
+            raise CustomOpLibraryError(f"OpenVINO cannot load the MSDeformAttn extension {extension}: {exc}. "
+                                       f"Rebuild it with `{EXTENSION_BUILD}`.") from exc
+    return core
+
+
+def cpu_precisions() -> tuple[str, ...]:
+    """Inference precisions this CPU runs natively under OpenVINO ("bf16" needs AVX512_BF16 or AMX)."""
+    caps = _core(None).get_property(DEVICE, "OPTIMIZATION_CAPABILITIES")
+    return tuple(p for p, cap in (("f32", "FP32"), ("bf16", "BF16")) if cap in caps)
+
+
+def _spec_of(model, path: Path) -> ModelSpec:
+    """The sofi-edge metadata of the ONNX file, which OpenVINO keeps under rt_info['framework']."""
+    props: dict[str, str] = {}
+    if model.has_rt_info(["framework"]):
+        framework = model.get_rt_info(["framework"]).astype(dict)
+        props = {str(k): v.astype(str) if hasattr(v, "astype") else str(v) for k, v in framework.items()}
+    return ModelSpec.from_props(props, source=str(path))
+
+
+def _precision_of(compiled) -> str:
+    """The precision the compiled model really infers at ("f32", "bf16", ...)."""
+    hint = compiled.get_property("INFERENCE_PRECISION_HINT")
+    return {"float32": "f32", "f32": "f32", "bfloat16": "bf16", "bf16": "bf16",
+            "float16": "f16", "f16": "f16"}.get(str(getattr(hint, "type_name", hint)).lower(), str(hint))
+
+
+def _port_name(port, declared: tuple[str, ...]) -> str:
+    """The graph's own name of a port. A tensor OpenVINO merged through an Identity has several names
+    (e.g. {"h", "pred_hline_logits"}) and ``get_any_name`` may return either: prefer the declared one."""
+    names = port.get_names()
+    for name in declared:
+        if name in names:
+            return name
+    return port.get_any_name()
+
+
+class OpenVINOEngine:
+    """A model compiled by OpenVINO for the CPU, latency hint, ``threads`` inference threads."""
+
+    name = NAME
+
+    def __init__(self, path: Path, compiled, spec: ModelSpec, precision: str, threads: int | None) -> None:
+        self.path, self.compiled, self.spec, self.precision, self.threads = path, compiled, spec, precision, threads
+        self.providers = [f"{NAME}:{DEVICE}"]
+        self._request = compiled.create_infer_request()
+        self._inputs = [_port_name(p, spec.inputs) for p in compiled.inputs]
+        self._outputs = [_port_name(p, spec.outputs) for p in compiled.outputs]
+
+    @classmethod
+    def open(cls, model_path: str | Path, providers=None, threads: int | None = None,
+             custom_ops: str | Path | None = "auto", precision: str = "f32") -> "OpenVINOEngine":
+        """Read and compile ``model_path``. ``custom_ops``: "auto" adds the built extension when there is
+        one, a path adds that file, None adds nothing. ``precision``: "f32" or "bf16" (refused where the
+        CPU cannot run it, never silently run as f32)."""
+        path = Path(model_path)
+        if not path.is_file():
+            raise ModelLoadError(f"model file not found: {path}; export one with `sofi-edge export`.")
+        if providers not in (None, "auto", "cpu"):
+            raise ProviderError(f"the OpenVINO engine runs on the CPU only, not provider {providers!r}; use "
+                                "--engine onnxruntime for CUDA.")
+        if precision not in PRECISIONS:
+            raise PrecisionError(f"unknown precision {precision!r} for OpenVINO; choose one of {PRECISIONS}.")
+        openvino_module()
+        if precision not in cpu_precisions():
+            raise PrecisionError(f"this CPU has no native {precision} support in OpenVINO (it lacks AVX512_BF16/AMX; "
+                                 f"OpenVINO reports {', '.join(cpu_precisions())}); use precision 'f32'.")
+        extension = extension_path() if custom_ops == "auto" else (Path(custom_ops) if custom_ops else None)
+        core = _core(None if extension is None else str(extension))
+        try:
+            model = core.read_model(str(path))
+        except Exception as exc:
+            text = str(exc)
+            if C.MSDA_OP in text and C.MSDA_DOMAIN in text:
+                found = "is not built" if extension is None else f"did not convert it ({extension})"
+                raise CustomOpLibraryError(
+                    f"{path} uses the custom node {C.MSDA_DOMAIN}:{C.MSDA_OP}, and its OpenVINO extension {found}. "
+                    f"Build it with `{EXTENSION_BUILD}` (needs openvino installed: {EXTRA}), use --engine "
+                    "onnxruntime, or re-export the model with `--msda grid_sample` (plain ONNX ops).") from exc
+            raise ModelLoadError(f"OpenVINO cannot read {path}: {text.strip().splitlines()[0] if text else exc}. "
+                                 "Check that it is an ONNX model written by `sofi-edge export`.") from exc
+        spec = _spec_of(model, path)
+        names = {p.get_any_name() for p in model.inputs}
+        missing = [n for n in spec.inputs if n not in names]
+        if missing:
+            raise ModelLoadError(f"{path}: metadata declares inputs {missing} the graph lacks; re-export the model.")
+        config = {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_PRECISION_HINT": precision}
+        if threads:
+            config["INFERENCE_NUM_THREADS"] = int(threads)
+        try:
+            compiled = core.compile_model(model, DEVICE, config)
+        except Exception as exc:
+            raise ModelLoadError(f"OpenVINO cannot compile {path} for the {DEVICE}: {exc}") from exc
+        got = _precision_of(compiled)
+        if got != precision:
+            raise PrecisionError(f"OpenVINO compiled {path} at {got}, not the requested {precision}.")
+        return cls(path, compiled, spec, got, threads)
+
+    @property
+    def input_names(self) -> list[str]:
+        return list(self._inputs)
+
+    @property
+    def output_names(self) -> list[str]:
+        return list(self._outputs)
+
+    @property
+    def batch_size(self) -> int | None:
+        dim = self.compiled.inputs[0].get_partial_shape()[0]
+        return dim.get_length() if dim.is_static else None
+
+    def run(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        try:
+            results = self._request.infer({n: np.ascontiguousarray(feeds[n]) for n in self._inputs})
+        except Exception as exc:       # e.g. the MSDeformAttn kernel refusing inconsistent shapes
+            raise EngineError(f"OpenVINO inference on {self.path} failed: {exc}") from exc
+        # The request reuses its output buffers on the next call: hand out copies.
+        return {name: np.array(results[port]) for name, port in zip(self._outputs, self.compiled.outputs)}
