@@ -70,9 +70,13 @@ def write_photos(cases, folder: Path) -> list[tuple[str, Path]]:
 
 
 def bench_e2e(arch: str, backend: str, model_path: Path, cases, threads: int, budget: Budget,
-              log=print) -> list[dict]:
-    """One row per photo: stage medians, their sum, the whole call, and the share outside the model."""
-    cal = Calibrator(model_path, providers="cpu", threads=threads)
+              log=print, engine: str = "onnxruntime") -> list[dict]:
+    """One row per photo: stage medians, their sum, the whole call, and the share outside the model.
+
+    ``engine``: the Calibrator's (``auto`` follows its rule; the row names the engine that ran)."""
+    if engine == "onnxruntime" and backend.startswith("ov-"):
+        engine = "openvino"
+    cal = Calibrator(model_path, providers="cpu", threads=threads, engine=engine)
     rows = []
     with tempfile.TemporaryDirectory(prefix="sofi-edge-bench-") as tmp:
         for name, path in write_photos(cases, Path(tmp)):
@@ -94,11 +98,11 @@ def bench_e2e(arch: str, backend: str, model_path: Path, cases, threads: int, bu
             outside = sum(st.median_ms for s, st in stages.items() if s != "model")
             case = next(c for c in cases if c.name == name)
             rows.append({
-                "arch": arch, "backend": backend, "threads": threads, "image": name,
+                "arch": arch, "backend": backend, "engine": cal.engine, "threads": threads, "image": name,
                 "size": list(case.size), "segments": count, "lines_backend": cal.lines_backend,
                 "protocol": cal.protocol, "stages": {s: st.to_dict() for s, st in stages.items()},
                 "stage_sum_ms": round(outside + model_ms, 3), "calibrate": Stats.from_seconds(whole).to_dict(),
                 "outside_model_ms": round(outside, 3), "outside_fraction": round(outside / model_ms, 6)})
-            log(f"  {arch} {backend} {name}: model {model_ms:.0f} ms, outside {outside:.1f} ms "
+            log(f"  {arch} {backend} ({cal.engine}) {name}: model {model_ms:.0f} ms, outside {outside:.1f} ms "
                 f"({100 * outside / model_ms:.1f}%), calibrate {Stats.from_seconds(whole).median_ms:.0f} ms")
     return rows

@@ -1,4 +1,4 @@
-"""Model-only latency: PyTorch eager vs onnxruntime (decomposed, custom op), batch × threads.
+"""Model-only latency: PyTorch eager vs onnxruntime vs OpenVINO (decomposed, custom op), batch × threads.
 
 The network alone, inputs ready in memory — what the papers' FPS measure
 (sofi.md §7). For each arch, thread count and batch, every backend is timed
@@ -17,7 +17,9 @@ from . import gemm
 from .common import Budget, Stats, fps, measure_interleaved, ort_session, session_runner, torch_module
 
 TORCH, DECOMPOSED, CUSTOM = "pytorch", "ort-decomposed", "ort-custom"
-BACKENDS: tuple[str, ...] = (TORCH, DECOMPOSED, CUSTOM)
+OV_DECOMPOSED, OV_CUSTOM = "ov-decomposed", "ov-custom"        # OpenVINO f32 on the same two exports
+BACKENDS: tuple[str, ...] = (TORCH, DECOMPOSED, CUSTOM, OV_DECOMPOSED, OV_CUSTOM)
+OPENVINO_BACKENDS: tuple[str, ...] = (OV_DECOMPOSED, OV_CUSTOM)
 
 
 def torch_model(arch: str, checkpoint: str | Path | None = None):
@@ -56,7 +58,7 @@ def bench_arch(arch: str, models: dict[str, Path], cases, budget: Budget, thread
                log=print) -> tuple[list[dict], list[dict]]:
     """Model rows and GEMM-limit rows for one arch.
 
-    ``models``: backend → ONNX path; ``torch_net``: the PyTorch model or None. Each
+    ``models``: backend → ONNX path (``ov-*`` backends run on OpenVINO f32); ``torch_net``: the PyTorch model or None. Each
     (threads, batch) group times the backends and the GEMM probes interleaved; the
     models' ``peak_fraction`` is against that group's numpy GEMM median (or
     ``fallback_peaks[threads]`` where numpy's BLAS threads cannot be set).
@@ -67,15 +69,21 @@ def bench_arch(arch: str, models: dict[str, Path], cases, budget: Budget, thread
     for t in threads:
         if torch_net is not None:
             torch_module().set_num_threads(t)
-        sessions = {name: ort_session(path, t) for name, path in models.items()}
+        from .bench_engines import engine_runner, ov_engine
+
+        sessions = {name: ort_session(path, t) for name, path in models.items() if name not in OPENVINO_BACKENDS}
+        engines = {name: ov_engine(path, t) for name, path in models.items() if name in OPENVINO_BACKENDS}
         probes = gemm.reference_callables(t)
-        names = tuple(i.name for i in next(iter(sessions.values())).get_inputs())   # the arch's input order
+        first = next(iter(sessions.values()), None)
+        names = (tuple(i.name for i in first.get_inputs()) if first is not None      # the arch's input order
+                 else tuple(next(iter(engines.values())).input_names))
         for b in batches:
             feeds = batch_feeds(cases, b)
             fns = {}
             if torch_net is not None:
                 fns[TORCH] = torch_runner(torch_net, names, feeds)
             fns.update({name: session_runner(s, feeds) for name, s in sessions.items()})
+            fns.update({name: engine_runner(e, feeds) for name, e in engines.items()})
             fns.update(probes)
             stats = measure_interleaved(fns, budget)
             limits = {name: gemm.gemm_flops() / (stats[name].median_ms / 1e3) / 1e9 for name in probes}
@@ -88,5 +96,5 @@ def bench_arch(arch: str, models: dict[str, Path], cases, budget: Budget, thread
                     rows.append(model_row(arch, name, b, t, st, gflop_per_image, peak))
             log(f"  {arch} b{b} t{t}: " + ", ".join(f"{n} {stats[n].median_ms:.0f} ms" for n in fns if n not in probes)
                 + "; GEMM " + ", ".join(f"{n[5:]} {v:.0f} GFLOP/s" for n, v in limits.items()))
-        del sessions
+        del sessions, engines
     return rows, refs

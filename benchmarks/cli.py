@@ -14,7 +14,7 @@ from runtime.constants import ARCHS, DEFAULT_OPSET
 from runtime.errors import SofiEdgeError
 
 _REPO = Path(__file__).resolve().parents[1]
-PARTS: tuple[str, ...] = ("models", "profile", "e2e", "variants")   # in the order they run
+PARTS: tuple[str, ...] = ("models", "engines", "profile", "e2e", "variants")   # in the order they run
 
 
 def _benchmarks():
@@ -58,6 +58,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--fixtures", help="folder of the official fixture cases (default ../shared/fixtures/official)")
     p.add_argument("--opset", type=int, default=DEFAULT_OPSET)
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    from runtime.cli.calibrate import add_engine_argument
+
+    add_engine_argument(p, "auto: onnxruntime and OpenVINO columns (OpenVINO where installed; the e2e part uses "
+                           "the Calibrator's auto rule); onnxruntime or openvino: that engine's columns only")
     p.set_defaults(func=run)
 
 
@@ -73,7 +77,8 @@ def run(args: argparse.Namespace) -> int:
             budget=Budget(args.warmup, args.runs, args.min_time, max(args.max_runs, args.runs)),
             parts=tuple(args.only), cache=Path(args.cache) if args.cache else None,
             checkpoints=dict(args.checkpoint), opset=args.opset,
-            fixtures=Path(args.fixtures) if args.fixtures else None, use_torch=args.use_torch)
+            fixtures=Path(args.fixtures) if args.fixtures else None, use_torch=args.use_torch,
+            engine=args.engine)
         log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr, flush=True))
         results = suite.run_suite(opts, log)
         paths = report.write_outputs(results, Path(args.out))

@@ -158,7 +158,25 @@ def machine_info() -> dict:
             "load_average_start": [round(x, 2) for x in os.getloadavg()]}
     torch = torch_module()
     info["torch"] = torch.__version__ if torch is not None else None
+    from importlib import metadata
+
+    try:
+        info["openvino"] = metadata.version("openvino")
+    except metadata.PackageNotFoundError:
+        info["openvino"] = None
+    info["cpu_flags"] = sorted(cpu_flags() & {"avx2", "avx512f", "avx512_vnni", "avx512_bf16", "amx_bf16", "amx_int8"})
     return info
+
+
+def cpu_flags() -> set[str]:
+    """The CPU's feature flags from /proc/cpuinfo (empty where it cannot be read)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
 
 
 def torch_module():

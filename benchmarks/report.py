@@ -24,7 +24,8 @@ from .bench_models import BACKENDS as BACKEND_ORDER
 ARCH_NAMES = {"sofi": "SOFI", "ctrlc": "CTRL-C", "mscc": "MSCC"}
 STAGE_COLORS = {"decode": (180, 119, 31), "lsd": (14, 127, 255), "queries": (44, 160, 44),
                 "preprocess": (40, 39, 214), "model": (189, 103, 148), "postprocess": (75, 86, 140)}  # BGR
-BACKEND_COLORS = {"pytorch": (40, 39, 214), "ort-decomposed": (14, 127, 255), "ort-custom": (44, 160, 44)}
+BACKEND_COLORS = {"pytorch": (40, 39, 214), "ort-decomposed": (14, 127, 255), "ort-custom": (44, 160, 44),
+                  "ov-decomposed": (180, 119, 31), "ov-custom": (148, 103, 189)}
 
 
 def _archs(res: dict) -> list[str]:
@@ -40,10 +41,11 @@ def _fmt(v: float | None, digits: int = 0) -> str:
 
 
 def _backend_label(arch: str, backend: str, res: dict) -> str:
-    if backend == "ort-decomposed" and res["flops"][arch]["gmacs_by_op"].get("GridSample", 0) == 0:
-        return "onnxruntime"                         # no deformable attention: one export only
+    if backend in ("ort-decomposed", "ov-decomposed") and res["flops"][arch]["gmacs_by_op"].get("GridSample", 0) == 0:
+        return "onnxruntime" if backend == "ort-decomposed" else "OpenVINO f32"   # no deformable attention: one export
     return {"pytorch": "PyTorch eager", "ort-decomposed": "onnxruntime, decomposed",
-            "ort-custom": "onnxruntime, custom op"}[backend]
+            "ort-custom": "onnxruntime, custom op", "ov-decomposed": "OpenVINO f32, decomposed",
+            "ov-custom": "OpenVINO f32, custom op (extension)"}[backend]
 
 
 def models_table(res: dict) -> list[str]:
@@ -98,7 +100,7 @@ def e2e_table(res: dict) -> list[str]:
     lines = ["| model | photo | segments | " + " | ".join(f"{s} ms" for s in STAGES)
              + " | outside model | `calibrate` ms |", "|---|---|" + "---:|" * (len(STAGES) + 3)]
     for r in rows:
-        lines.append(f"| {ARCH_NAMES[r['arch']]} ({r['backend']}) | {r['image']} {r['size'][0]}×{r['size'][1]} | "
+        lines.append(f"| {ARCH_NAMES[r['arch']]} ({r.get('engine', r['backend'])}) | {r['image']} {r['size'][0]}×{r['size'][1]} | "
                      f"{r['segments']} | " + " | ".join(f"{r['stages'][s]['median_ms']:.1f}" for s in STAGES)
                      + f" | {100 * r['outside_fraction']:.1f}% | {r['calibrate']['median_ms']:.0f} |")
     return lines
@@ -113,6 +115,26 @@ def variants_table(res: dict) -> list[str]:
         d = r["max_abs_deviation_deg"]
         lines.append(f"| {ARCH_NAMES[r['arch']]} | {r['variant']} | {r['median_ms']:,.0f} | {r['fps']:.2f} | "
                      f"{r['speedup_vs_reference']:.2f}× | {d['pitch']:.2g} | {d['roll']:.2g} | {d['vfov']:.2g} |")
+    return lines
+
+
+def engines_table(res: dict) -> list[str]:
+    rows = res.get("engines", [])
+    if not rows:
+        return []
+    lines = ["| model | engine / export / precision | ms | FPS | speed-up | Δpitch ° | Δroll ° | ΔvFoV ° | runs as |",
+             "|---|---|" + "---:|" * 6 + "---|"]
+    for r in rows:
+        if not r.get("available"):
+            lines.append(f"| {ARCH_NAMES[r['arch']]} | {r['variant']} | — | — | — | — | — | — | not available: "
+                         f"{r['reason']} |")
+            continue
+        d = r["max_abs_deviation_deg"]
+        ops = r.get("exec_precisions")
+        runs = r["precision"] + (" (dense layers: " + ", ".join(f"{v} {k}" for k, v in sorted(ops.items())) + ")"
+                                 if ops else "")
+        lines.append(f"| {ARCH_NAMES[r['arch']]} | {r['variant']} | {r['median_ms']:,.0f} | {r['fps']:.2f} | "
+                     f"{r['speedup_vs_reference']:.2f}× | {d['pitch']:.2g} | {d['roll']:.2g} | {d['vfov']:.2g} | {runs} |")
     return lines
 
 
@@ -147,11 +169,13 @@ def markdown(res: dict) -> str:
     s = res["settings"]
     out = [f"Measured {res['created']} on **{m['cpu']}** ({m['logical_cpus']} logical CPUs; load average "
            f"{m['load_average_start'][0]} at start, {m.get('load_average_end', ['?'])[0]} at end), onnxruntime "
-           f"{m['onnxruntime']}, PyTorch {m['torch'] or 'not installed'}, numpy {m['numpy']}. Weights: {weights}. "
+           f"{m['onnxruntime']}, OpenVINO {m.get('openvino') or 'not installed'}, PyTorch {m['torch'] or 'not installed'}, numpy {m['numpy']}. Weights: {weights}. "
            f"Timing: {s['warmup']} warm-up round(s), then at least {s['min_runs']} interleaved runs and "
            f"{s['min_time_s']} s per setting; median and p90.", ""]
     for title, table in (("Model only (network forward, inputs in memory)", models_table(res)),
                          ("GEMM limit, sampled in the same rounds", gemm_table(res)),
+                         ("Engines and precisions (batch 1; speed-up and deviations against the onnxruntime fp32 "
+                          "path: SOFI's custom op, the CTRL-C/MSCC export)", engines_table(res)),
                          ("End to end (`Calibrator.calibrate`, median ms per stage)", e2e_table(res)),
                          ("onnxruntime variants (batch 1; deviations against decomposed/all, fp32)", variants_table(res)),
                          ("Where the time goes (onnxruntime profiler, batch 1)", profile_table(res)),

@@ -17,7 +17,8 @@ from runtime.pipeline.metadata import read_spec
 
 from . import gemm
 from .bench_e2e import bench_e2e
-from .bench_models import CUSTOM, DECOMPOSED, TORCH, bench_arch, torch_model
+from .bench_engines import bench_engines, openvino_status
+from .bench_models import CUSTOM, DECOMPOSED, OPENVINO_BACKENDS, OV_CUSTOM, OV_DECOMPOSED, TORCH, bench_arch, torch_model
 from .bench_variants import bench_variants
 from .common import Budget, cache_dir, machine_info, torch_module
 from .exports import BenchError, ensure_export, source_digest, weights_tag
@@ -30,6 +31,7 @@ PAPER_GPU_FPS = {"ctrlc": 22.6, "mscc": 18.0, "sofi": 21.6}   # SOFI paper, netw
 GOAL_OUTSIDE = 0.15
 GOAL_PEAK = 0.60
 GOAL_CUSTOM_SPEEDUP = 3.0
+GOAL_ENGINE_SPEEDUP = {"sofi": 1.3, "ctrlc": 1.15, "mscc": 1.15}   # best engine vs today's onnxruntime path
 
 
 @dataclass
@@ -45,6 +47,7 @@ class Options:
     fixtures: Path | None = None
     use_torch: bool = True
     profile_runs: int = 2
+    engine: str = "auto"           # auto: every engine installed; onnxruntime / openvino: that one only
 
 
 def _log_default(msg: str) -> None:
@@ -69,17 +72,41 @@ def prepare_models(opts: Options, log) -> tuple[dict[str, dict[str, Path]], dict
     """arch → {backend: ONNX file}, and notes (weights, custom-op availability) for the JSON."""
     folder = cache_dir(opts.cache)
     custom_ok, why = custom_op_status()
+    ov_ok, ov_custom_ok, ov_why = openvino_status() if opts.engine != "onnxruntime" else (False, False, "--engine")
+    if opts.engine == "openvino" and not ov_ok:
+        raise BenchError(f"--engine openvino: {ov_why}")
     models, notes = {}, {"cache": str(folder), "source_digest": source_digest(), "custom_op": custom_ok,
-                         "custom_op_error": why, "weights": {}}
+                         "custom_op_error": why, "openvino": ov_ok, "openvino_extension": ov_custom_ok,
+                         "openvino_error": ov_why, "weights": {}}
     for arch in opts.archs:
         ckpt = opts.checkpoints.get(arch)
         notes["weights"][arch] = "random (speed only)" if ckpt is None else f"checkpoint {Path(ckpt).name} ({weights_tag(ckpt)})"
         log(f"{arch}: export (cache {folder})")
         decomposed = ensure_export(folder, arch, "grid_sample", opts.opset, ckpt, log)
         models[arch] = {DECOMPOSED: decomposed}
-        if read_spec(decomposed).msda != "none" and custom_ok:
+        uses_msda = read_spec(decomposed).msda != "none"
+        if uses_msda and (custom_ok or ov_custom_ok):
             models[arch][CUSTOM] = ensure_export(folder, arch, "custom", opts.opset, ckpt, log)
+        if ov_ok:
+            models[arch][OV_DECOMPOSED] = decomposed
+            if uses_msda and ov_custom_ok:
+                models[arch][OV_CUSTOM] = models[arch][CUSTOM]
+        if not custom_ok:
+            models[arch].pop(CUSTOM, None)
+        if opts.engine == "openvino":
+            models[arch] = {b: p for b, p in models[arch].items() if b in OPENVINO_BACKENDS}
+    notes["openvino_models"] = ov_ok
     return models, notes
+
+
+def export_modes(arch: str, opts: Options, log) -> dict[str, Path]:
+    """mode → fp32 export for the engines part (the same cached files as the models part)."""
+    folder = cache_dir(opts.cache)
+    ckpt = opts.checkpoints.get(arch)
+    modes = {"decomposed": ensure_export(folder, arch, "grid_sample", opts.opset, ckpt, log)}
+    if read_spec(modes["decomposed"]).msda != "none":
+        modes["custom"] = ensure_export(folder, arch, "custom", opts.opset, ckpt, log)
+    return modes
 
 
 def run_suite(opts: Options, log=_log_default) -> dict:
@@ -103,7 +130,7 @@ def run_suite(opts: Options, log=_log_default) -> dict:
     cases = load_cases(opts.fixtures)
     out["inputs"] = [{"name": c.name, "size": list(c.size), "segments": int(len(c.segments)), "source": c.source}
                      for c in cases]
-    flops = {arch: count_flops(m[DECOMPOSED], 1) for arch, m in models.items()}
+    flops = {arch: count_flops(next(iter(m.values())), 1) for arch, m in models.items()}
     out["flops"] = {arch: f.to_dict() for arch, f in flops.items()}
     top_threads = max(opts.threads)
 
@@ -119,11 +146,19 @@ def run_suite(opts: Options, log=_log_default) -> dict:
             out["gemm"] += refs
             del net
         out["gemm_limit"] = summarise_gemm(out["gemm"])
+    if "engines" in opts.parts:
+        log("engines and precisions")
+        out["engines"] = []
+        for arch in models:
+            out["engines"] += bench_engines(arch, export_modes(arch, opts, log), cases, top_threads, opts.budget,
+                                            notes["openvino"], notes["openvino_extension"], log)
     if "profile" in opts.parts:
         log("onnxruntime profiles")
         out["profiles"] = []
         for arch, files in models.items():
             for backend, path in files.items():
+                if backend in OPENVINO_BACKENDS:
+                    continue
                 prof = profile_session(path, batch_feeds(cases, 1), top_threads, opts.profile_runs)
                 prof["ops"] = prof["ops"][:12]
                 out["profiles"].append({"arch": arch, "backend": backend, "batch": 1, "threads": top_threads, **prof})
@@ -131,8 +166,9 @@ def run_suite(opts: Options, log=_log_default) -> dict:
         log("end to end")
         out["e2e"] = []
         for arch, files in models.items():
-            backend = CUSTOM if CUSTOM in files else DECOMPOSED
-            out["e2e"] += bench_e2e(arch, backend, files[backend], cases, top_threads, opts.budget, log)
+            backend = next(b for b in (CUSTOM, OV_CUSTOM, DECOMPOSED, OV_DECOMPOSED) if b in files)
+            out["e2e"] += bench_e2e(arch, backend, files[backend], cases, top_threads, opts.budget, log,
+                                    engine=opts.engine)
     if "variants" in opts.parts:
         log("onnxruntime variants")
         out["variants"] = []
@@ -207,10 +243,39 @@ def evaluate_goals(res: dict) -> list[dict]:
                       "value": best["peak_fraction"], "met": best["peak_fraction"] >= GOAL_PEAK,
                       "detail": f"{best['backend']} batch 1, {top} threads: {best['gflops_per_s']:.0f} GFLOP/s; "
                                 + ", ".join(f"b{r['batch']}/t{r['threads']} {r.get('peak_fraction', 0):.0%}" for r in others)})
+    goals += engine_goals(res)
     custom, dec = _row(rows, "sofi", CUSTOM, 1, top), _row(rows, "sofi", DECOMPOSED, 1, top)
     if custom and dec:
         ratio = dec["median_ms"] / custom["median_ms"]
         goals.append({"id": "sofi_custom_vs_decomposed", "target": f">= {GOAL_CUSTOM_SPEEDUP:.0f}x at {top} threads",
                       "value": round(ratio, 3), "met": ratio >= GOAL_CUSTOM_SPEEDUP,
                       "detail": f"batch 1: decomposed {dec['median_ms']:.0f} ms, custom {custom['median_ms']:.0f} ms"})
+    return goals
+
+
+def engine_goals(res: dict) -> list[dict]:
+    """Best engine against today's onnxruntime path (SOFI: the custom op), from the models part (f32, same
+    rounds) and, with precision variants, from the engines part (their camera deviation in the detail)."""
+    goals, rows = [], res.get("models", [])
+    top = max(res["settings"]["threads"])
+    for arch in res["settings"]["archs"]:
+        target = GOAL_ENGINE_SPEEDUP[arch]
+        base = _row(rows, arch, CUSTOM if arch == "sofi" else DECOMPOSED, 1, top)
+        cands = [r for r in rows if r["arch"] == arch and r["batch"] == 1 and r["threads"] == top
+                 and r["backend"] != TORCH]
+        if base and cands:
+            best = min(cands, key=lambda r: r["median_ms"])
+            ratio = base["median_ms"] / best["median_ms"]
+            goals.append({"id": f"best_engine_f32.{arch}", "target": f">= {target}x vs {base['backend']} (b1, t{top})",
+                          "value": round(ratio, 3), "met": ratio >= target,
+                          "detail": f"best {best['backend']} {best['median_ms']:.0f} ms vs {base['median_ms']:.0f} ms; "
+                                    + ", ".join(f"{r['backend']} {base['median_ms'] / r['median_ms']:.2f}x" for r in cands)})
+        variants = [r for r in res.get("engines", []) if r["arch"] == arch and r.get("available")]
+        if variants:
+            best = max(variants, key=lambda r: r["speedup_vs_reference"])
+            d = best["max_abs_deviation_deg"]
+            goals.append({"id": f"best_engine_any_precision.{arch}", "target": f">= {target}x vs {best['reference']}",
+                          "value": best["speedup_vs_reference"], "met": best["speedup_vs_reference"] >= target,
+                          "detail": f"{best['variant']} ({best['precision']}); deviation from fp32: pitch "
+                                    f"{d['pitch']:.2g}°, roll {d['roll']:.2g}°, vFoV {d['vfov']:.2g}°"})
     return goals

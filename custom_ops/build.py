@@ -227,7 +227,10 @@ class OpenVINONotInstalled(CustomOpBuildError):
 
 def openvino_sdk() -> tuple[str, Path, Path]:
     """(version, include folder, library folder) of the installed openvino wheel, found without importing it."""
-    spec = importlib.util.find_spec("openvino")
+    try:
+        spec = importlib.util.find_spec("openvino")
+    except ValueError:                 # sys.modules["openvino"] is None: import blocked
+        spec = None
     if spec is None or not spec.submodule_search_locations:
         raise OpenVINONotInstalled(f"openvino is not installed, so its MSDeformAttn extension is not built; "
                                    f"install it with `{OPENVINO_EXTRA}` and rerun `python -m custom_ops.build`")

@@ -35,3 +35,10 @@ def exported(tmp_path_factory, msda_library):
                                      msda=mode, aux=True, verify=False)
         return cache[key]
     return get
+
+
+@pytest.fixture(scope="session")
+def openvino_extension():
+    """The MSDeformAttn OpenVINO extension, built (or found in the build cache) once; needs openvino."""
+    from custom_ops.build import build_msda_openvino
+    return build_msda_openvino()

@@ -28,6 +28,7 @@ from benchmarks.profile import summarise_trace  # noqa: E402
 from benchmarks.report import chart, markdown  # noqa: E402
 from runtime.cli import main as cli  # noqa: E402
 from runtime.constants import MSDA_DOMAIN, MSDA_OP  # noqa: E402
+from runtime.engines.choice import openvino_installed  # noqa: E402
 
 TINY = ["--runs", "1", "--warmup", "0", "--min-time", "0", "--batches", "1", "--threads", "1"]
 
@@ -155,7 +156,8 @@ def test_bench_writes_every_part(bench_run):
     assert res["exports"]["weights"]["ctrlc"].startswith("random")
     assert res["flops"]["ctrlc"]["gflops"] > 50 and res["flops"]["ctrlc"]["unknown_nodes"] == []
     backends = {r["backend"] for r in res["models"]}
-    assert backends == {"pytorch", "ort-decomposed"}        # CTRL-C has no deformable attention: no custom column
+    # CTRL-C has no deformable attention: no custom column; OpenVINO's beside onnxruntime's where installed.
+    assert backends == {"pytorch", "ort-decomposed"} | ({"ov-decomposed"} if openvino_installed() else set())
     for r in res["models"]:
         assert r["runs"] == 1 and r["median_ms"] > 0 and r["fps"] == pytest.approx(1e3 / r["median_ms"], rel=1e-3)
         assert r["gflops_per_s"] == pytest.approx(res["flops"]["ctrlc"]["gflops"] / (r["median_ms"] / 1e3), rel=1e-3)
@@ -172,7 +174,17 @@ def test_bench_writes_every_part(bench_run):
     assert variants["decomposed/all"]["max_abs_deviation_deg"] == {"pitch": 0.0, "roll": 0.0, "vfov": 0.0}
     assert variants["decomposed/disable"]["max_abs_deviation_deg"]["pitch"] < 1e-3
     assert variants["decomposed/all-ort-fusions"]["max_abs_deviation_deg"]["pitch"] < 1e-3
-    assert {g["id"] for g in res["goals"]} == {"ort_faster_than_pytorch.ctrlc"}
+    engines = {r["variant"]: r for r in res["engines"]}
+    ref = engines["onnxruntime/decomposed/f32"]
+    assert ref["speedup_vs_reference"] == 1.0 and ref["max_abs_deviation_deg"] == {"pitch": 0.0, "roll": 0.0, "vfov": 0.0}
+    if openvino_installed():
+        ov32 = engines["openvino/decomposed/f32"]
+        assert ov32["precision"] == "f32" and set(ov32["exec_precisions"]) == {"f32"}
+        assert max(ov32["max_abs_deviation_deg"].values()) < 1e-3
+        bf16 = engines["openvino/decomposed/bf16"]       # bf16 where it really runs, else why not
+        assert (bf16["available"] and bf16["exec_precisions"].get("bf16", 0) > 0) or "bf16" in bf16["reason"]
+    assert {g["id"] for g in res["goals"]} == {"ort_faster_than_pytorch.ctrlc", "best_engine_f32.ctrlc",
+                                               "best_engine_any_precision.ctrlc"}
     text = (out / "bench.md").read_text()
     assert "| CTRL-C | PyTorch eager |" in text and "| CTRL-C | onnxruntime |" in text and "CTRL-C 22.6" in text
     png = cv2.imread(str(out / "bench.png"))
@@ -205,7 +217,7 @@ def test_bench_without_torch_reuses_the_cache(bench_run, tmp_path):
     assert proc.returncode == 0, proc.stderr
     res = json.loads((out / "bench.json").read_text())
     assert res["settings"]["pytorch"] is False and res["machine"]["torch"] is None
-    assert {r["backend"] for r in res["models"]} == {"ort-decomposed"}
+    assert {r["backend"] for r in res["models"]} == {"ort-decomposed"} | ({"ov-decomposed"} if openvino_installed() else set())
     assert "e2e" not in res and res["goals"][0]["met"] is None
 
 

@@ -4,7 +4,9 @@ The fixtures used the Google Street View loader (``resize`` protocol) and the 51
 longest segments, which are the Calibrator's ``protocol="resize"`` and default
 selection; their segments are passed in, so the line detector is not involved.
 The exports are shared with test_export.py (conftest.py); SOFI's uses the custom MSDeformAttn
-node, so the Calibrator's automatic registration of the custom-op library is covered.
+node, so the Calibrator's automatic registration of the custom-op library is covered. Every
+case runs on onnxruntime and on OpenVINO (SOFI in both MSDA modes there: the custom node
+through the msda_openvino extension, and the GridSample decomposition).
 """
 from __future__ import annotations
 
@@ -12,18 +14,34 @@ import numpy as np
 import pytest
 
 from runtime import Calibrator, decode_outputs
+from runtime.engines.choice import openvino_installed
 
 from official_fixtures import expected_outputs, load_case
 
 CASES = [("sofi", "street", "custom"), ("ctrlc", "mosaic", "grid_sample"), ("mscc", "street", "grid_sample")]
+OPENVINO_CASES = CASES + [("sofi", "street", "grid_sample")]
 TOL = 1e-4
+needs_openvino = pytest.mark.skipif(not openvino_installed(),
+                                    reason="openvino is not installed (pip install 'sofi-edge[openvino]')")
 
 
 @pytest.mark.parametrize("arch,case_name,msda", CASES, ids=[f"{a}.{c}.{m}" for a, c, m in CASES])
 def test_calibrator_reproduces_the_official_outputs(exported, arch, case_name, msda):
+    check_official(exported, arch, case_name, msda, "onnxruntime")
+
+
+@needs_openvino
+@pytest.mark.parametrize("arch,case_name,msda", OPENVINO_CASES, ids=[f"{a}.{c}.{m}" for a, c, m in OPENVINO_CASES])
+def test_openvino_reproduces_the_official_outputs(exported, openvino_extension, arch, case_name, msda):
+    check_official(exported, arch, case_name, msda, "openvino")
+
+
+def check_official(exported, arch: str, case_name: str, msda: str, engine: str) -> None:
+    """The Calibrator on ``engine`` gives the fixture case's official outputs to TOL."""
     case = load_case(arch, case_name)
     h, w = case["image_bgr"].shape[:2]
-    calibrator = Calibrator(exported(arch, msda, case_name).path, protocol="resize")
+    calibrator = Calibrator(exported(arch, msda, case_name).path, protocol="resize", engine=engine)
+    assert calibrator.engine == engine and calibrator.model.precision == "f32"
     assert calibrator.spec.arch == arch and calibrator.spec.msda == (msda if arch == "sofi" else "none")
     cal = calibrator.calibrate(case["image_bgr"], segments=case["lsd_segments_px"])
     np.testing.assert_array_equal(cal.segments, case["selected_segments_px"])

@@ -11,6 +11,7 @@
 #include <openvino/core/extension.hpp>
 #include <openvino/core/op_extension.hpp>
 #include <openvino/frontend/onnx/extension/conversion.hpp>
+#include <openvino/op/constant.hpp>
 #include <openvino/op/op.hpp>
 
 #include <limits>
@@ -111,7 +112,17 @@ class MSDeformAttn : public ov::op::Op {
         s.emplace_back(shape.begin(), shape.end());
       }
       MsdaDims dims;
-      const std::string err = msda_dims(s[0], s[1], s[2], s[3], s[4], dims);
+      std::string err = msda_dims(s[0], s[1], s[2], s[3], s[4], dims);
+      // An export bakes the level table in as constants: a crafted one is refused at compile time.
+      const auto shapes = ov::as_type_ptr<ov::op::v0::Constant>(input_value(1).get_node_shared_ptr());
+      const auto starts = ov::as_type_ptr<ov::op::v0::Constant>(input_value(2).get_node_shared_ptr());
+      if (err.empty() && shapes && starts) {
+        const std::vector<int64_t> table = shapes->cast_vector<int64_t>();
+        const std::vector<int64_t> first = starts->cast_vector<int64_t>();
+        if (table.size() == static_cast<size_t>(2 * dims.L) && first.size() == static_cast<size_t>(dims.L)) {
+          err = msda_levels(dims, table.data(), first.data());
+        }
+      }
       NODE_VALIDATION_CHECK(this, err.empty(), err);
     }
     ov::PartialShape out = ov::PartialShape::dynamic(3);

@@ -199,13 +199,14 @@ def run(args: argparse.Namespace) -> int:
     return 1 if failed else 0
 
 
-def add_engine_argument(parser: argparse.ArgumentParser) -> None:
+def add_engine_argument(parser: argparse.ArgumentParser, help: str | None = None) -> None:
     """``--engine`` (shared by calibrate, eval and bench)."""
     from runtime.engines import ENGINE_CHOICES
 
     parser.add_argument("--engine", choices=ENGINE_CHOICES, default="auto",
-                        help="inference engine: auto (OpenVINO when installed and able to read the model, else "
-                             "onnxruntime; see docs/engines.md), onnxruntime, or openvino (the openvino extra)")
+                        help=help or "inference engine: auto (OpenVINO when installed and able to read the model, "
+                                     "else onnxruntime; see docs/engines.md), onnxruntime, or openvino (the "
+                                     "openvino extra)")
 
 
 def register(subparsers) -> None:

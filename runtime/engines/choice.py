@@ -27,6 +27,14 @@ class Opened:
     reason: str
 
 
+def openvino_installed() -> bool:
+    """Whether the openvino package can be found (without importing it)."""
+    try:
+        return importlib.util.find_spec("openvino") is not None
+    except ValueError:                 # sys.modules["openvino"] is None: import blocked
+        return False
+
+
 def _wants_cuda(providers) -> bool:
     if providers in ("cuda",):
         return True
@@ -53,7 +61,7 @@ def open_engine(model_path: str | Path, engine: str = "auto", providers=None, th
         raise EngineError(f"unknown engine {engine!r}; choose one of {', '.join(ENGINE_CHOICES)}.")
     if engine != "auto":
         return Opened(_open(engine, model_path, providers, threads, custom_ops, precision), engine, "requested")
-    if importlib.util.find_spec("openvino") is None:
+    if not openvino_installed():
         reason = "auto: openvino is not installed"
     elif _wants_cuda(providers):
         reason = "auto: a CUDA provider was asked for or is available (OpenVINO runs on the CPU here)"

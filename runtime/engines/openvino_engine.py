@@ -98,6 +98,7 @@ class OpenVINOEngine:
     def __init__(self, path: Path, compiled, spec: ModelSpec, precision: str, threads: int | None) -> None:
         self.path, self.compiled, self.spec, self.precision, self.threads = path, compiled, spec, precision, threads
         self.providers = [f"{NAME}:{DEVICE}"]
+        self._ov = openvino_module()
         self._request = compiled.create_infer_request()
         self._inputs = [_port_name(p, spec.inputs) for p in compiled.inputs]
         self._outputs = [_port_name(p, spec.outputs) for p in compiled.outputs]
@@ -165,9 +166,17 @@ class OpenVINOEngine:
         return dim.get_length() if dim.is_static else None
 
     def run(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        request = self._request
         try:
-            results = self._request.infer({n: np.ascontiguousarray(feeds[n]) for n in self._inputs})
+            # start_async + wait, not infer(): with INFERENCE_NUM_THREADS=1, OpenVINO 2026.5's synchronous
+            # infer() drops an exception thrown by a custom op's evaluate (the output is left unwritten),
+            # where the asynchronous path raises it (tests/test_openvino_engine.py).
+            for name in self._inputs:
+                request.set_tensor(name, self._ov.Tensor(np.ascontiguousarray(feeds[name])))
+            request.start_async()
+            request.wait()
         except Exception as exc:       # e.g. the MSDeformAttn kernel refusing inconsistent shapes
             raise EngineError(f"OpenVINO inference on {self.path} failed: {exc}") from exc
         # The request reuses its output buffers on the next call: hand out copies.
-        return {name: np.array(results[port]) for name, port in zip(self._outputs, self.compiled.outputs)}
+        return {name: np.array(request.get_tensor(port).data, copy=True)
+                for name, port in zip(self._outputs, self.compiled.outputs)}
