@@ -56,3 +56,11 @@ class EngineError(SofiEdgeError):
 
 class PrecisionError(EngineError):
     """A requested inference precision (e.g. bf16) is not available on this engine or CPU."""
+
+
+class MissingExtraError(SofiEdgeError):
+    """An optional part (e.g. Ray for ``calibrate --ray``) is not installed; the message names the extra."""
+
+
+class CollectionError(SofiEdgeError):
+    """A collection run cannot start or go on (bad output folder, cluster too small, inconsistent resume)."""
