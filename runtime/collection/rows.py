@@ -7,7 +7,8 @@ the calibration or, for a failed input, ``error`` (the message) and
 so that every column has one Arrow type for every row:
 
 * 3×3 ``K`` → 9 floats row-major, ``horizon_points`` 2×2 → 4 floats; vectors stay lists;
-* ``image_size`` → ``image_width``, ``image_height``; ``model`` → ``model_arch``, ``model_file``;
+* ``image_size`` → ``image_width``, ``image_height``; ``model`` → ``model_arch``, ``model_file``,
+  ``model_engine`` (None for the classical calibrator);
 * ``lines`` → ``lines_backend``, ``lines_count``, ``lines_vertical``, ``lines_horizontal``,
   and ``lines_detail`` (JSON: segments, class, score) when lines were asked for;
 * ``quality`` (the classical calibrator's) and any key this module does not know → JSON text.
@@ -33,7 +34,7 @@ COLUMNS: dict[str, str] = {
     "index": "int64", KEY: "string", "ok": "bool", "error": "string", "error_type": "string",
     **{name: "float64" for name in SCALARS}, **{name: "list<float64>" for name in VECTORS},
     "image_width": "int64", "image_height": "int64", "model_arch": "string", "model_file": "string",
-    "protocol": "string", "lines_backend": "string", "lines_count": "int64", "lines_vertical": "int64",
+    "model_engine": "string", "protocol": "string", "lines_backend": "string", "lines_count": "int64", "lines_vertical": "int64",
     "lines_horizontal": "int64", "lines_detail": "string", "quality": "string", "extra": "string",
 }
 
@@ -59,6 +60,7 @@ def result_row(key: str, index: int | None, d: dict) -> dict[str, Any]:
         row[name] = [float(v) for part in value for v in part] if name in _SHAPES else [float(v) for v in value]
     row["image_width"], row["image_height"] = (int(v) for v in d["image_size"])
     row["model_arch"], row["model_file"] = d["model"]["arch"], d["model"]["file"]
+    row["model_engine"] = d["model"].get("engine")
     row["protocol"] = d["protocol"]
     lines = d["lines"]
     row["lines_backend"] = lines["backend"]
@@ -94,7 +96,8 @@ def row_to_record(row: dict[str, Any]) -> dict[str, Any]:
             flat = [flat[i * width:(i + 1) * width] for i in range(n)]
         d[name] = flat
     d["image_size"] = [row["image_width"], row["image_height"]]
-    d["model"] = {"arch": row["model_arch"], "file": row["model_file"]}
+    d["model"] = {"arch": row["model_arch"], "file": row["model_file"],
+                  **({"engine": row["model_engine"]} if row.get("model_engine") else {})}
     d["protocol"] = row["protocol"]
     lines = {"backend": row["lines_backend"], **{k: row[f"lines_{k}"] for k in _LINE_COUNTS}}
     if row["lines_detail"]:
