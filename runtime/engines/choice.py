@@ -71,5 +71,6 @@ def open_engine(model_path: str | Path, engine: str = "auto", providers=None, th
         except SofiEdgeError as exc:
             reason = f"auto: OpenVINO could not open it ({exc})"
         else:
-            return Opened(opened, engine, "auto: OpenVINO is installed and was faster on every arch (docs/engines.md)")
+            return Opened(opened, engine, "auto: OpenVINO is installed and can read the model; it was the faster "
+                                           "CPU engine for all three archs in docs/engines.md")
     return Opened(_open("onnxruntime", model_path, providers, threads, custom_ops, precision), engine, reason)
