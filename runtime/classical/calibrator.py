@@ -5,13 +5,16 @@
 
 The same interface and result as ``runtime.Calibrator`` (``calibrate``,
 ``calibrate_batch``, a ``Calibration``), with no model file: the vanishing points
-come from ``runtime.classical.vanishing.fit_manhattan``, and the camera is built by
+come from ``runtime.classical.vanishing.fit_manhattan``, the horizon (and with it the
+pitch and the focal) from the zenith and every horizontal VP found
+(``runtime.classical.horizon.fit_horizon``), and the camera is built by
 ``decode_outputs`` from the equivalent "network outputs" (zenith VP, FoV across the
 short side, horizon), so every sign convention is the one of ``calibration.py``.
 
 Reliability. The up direction is *reliable* when the zenith vanishing point is
 supported beyond chance, or both horizontal ones are and they fix the focal. The
-focal comes from the vanishing points when two finite orthogonal ones fix it
+focal comes from the vanishing points when two finite orthogonal ones fix it, or a
+finite zenith and the horizon of the horizontal VPs (f² = −d_z·h)
 (``focal_source="vanishing points"``), else it is the prior FoV
 (``focal_source="default"``, e.g. a level camera whose vertical VP is at infinity
 and a single horizontal VP). Without a reliable up direction the result is the
@@ -22,11 +25,12 @@ camera looking down a road) with the default FoV — flagged ``reliable=False``,
 ``NoVanishingPointsError`` is raised instead (what the CLI wants: it reports the
 image and goes on).
 
-``confidence`` in [0, 1] is a heuristic: ``e(S)·exp(−σ_up/2°)·(1 or 0.6)`` with
-``e(S) = min(S, 20)/20`` the evidence (S = −log10 NFA of the zenith VP, or of the
-weaker horizontal VP when the up direction comes from those), σ_up the up
-direction's formal 1-σ from the refinement (with, when the focal is the default, the
-tilt a ±35 % focal error gives a finite zenith VP), and 0.6 when the focal is the default.
+``confidence`` in [0, 1] is a heuristic: ``e(S)·exp(−σ_h/0.02)·(1 − rival)·(1 or 0.6)`` with
+``e(S) = min(S, 20)/20`` the evidence (S = −log10 NFA of the zenith VP, or of the weaker
+horizontal VP when the up direction comes from those), σ_h the horizon's 1-σ as a fraction of the
+image height and ``rival`` the support of the best disagreeing horizon over the winner's (both from
+``horizon.py``), and 0.6 when the focal is the default. On Eurasian Cities the least confident 20 %
+hold all the errors above 0.1 of the height (docs/classical.md).
 """
 from __future__ import annotations
 
@@ -42,6 +46,7 @@ from runtime.pipeline.decode import decode_outputs
 from runtime.errors import NoVanishingPointsError, SofiEdgeError
 from runtime.pipeline.image import load_bgr
 from runtime.pipeline.lines import detect_segments, filter_segments, resolve_backend
+from runtime.classical.horizon import HorizonParams, fit_horizon
 from runtime.classical.vanishing import ManhattanFit, VPParams, fit_manhattan, vps_of
 
 ARCH = "classical"
@@ -50,7 +55,7 @@ UNRELIABLE = "no reliable vanishing points"
 ON_UNRELIABLE = ("flag", "raise")
 _SEMANTICS = {"zvp": "unit_homogeneous", "hl": "unit_homogeneous", "fovy": "radians"}
 _EVIDENCE_FULL = 20.0              # −log10 NFA at which the evidence term saturates
-_SIGMA_SCALE_DEG = 2.0
+_HORIZON_SIGMA_SCALE = 0.02       # σ of the horizon (fraction of the image height) at which confidence is 1/e
 _DEFAULT_FOCAL_FACTOR = 0.6
 _PRIOR_TILT_MAX_DEG = 30.0         # a lone horizontal VP tilts the flagged prior camera at most this much
 
@@ -67,6 +72,9 @@ class ClassicalCalibration(Calibration):
     vp_inliers: np.ndarray = field(default_factory=lambda: np.zeros(3, np.int64))          # [3] segments per VP
     vp_log10_nfa: np.ndarray = field(default_factory=lambda: np.full(3, np.inf))           # [3] see vanishing.py
     up_sigma_deg: float = math.inf
+    horizon_sigma: float = math.inf                # 1-σ of the horizon, fraction of the image height
+    horizon_rival: float = 1.0                     # support of the best disagreeing horizon / the winner's
+    horizontal_vps: int = 0                        # significant horizontal VPs found (any directions)
 
     def to_dict(self, include_lines: bool = False) -> dict:
         """``Calibration.to_dict`` plus ``"quality"`` (inf and NaN as null: JSON has neither)."""
@@ -77,6 +85,8 @@ class ClassicalCalibration(Calibration):
             "vanishing_points": [_finite(row) for row in np.asarray(self.vanishing_points, float)],
             "vp_inliers": [int(v) for v in self.vp_inliers], "vp_log10_nfa": _finite(self.vp_log10_nfa),
             "up_sigma_deg": _finite([self.up_sigma_deg])[0],
+            "horizon_sigma": _finite([self.horizon_sigma])[0], "horizon_rival": float(self.horizon_rival),
+            "horizontal_vps": int(self.horizontal_vps),
         }
         return d
 
@@ -104,6 +114,17 @@ def _pixel_vps(directions: np.ndarray, focal_px: float, width: int, height: int)
     out = vp / scale[:, None]
     out[~finite, 2] = 0.0
     return out
+
+
+def _turn_frame(frame: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """``frame`` ``[3, 3]`` (rows, zenith first) turned by the smallest rotation that takes its zenith to ``up``."""
+    a, b = frame[0], up / np.linalg.norm(up)
+    v, c = np.cross(a, b), float(a @ b)
+    if np.linalg.norm(v) < 1e-15 or c < -0.5:         # same direction (or, never here, far apart)
+        return frame.copy()
+    vx = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    R = np.eye(3) + vx + vx @ vx / (1 + c)
+    return frame @ R.T
 
 
 def _camera(up: np.ndarray, focal_n: float, width: int, height: int) -> Calibration:
@@ -145,16 +166,19 @@ class ClassicalCalibrator:
     """Calibrates images from their vanishing points; no model file, deterministic (seeded RANSAC).
 
     ``lines``: the line-detector backend ("auto", "native", "pylsd", "opencv");
-    ``params``: the vanishing-point search's tuning; ``on_unreliable``: "flag"
+    ``params``: the vanishing-point search's tuning; ``horizon``: the horizon step's
+    (``HorizonParams``); ``on_unreliable``: "flag"
     (default: return the prior camera marked ``reliable=False``) or "raise"
     (``NoVanishingPointsError``).
     """
 
-    def __init__(self, lines: str = "auto", *, params: VPParams | None = None, on_unreliable: str = "flag") -> None:
+    def __init__(self, lines: str = "auto", *, params: VPParams | None = None, on_unreliable: str = "flag",
+                 horizon: HorizonParams | None = None) -> None:
         if on_unreliable not in ON_UNRELIABLE:
             raise ValueError(f"unknown on_unreliable {on_unreliable!r}; choose one of {ON_UNRELIABLE}.")
         self.lines_backend = resolve_backend(lines)
         self.params = params or VPParams()
+        self.horizon_params = horizon or HorizonParams()
         self.on_unreliable = on_unreliable
 
     def calibrate(self, image: np.ndarray | str | Path, segments: np.ndarray | None = None) -> ClassicalCalibration:
@@ -191,9 +215,11 @@ class ClassicalCalibrator:
             ok, evidence, why = False, 0.0, f"only {len(segs)} segment(s) longer than {C.MIN_LINE_LENGTH:g} px"
         else:
             ok, evidence, why = _up_evidence(fit)
+        hz = None
         if ok:
-            up, focal_n = fit.directions[0], fit.focal_n
-            status = "ok" if fit.focal_observed else "ok, focal from the default FoV"
+            hz = fit_horizon(fit, segs, w, h, self.params, self.horizon_params)
+            up, focal_n = hz.up, hz.focal_n
+            status = "ok" if hz.focal_observed else "ok, focal from the default FoV"
         else:
             if self.on_unreliable == "raise":
                 raise NoVanishingPointsError(
@@ -209,14 +235,17 @@ class ClassicalCalibrator:
                       model_file=None, protocol=PROTOCOL, lines_backend=backend, raw=base.raw | _raw(fit))
         quality: dict = {"reliable": ok, "status": status}
         if fit is not None:
-            quality.update(focal_source="vanishing points" if (ok and fit.focal_observed) else "default",
-                           vanishing_points=_pixel_vps(fit.directions, fit.focal_n * min(w, h) / 2, w, h),
+            frame, f_n = (_turn_frame(fit.directions, hz.up), hz.focal_n) if hz else (fit.directions, fit.focal_n)
+            quality.update(focal_source="vanishing points" if (ok and hz.focal_observed) else "default",
+                           vanishing_points=_pixel_vps(frame, f_n * min(w, h) / 2, w, h),
                            vp_inliers=fit.inliers.astype(np.int64), vp_log10_nfa=fit.log10_nfa.copy(),
                            up_sigma_deg=fit.up_sigma_deg)
         if ok:
+            sigma_h = hz.offset_sigma * min(w, h) / 2 / h          # as a fraction of the image height
+            quality.update(horizon_sigma=sigma_h, horizon_rival=hz.rival, horizontal_vps=int(len(hz.vps)))
             quality["confidence"] = (min(evidence, _EVIDENCE_FULL) / _EVIDENCE_FULL
-                                     * math.exp(-fit.up_sigma_deg / _SIGMA_SCALE_DEG)
-                                     * (1.0 if fit.focal_observed else _DEFAULT_FOCAL_FACTOR))
+                                     * math.exp(-sigma_h / _HORIZON_SIGMA_SCALE) * (1.0 - min(hz.rival, 1.0))
+                                     * (1.0 if hz.focal_observed else _DEFAULT_FOCAL_FACTOR))
         return ClassicalCalibration(**values, **quality)
 
     def _line_labels(self, fit: ManhattanFit | None, n: int) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,376 @@
+"""The horizon as the vanishing line of the ground plane: zenith + any number of horizontal VPs.
+
+A Manhattan frame ties the horizon to the focal: with the zenith VP at distance
+``d_z`` from the principal point (along the image direction ``n`` of the zenith),
+the horizon is the line ``n·p = h`` with ``h = −f²/d_z``. On real photos the focal
+is the weak part (two horizontal VPs far apart, or a wrong pair from clutter), and
+an error in ``f`` moves the horizon by ``2·Δf/f·h``. But every horizontal direction
+of the world — not only two orthogonal ones — has its vanishing point *on* the
+horizon (an Atlanta world: one vertical, many horizontal directions). So:
+
+1. **Zenith.** The roll (the horizon's orientation, normal ``n``) is the Manhattan
+   frame's, which all segments constrain. The zenith VP is re-fitted on its own segments
+   (least squares on the unit homogeneous lines), so its distance ``d_z`` from the
+   principal point (infinite for a level camera) and its covariance do not depend on
+   the focal.
+2. **Horizontal VPs.** Segments within ``vertical_exclusion_deg`` of pointing at the
+   zenith are left out (lens distortion and leaning posts make "verticals" miss it).
+   Among the rest, sequential RANSAC finds VPs one after another: hypotheses are the
+   intersections of every pair of the ``pair_segments`` longest segments (plus the
+   Manhattan frame's two), scored by MSAC, the best refined, its inliers removed, kept
+   while significant (the a-contrario test of ``vanishing.py``). Then every segment goes
+   to the VP it fits best and each VP is refitted on its own segments by Gauss–Newton on
+   the angles ``sin θ`` (the algebraic fit is biased when near and far segments mix).
+   VP ``k`` votes for the offset ``h_k = n·v_k`` with its measurement σ, and with a
+   *vote* σ that adds the level model: a direction ε = ``level_deg`` off level moves
+   its VP by ε·(f² + |p|²)/f, so far VPs (nearly parallel lines) say little.
+3. **Consensus.** The votes — the ``h_k`` and the Manhattan ``−f²/d_z``, whose focal
+   counts with σ ≥ ``min_focal_sigma`` (a wrong horizontal pair fits a wrong focal
+   tightly) — are scored by a robust likelihood (each vote a Gaussian of its vote σ or an
+   outlier), the best candidate wins, and the votes within ``consensus_sigmas`` of it are
+   averaged by their measurement precision (the Manhattan one at its fitted σ: on a true
+   Manhattan scene the joint fit is the better estimate). VPs of sloped or curved
+   structure (stairs, roofs, arches) vote elsewhere and lose. The horizon's σ is the
+   agreeing votes' scatter (at least their noise; a lone vote keeps its vote σ), and
+   ``rival`` the best disagreeing candidate's support over the winner's: both feed the
+   calibrator's confidence.
+4. **Focal.** ``f² = −d_z·h`` when the horizon comes from horizontal VPs and the zenith
+   is finite on the other side of the principal point, combined in log f with the
+   Manhattan focal (or, when the segments did not fix it, the prior), each by its
+   precision. The camera's up is then ``(n, −h/f)`` normalised.
+
+Everything is in the normalised frame of ``vanishing.py`` (origin at the image
+centre, y down, unit ``min(W, H)/2`` px).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from runtime.classical.vanishing import ManhattanFit, VPParams, log10_binomial_tail, segment_geometry, sin2_to_points
+
+
+@dataclass(frozen=True)
+class HorizonParams:
+    """Tuning of the horizon search (normalised units: half the short image side is 1)."""
+
+    pair_segments: int = 64          # the horizontal VPs' hypotheses: all pairs of this many longest segments
+    max_vps: int = 6                 # horizontal VPs searched one after another
+    vertical_exclusion_deg: float = 7.5   # segments this close to pointing at the zenith are not horizontal
+                                          # (lens distortion and leaning posts make "verticals" miss the VP)
+    evidence_cap: float = 20.0       # −log10 NFA at which a VP's vote saturates (the zenith estimate votes this)
+    level_deg: float = 0.5           # elevation scatter of real "horizontal" directions (not exactly level)
+    min_focal_sigma: float = 0.1     # the Manhattan focal's σ(log f) is at least this (a far VP biases it)
+    outlier_density: float = 0.25    # ρ of the votes' outlier class: uniform over ~4 normalised units
+    consensus_sigmas: float = 2.5    # a vote counts for the winning candidate within this many σ
+    noise_floor_deg: float = 0.15    # smallest angular noise of a segment assumed in a VP's covariance
+
+
+@dataclass
+class Horizon:
+    """The horizon line ``n·p = offset`` and the camera it implies (normalised frame)."""
+
+    normal: np.ndarray               # [2] unit image direction of the zenith from the principal point
+    offset: float                    # h: signed distance of the horizon from the principal point along n
+    offset_sigma: float              # its 1-σ
+    focal_n: float                   # combined focal
+    focal_sigma: float               # relative 1-σ of the focal (σ of log f)
+    up: np.ndarray                   # [3] camera-frame up, up_y < 0, consistent with (n, h, f)
+    vps: np.ndarray                  # [K, 3] unit homogeneous horizontal VPs found (any order)
+    vp_offsets: np.ndarray           # [K] their h_k (nan at infinity)
+    vp_sigmas: np.ndarray            # [K] their σ_h
+    vp_log10_nfa: np.ndarray         # [K]
+    votes: int                       # VPs (and the Manhattan estimate) that agree with the offset
+    label: np.ndarray                # [N] per segment of the fit's set: −1, or the index of its horizontal VP
+    focal_observed: bool = False     # the focal came from the segments (Manhattan or zenith–horizon), not the prior
+    rival: float = 0.0               # support of the best disagreeing offset / the winner's (0: unambiguous)
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / max(float(np.linalg.norm(v)), 1e-300)
+
+
+def _take(geo: dict, keep: np.ndarray) -> dict:
+    return {k: (v[:, keep] if k == "feats" else v[keep]) for k, v in geo.items()}
+
+
+def _unit_lines(geo: dict) -> np.ndarray:
+    lines = geo["lines"]
+    return lines / np.linalg.norm(lines, axis=1, keepdims=True)
+
+
+def point_from_lines(lines_unit: np.ndarray, weight: np.ndarray,
+                     noise: float) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted least-squares point ``v`` (unit ``[3]``) of unit lines ``[K, 3]`` and its covariance ``[3, 3]``.
+
+    ``v`` minimises Σ w·(l̂·v)² with |v| = 1 (finite or at infinity alike); the covariance lies in the
+    tangent plane, from the residual per unit weight (at least ``noise``², the segments' own noise).
+    """
+    A = (lines_unit * weight[:, None]).T @ lines_unit
+    lam, vec = np.linalg.eigh(A)
+    v = vec[:, 0]
+    k = len(weight)
+    w_mean = float(weight.mean())
+    sigma2 = max(lam[0] / max(k - 2, 1) / w_mean, noise * noise)
+    cov = sigma2 * w_mean * (np.outer(vec[:, 1], vec[:, 1]) / max(lam[1], 1e-300)
+                             + np.outer(vec[:, 2], vec[:, 2]) / max(lam[2], 1e-300))
+    return v, cov
+
+
+def _segment_residuals(vps: np.ndarray, label: np.ndarray, geo: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Signed ``sin θ`` ``[K]`` of segments to the VP ``vps[label]`` and ``∂ sin θ/∂vp`` ``[K, 3]``
+    (the formula of ``vanishing.residuals``)."""
+    v = vps[label]
+    lines, m, t = geo["lines"], geo["mid"], geo["length"]
+    num = (lines * v).sum(1)
+    a, b = v[:, 0] - m[:, 0] * v[:, 2], v[:, 1] - m[:, 1] * v[:, 2]
+    q = np.maximum(np.hypot(a, b), 1e-12)
+    g = np.stack([a, b, -a * m[:, 0] - b * m[:, 1]], axis=1)
+    return num / (t * q), (lines - (num / (q * q))[:, None] * g) / (t * q)[:, None]
+
+
+def point_from_segments(v0: np.ndarray, geo: dict, weight: np.ndarray, noise: float,
+                        iterations: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """The VP ``[3]`` (unit) minimising Σ w·sin²θ (θ: segment vs the direction from its midpoint to the VP),
+    Gauss–Newton from ``v0`` on the sphere, and its covariance ``[3, 3]`` (tangent plane, σ from the
+    residuals, at least ``noise``)."""
+    v = _unit(v0)
+    label = np.zeros(len(weight), np.int64)
+    ws = np.sqrt(weight / weight.mean())
+    cov = np.zeros((3, 3))
+    for it in range(iterations + 1):
+        e1 = _unit(np.cross(v, [1.0, 0.0, 0.0] if abs(v[0]) < 0.9 else [0.0, 1.0, 0.0]))
+        e2 = np.cross(v, e1)
+        r, dr = _segment_residuals(v[None], label, geo)
+        J = np.stack([dr @ e1, dr @ e2], axis=1) * ws[:, None]
+        rw = r * ws
+        H = J.T @ J + 1e-12 * np.eye(2)
+        if it == iterations:
+            sigma2 = max(float(rw @ rw) / max(len(r) - 2, 1), noise * noise)
+            Hi = np.linalg.inv(H)
+            B = np.stack([e1, e2], axis=1)
+            cov = sigma2 * B @ Hi @ B.T
+            break
+        step = np.linalg.solve(H, -J.T @ rw)
+        v = _unit(v + step[0] * e1 + step[1] * e2)
+    return v, cov
+
+
+def _offset(v: np.ndarray, cov: np.ndarray, n: np.ndarray) -> tuple[float, float]:
+    """``h = n·v_xy/v_z`` of a homogeneous point and its σ (nan/inf at infinity)."""
+    if abs(v[2]) < 1e-9 * np.linalg.norm(v):
+        return math.nan, math.inf
+    h = float(n @ v[:2]) / v[2]
+    g = np.array([n[0] / v[2], n[1] / v[2], -h / v[2]])
+    return h, math.sqrt(max(float(g @ cov @ g), 0.0))
+
+
+def horizontal_vps(geo: dict, zenith: np.ndarray | None, tau2: float, vp: VPParams, hp: HorizonParams,
+                   seeds: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Sequential RANSAC of vanishing points among the segments not pointing at ``zenith``.
+
+    Returns VPs ``[K, 3]``, their covariances ``[K, 3, 3]``, log10 NFA ``[K]`` and a label ``[N]``
+    (−1 or the VP index). ``seeds``: extra hypotheses (the Manhattan frame's horizontal VPs).
+    """
+    n_all = len(geo["length"])
+    label = np.full(n_all, -1, np.int64)
+    cand = np.ones(n_all, bool)
+    if zenith is not None:
+        cand &= sin2_to_points(zenith[None], geo)[0] > math.sin(math.radians(hp.vertical_exclusion_deg)) ** 2
+    idx = np.flatnonzero(cand)
+    empty = (np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros(0), label)
+    if len(idx) < vp.min_inliers:
+        return empty
+    sub = {k: (v[:, idx] if k == "feats" else v[idx]) for k, v in geo.items()}
+    length = sub["length"]
+    lines_u = _unit_lines(sub)
+    # Hypotheses: every pair of the longest candidates (deterministic: the set does not depend on draws).
+    top = np.argsort(-length, kind="stable")[:hp.pair_segments]
+    ii, jj = np.triu_indices(len(top), 1)
+    pairs = np.stack([top[ii], top[jj]], axis=1)
+    hyp = np.cross(sub["lines"][pairs[:, 0]], sub["lines"][pairs[:, 1]])
+    hyp = np.concatenate([hyp, *(s[None] for s in seeds)]) if seeds else hyp
+    norms = np.linalg.norm(hyp, axis=1)
+    hyp = hyp[norms > 1e-12] / norms[norms > 1e-12, None]
+    gain = sin2_to_points(hyp, sub, fast=True)        # → length·max(0, 1 − sin²/τ²), in place
+    gain *= np.float32(-1.0 / tau2)
+    gain += 1
+    np.maximum(gain, 0, out=gain)
+    gain *= length.astype(np.float32)
+    alive = np.ones(len(idx), bool)
+    p = 2 * vp.threshold_deg / 180.0
+    n_used = len(idx)
+    log10_tests = math.log10(max(n_used * (n_used - 1) / 2, 1.0))
+    noise = math.sin(math.radians(hp.noise_floor_deg))
+    out_v, out_c, out_nfa = [], [], []
+    for k in range(hp.max_vps):
+        scores = gain @ alive
+        best = int(np.argmax(scores))
+        if scores[best] <= 0:
+            break
+        v = hyp[best]
+        for _ in range(2):                            # refine on the inliers, re-assign, refine
+            inl = alive & (sin2_to_points(v[None], sub)[0] < tau2)
+            if inl.sum() < 2:
+                break
+            v, cov = point_from_lines(lines_u[inl], length[inl], noise)
+        inl = alive & (sin2_to_points(v[None], sub)[0] < tau2)
+        count = int(inl.sum())
+        nfa = log10_tests + float(log10_binomial_tail(n_used, np.array([count]), p)[0])
+        if count < vp.min_inliers or nfa >= math.log10(vp.nfa_max):
+            break
+        v, cov = point_from_lines(lines_u[inl], length[inl], noise)
+        out_v.append(v)
+        out_c.append(cov)
+        out_nfa.append(nfa)
+        label[idx[inl]] = k
+        alive &= ~inl
+    if not out_v:
+        return empty
+    # Each segment to the VP it fits best (the sequential search gave early VPs the ambiguous ones),
+    # then each VP refitted on its own segments.
+    vps, covs, nfas = np.array(out_v), np.array(out_c), np.array(out_nfa)
+    sin2 = sin2_to_points(vps, sub)
+    own = np.argmin(sin2, axis=0)
+    own = np.where(sin2[own, np.arange(len(idx))] < tau2, own, -1)
+    keep = []
+    for k in range(len(vps)):
+        mine = own == k
+        if mine.sum() >= vp.min_inliers:
+            v0, _ = point_from_lines(lines_u[mine], length[mine], noise)
+            vps[k], covs[k] = point_from_segments(v0, _take(sub, mine), length[mine], noise)
+            keep.append(k)
+    label[:] = -1
+    for new_k, k in enumerate(keep):
+        label[idx[own == k]] = new_k
+    return vps[keep], covs[keep], nfas[keep], label
+
+
+def _zenith(fit: ManhattanFit, geo: dict, zen_label: np.ndarray, noise: float) -> tuple[np.ndarray, np.ndarray | None]:
+    """The zenith VP ``(f·u_x, f·u_y, u_z)`` (unit, pointing up in the image) refitted on its own segments,
+    so that its distance from the principal point does not depend on the focal, and its covariance."""
+    up, f = fit.directions[0], fit.focal_n
+    zen = np.array([f * up[0], f * up[1], up[2]])
+    cov = None
+    if zen_label.sum() >= 3:
+        z, cov = point_from_lines(_unit_lines(geo)[zen_label], geo["length"][zen_label], noise)
+        zen = z if z @ zen >= 0 else -z
+    if zen[1] > 0:
+        zen = -zen
+    return _unit(zen), cov
+
+
+def _consensus(h: np.ndarray, s_vote: np.ndarray, s_noise: np.ndarray, w: np.ndarray,
+               hp: HorizonParams) -> tuple[float, float, np.ndarray, float]:
+    """Robust vote among offsets ``h`` ``[V]``: (offset, σ, the agreeing votes ``[V]`` bool, rival ratio).
+
+    Each vote is a Gaussian of σ ``s_vote`` or an outlier of density ρ; the candidate with the largest
+    weighted log-likelihood wins, the votes within ``consensus_sigmas`` of it are averaged by their
+    measurement precision ``w/s_noise²`` — or, when they disagree beyond that noise (χ² test at 1 %),
+    by ``w/s_vote²``. σ: the agreeing votes' scatter, at least their noise; a lone vote cannot be
+    checked and keeps its vote σ.
+    """
+    s2 = s_vote ** 2
+    dens = np.exp(-0.5 * (h[:, None] - h[None, :]) ** 2 / s2[None, :]) / np.sqrt(2 * math.pi * s2)[None, :]
+    support = (w[None, :] * np.log1p(dens / hp.outlier_density)).sum(1)
+    c = int(np.argmax(support))
+    agree = (h - h[c]) ** 2 <= hp.consensus_sigmas ** 2 * (s2 + s2[c])
+    rival = float(support[~agree].max() / support[c]) if (~agree).any() and support[c] > 0 else 0.0
+    noise2 = np.maximum(s_noise[agree] ** 2, 1e-24)
+    prec = w[agree] / noise2
+    mean = float((prec * h[agree]).sum() / prec.sum())
+    k = int(agree.sum())
+    if k >= 2 and float(((h[agree] - mean) ** 2 / noise2).sum()) > _chi2_99(k - 1):
+        # The votes disagree beyond their noise: the scene is not an exact Atlanta/Manhattan world
+        # (directions off level, a biased focal), so each counts at its vote σ, model error included.
+        noise2 = s2[agree]
+        prec = w[agree] / noise2
+        mean = float((prec * h[agree]).sum() / prec.sum())
+    if k >= 2:
+        scatter2 = float((prec * (h[agree] - mean) ** 2).sum() / prec.sum()) / (k - 1)
+        sigma = math.sqrt(max(scatter2, 1.0 / float((1.0 / noise2).sum())))
+    else:
+        sigma = float(s_vote[agree][0])
+    return mean, sigma, agree, max(rival, 0.0)
+
+
+def _chi2_99(dof: int) -> float:
+    """The 99 % quantile of χ² with ``dof`` degrees of freedom (Wilson–Hilferty)."""
+    a = 2.0 / (9.0 * dof)
+    return dof * (1.0 - a + 2.3263 * math.sqrt(a)) ** 3
+
+
+def estimate_horizon(fit: ManhattanFit, geo: dict, zen_label: np.ndarray, tau2: float, vp: VPParams,
+                     hp: HorizonParams = HorizonParams()) -> Horizon:
+    """The horizon of a Manhattan fit (``geo``: the fit's segment set, ``zen_label``: its zenith inliers)."""
+    noise = math.sin(math.radians(hp.noise_floor_deg))
+    up, f_m = fit.directions[0], fit.focal_n
+    # The roll: the Manhattan frame's (all segments constrain it, not only the vertical ones).
+    n = _unit(up[:2]) if up[1] < 0 else -_unit(up[:2])
+    zen, zen_cov = _zenith(fit, geo, zen_label, noise)
+    seeds = [np.array([f_m * d[0], f_m * d[1], d[2]]) for d in fit.directions[1:]]
+    vps, covs, nfas, label = horizontal_vps(geo, zen, tau2, vp, hp, seeds)
+
+    # Votes of the horizontal VPs: offset, measurement σ, and σ with the level model — a direction ε
+    # above level moves its VP's offset by ε·(f² + |p|²)/f, so far VPs say little.
+    offs, s_noise, s_vote = (np.full(len(vps), v) for v in (math.nan, math.inf, math.inf))
+    eps = math.radians(hp.level_deg)
+    for k in range(len(vps)):
+        offs[k], s_noise[k] = _offset(vps[k], covs[k], n)
+        if np.isfinite(offs[k]):
+            p2 = float(vps[k][:2] @ vps[k][:2]) / vps[k][2] ** 2
+            s_vote[k] = math.hypot(s_noise[k], eps * (f_m * f_m + p2) / f_m)
+
+    # The Manhattan vote h = −f²/d_z: 1/d_z from the zenith (0 for a level camera, < 0 looking down);
+    # it votes with a focal σ of at least min_focal_sigma (a wrong horizontal pair fits a wrong focal
+    # tightly) and is averaged at its fitted precision.
+    r = max(float(np.linalg.norm(zen[:2])), 1e-12)    # > 0: the zenith is the frame axis nearest the image vertical
+    inv_dz = float(zen[2]) / r
+    sig_inv_dz = 0.0
+    if zen_cov is not None:
+        g = np.array([-zen[2] * zen[0] / r ** 3, -zen[2] * zen[1] / r ** 3, 1 / r])
+        sig_inv_dz = math.sqrt(max(float(g @ zen_cov @ g), 0.0))
+    h_m = -f_m * f_m * inv_dz
+    f_vote = max(fit.focal_sigma, hp.min_focal_sigma) if fit.focal_observed else vp.prior_focal_sigma
+    f_fit = fit.focal_sigma if fit.focal_observed else vp.prior_focal_sigma
+    s_z = f_m * f_m * sig_inv_dz
+    h_all = np.concatenate([offs, [h_m]])
+    sv_all = np.concatenate([s_vote, [math.hypot(2 * abs(h_m) * f_vote, s_z)]])
+    sn_all = np.concatenate([s_noise, [math.hypot(2 * abs(h_m) * f_fit, s_z)]])
+    w_all = np.concatenate([np.minimum(-nfas, hp.evidence_cap), [hp.evidence_cap if fit.significant[0] else 1.0]])
+    ok = np.isfinite(h_all) & np.isfinite(sv_all) & np.isfinite(sn_all)
+    if not ok.any():                                  # nothing to vote with: the Manhattan camera as it is
+        return Horizon(normal=n, offset=h_m, offset_sigma=math.inf, focal_n=f_m, focal_sigma=f_fit, up=up.copy(),
+                       vps=vps, vp_offsets=offs, vp_sigmas=s_vote, vp_log10_nfa=nfas, votes=0, label=label,
+                       rival=1.0, focal_observed=bool(fit.focal_observed))
+    h, h_sig, agree, rival = _consensus(h_all[ok], sv_all[ok], sn_all[ok], w_all[ok], hp)
+    from_vps = bool((np.flatnonzero(ok)[agree] < len(vps)).any())
+
+    # Focal, in log f: the Manhattan one (or the prior), and f² = −d_z·h when the horizon comes from
+    # horizontal VPs (else it would return the focal itself) and the zenith is finite on the other side.
+    if fit.focal_observed:
+        terms = [(math.log(f_m), max(fit.focal_sigma, 1e-6))]
+    else:
+        terms = [(math.log(1 / math.tan(math.radians(vp.prior_fov_deg) / 2)), vp.prior_focal_sigma)]
+    zh_focal = from_vps and inv_dz * h < 0 and zen_cov is not None
+    if zh_focal:
+        s_log = 0.5 * math.hypot(h_sig / abs(h), sig_inv_dz / abs(inv_dz))
+        terms.append((0.5 * math.log(-h / inv_dz), max(s_log, 0.01)))
+    wsum = sum(1 / s ** 2 for _, s in terms)
+    f = math.exp(sum(m / s ** 2 for m, s in terms) / wsum)
+    return Horizon(normal=n, offset=h, offset_sigma=h_sig, focal_n=f, focal_sigma=math.sqrt(1 / wsum),
+                   up=_unit(np.array([n[0], n[1], -h / f])), vps=vps, vp_offsets=offs, vp_sigmas=s_vote,
+                   vp_log10_nfa=nfas, votes=int(agree.sum()), label=label, rival=rival,
+                   focal_observed=bool(fit.focal_observed or zh_focal))
+
+
+def fit_horizon(fit: ManhattanFit, segments: np.ndarray, width: int, height: int, vp: VPParams,
+                hp: HorizonParams = HorizonParams()) -> Horizon:
+    """``estimate_horizon`` on the segments ``fit_manhattan`` used (the ``vp.max_segments`` longest)."""
+    geo_all = segment_geometry(np.asarray(segments, np.float64).reshape(-1, 4), width, height)
+    order = np.argsort(-geo_all["length"], kind="stable")[:vp.max_segments]
+    geo = {k: (v[:, order] if k == "feats" else v[order]) for k, v in geo_all.items()}
+    tau2 = math.sin(math.radians(vp.threshold_deg)) ** 2
+    return estimate_horizon(fit, geo, fit.label[order] == 0, tau2, vp, hp)
