@@ -29,7 +29,7 @@ ORT, OV = "onnxruntime", "openvino"
 
 def openvino_status() -> tuple[bool, bool, str]:
     """(openvino installed, MSDeformAttn extension built, why not) — building the extension if needed."""
-    from runtime.engines.choice import openvino_installed
+    from runtime.pipeline.engines.choice import openvino_installed
 
     if not openvino_installed():
         return False, False, "openvino is not installed (pip install 'sofi-edge[openvino]')"
@@ -44,7 +44,7 @@ def openvino_status() -> tuple[bool, bool, str]:
 
 def ov_engine(path: Path, threads: int, precision: str = "f32"):
     """The runtime's OpenVINO engine on ``path`` (latency hint, ``threads``, ``precision``)."""
-    from runtime.engines.openvino_engine import OpenVINOEngine
+    from runtime.pipeline.engines.openvino_engine import OpenVINOEngine
 
     return OpenVINOEngine.open(path, "cpu", threads, "auto", precision)
 
@@ -88,7 +88,7 @@ def variants(arch: str, models: dict[str, Path], threads: int, ov_ok: bool, ov_c
 
     ``models``: mode (``decomposed``, ``custom``) → fp32 export.
     """
-    from runtime.engines.openvino_engine import cpu_precisions
+    from runtime.pipeline.engines.openvino_engine import cpu_precisions
 
     out: dict[str, dict] = {}
     missing: list[dict] = []

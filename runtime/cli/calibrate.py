@@ -4,96 +4,15 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
 
 import cv2
-import numpy as np
 
+from runtime.cli.common import Progress, add_lines_flags, add_progress_flag, add_session_flags, error_exit
 from runtime.errors import ImageReadError, SofiEdgeError
+from runtime.pipeline.sources import IMAGE_EXTS, VIDEO_EXTS, Source, expand_inputs, frames  # noqa: F401 - also read from here
 
-IMAGE_EXTS = frozenset({".jpg", ".jpeg", ".jpe", ".png", ".bmp", ".tif", ".tiff", ".webp", ".jp2",
-                        ".pgm", ".ppm", ".pbm", ".pnm"})
-VIDEO_EXTS = frozenset({".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv", ".flv"})
 PROGRESS_MIN_ITEMS = 10      # below this, a progress bar is noise
-
-
-@dataclass(frozen=True)
-class Source:
-    """One input: an image file, or a video of which every ``every``-th frame is used."""
-
-    path: Path
-    video: bool = False
-
-    def count(self, every: int) -> int:
-        if not self.video:
-            return 1
-        cap = cv2.VideoCapture(str(self.path))
-        frames = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) if cap.isOpened() else 0
-        cap.release()
-        return max(1, -(-frames // every))
-
-
-def expand_inputs(paths: list[str]) -> tuple[list[Source], list[tuple[str, str]]]:
-    """Sources from files and folders (recursively, image types only), and ``(path, why)`` for bad paths."""
-    sources, bad = [], []
-    for raw in paths:
-        path = Path(raw)
-        if path.is_dir():
-            found = sorted(p for p in path.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_EXTS)
-            if not found:
-                bad.append((raw, f"folder has no image files ({', '.join(sorted(IMAGE_EXTS))})"))
-            sources.extend(Source(p) for p in found)
-        elif path.is_file():
-            sources.append(Source(path, video=path.suffix.lower() in VIDEO_EXTS))
-        else:
-            bad.append((raw, "no such file or folder"))
-    return sources, bad
-
-
-def frames(source: Source, every: int) -> Iterator[tuple[int | None, np.ndarray | Path]]:
-    """``(frame index or None, image or path)`` items of a source."""
-    if not source.video:
-        yield None, source.path
-        return
-    cap = cv2.VideoCapture(str(source.path))
-    if not cap.isOpened():
-        raise ImageReadError(f"{source.path}: OpenCV cannot open this video; check the file or convert it to MP4.")
-    try:
-        index = 0
-        while cap.grab():
-            if index % every == 0:
-                ok, frame = cap.retrieve()
-                if ok:
-                    yield index, frame
-            index += 1
-        if index == 0:
-            raise ImageReadError(f"{source.path}: the video has no decodable frame.")
-    finally:
-        cap.release()
-
-
-class Progress:
-    """A one-line progress bar on stderr, cleared before anything else is printed."""
-
-    def __init__(self, total: int, enabled: bool) -> None:
-        self.total, self.done, self.enabled, self.label = total, 0, enabled and total > 0, ""
-
-    def clear(self) -> None:
-        if self.enabled:
-            sys.stderr.write("\r\033[K")
-
-    def draw(self) -> None:
-        if self.enabled:
-            width = 30
-            filled = int(width * self.done / self.total)
-            sys.stderr.write(f"\r[{'#' * filled}{'.' * (width - filled)}] {self.done}/{self.total} {self.label[-40:]}")
-            sys.stderr.flush()
-
-    def step(self, label: str) -> None:
-        self.done, self.label = min(self.done + 1, self.total), label
-        self.draw()
 
 
 def _row(name: str, d: dict) -> str:
@@ -136,8 +55,7 @@ def run(args: argparse.Namespace) -> int:
     if calibrate_ray.wants_ray(args):
         return calibrate_ray.run(args)
     if args.every < 1:
-        print(f"{prog}: error: --every must be >= 1", file=sys.stderr)
-        return 2
+        return error_exit(prog, "--every must be >= 1")
     try:
         if args.model in (None, "classical"):
             from runtime.classical.calibrator import ClassicalCalibrator
@@ -149,8 +67,7 @@ def run(args: argparse.Namespace) -> int:
                                     engine=args.engine)
             print(f"{prog}: engine {calibrator.engine} ({calibrator.engine_reason})", file=sys.stderr)
     except SofiEdgeError as exc:
-        print(f"{prog}: error: {exc}", file=sys.stderr)
-        return 2
+        return error_exit(prog, exc)
     sources, bad = expand_inputs(args.paths)
     for path, why in bad:
         print(f"{prog}: {path}: {why}; skipped", file=sys.stderr)
@@ -202,21 +119,8 @@ def run(args: argparse.Namespace) -> int:
     return 1 if failed else 0
 
 
-def add_engine_argument(parser: argparse.ArgumentParser, help: str | None = None) -> None:
-    """``--engine`` (shared by calibrate, eval and bench)."""
-    from runtime.engines import ENGINE_CHOICES
-
-    parser.add_argument("--engine", choices=ENGINE_CHOICES, default="auto",
-                        help=help or "inference engine: auto (OpenVINO when installed and able to read the model, "
-                                     "else onnxruntime; see docs/engines.md), onnxruntime, or openvino (the "
-                                     "openvino extra)")
-
-
 def register(subparsers) -> None:
     from runtime.pipeline.image import PROTOCOLS
-    from runtime.pipeline.lines import BACKENDS
-    from runtime.pipeline.queries import SELECTIONS
-    from runtime.pipeline.session import PROVIDER_CHOICES
 
     p = subparsers.add_parser(
         "calibrate", help="estimate pitch, roll, FoV and horizon of images and videos",
@@ -229,19 +133,12 @@ def register(subparsers) -> None:
     p.add_argument("--json", action="store_true", help="one JSON object per image on stdout (else a table)")
     p.add_argument("--include-lines", action="store_true", help="with --json: every segment with class and score")
     p.add_argument("--draw", metavar="OUT_DIR", help="write images annotated with horizon, zenith and lines")
-    p.add_argument("--threads", type=int, metavar="N", help="onnxruntime intra-op threads")
-    p.add_argument("--provider", choices=PROVIDER_CHOICES, default="auto",
-                   help="auto: CUDA when onnxruntime-gpu sees a GPU, else CPU")
-    add_engine_argument(p)
+    add_session_flags(p)
     p.add_argument("--every", type=int, default=1, metavar="K", help="videos: use every K-th frame (default 1)")
     p.add_argument("--protocol", choices=PROTOCOLS, default="crop",
                    help="crop: centre square for the network (official HLW protocol, default); resize: stretch")
-    p.add_argument("--lines", choices=("auto",) + BACKENDS, default="auto", help="line-detector backend")
-    p.add_argument("--selection", choices=SELECTIONS, default="longest",
-                   help="longest: the 512 longest segments (default); official: 512 drawn by length from --seed")
-    p.add_argument("--seed", type=int, default=0, help="seed of --selection official")
-    p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
-                   help="progress bar on stderr (default: when stderr is a terminal and there are many inputs)")
+    add_lines_flags(p)
+    add_progress_flag(p, "when stderr is a terminal and there are many inputs")
     from runtime.cli.calibrate_ray import add_arguments as add_ray_arguments
     add_ray_arguments(p)
     p.set_defaults(func=run)

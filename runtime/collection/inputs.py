@@ -12,7 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Iterable
 
-from runtime.cli.calibrate import expand_inputs
+from runtime.pipeline.sources import expand_inputs
 from runtime.collection.rows import error_row
 
 VIDEO_UNSUPPORTED = ("videos are not calibrated with --ray (frames would be decoded one after another on one "

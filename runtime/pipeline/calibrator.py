@@ -9,13 +9,14 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.pipeline.calibration import Calibration, check_batch_args
+from runtime.archs import IMAGE
+from runtime.pipeline.calibration import Calibration, per_image
 from runtime.pipeline.decode import decode_outputs
-from runtime.errors import NoSegmentsError, SofiEdgeError
+from runtime.errors import InvalidOptionError, NoSegmentsError, SofiEdgeError
 from runtime.pipeline.image import PROTOCOLS, load_bgr, network_input
 from runtime.pipeline.lines import detect_segments, filter_segments, resolve_backend
 from runtime.pipeline.queries import SELECTIONS, LineQueries, build_queries, stack_queries
-from runtime.engines import Engine, open_engine
+from runtime.pipeline.engines import Engine, open_engine
 
 
 class Calibrator:
@@ -28,7 +29,7 @@ class Calibrator:
     segments in detection order, deterministic) or "official" (512 drawn with
     replacement, weighted by length, from ``seed``). ``lines``: the line-detector
     backend ("auto", "native", "pylsd", "opencv"). ``custom_ops``: see ``open_model``.
-    ``engine``: "auto" (the measured rule of ``runtime.engines.choice``), "onnxruntime" or
+    ``engine``: "auto" (the measured rule of ``runtime.pipeline.engines.choice``), "onnxruntime" or
     "openvino" (the ``openvino`` extra); ``self.engine`` names the one picked and
     ``self.engine_reason`` says why. ``precision``: "f32", or "bf16" on OpenVINO where the
     CPU has AVX512_BF16/AMX (refused elsewhere).
@@ -39,9 +40,9 @@ class Calibrator:
                  seed: int | None = 0, lines: str = "auto", custom_ops: str | Path | None = "auto",
                  engine: str = "auto", precision: str = "f32") -> None:
         if protocol not in PROTOCOLS:
-            raise ValueError(f"unknown image protocol {protocol!r}; choose one of {PROTOCOLS}.")
+            raise InvalidOptionError(f"unknown image protocol {protocol!r}; choose one of {PROTOCOLS}.")
         if selection not in SELECTIONS:
-            raise ValueError(f"unknown segment selection {selection!r}; choose one of {SELECTIONS}.")
+            raise InvalidOptionError(f"unknown segment selection {selection!r}; choose one of {SELECTIONS}.")
         opened = open_engine(model_path, engine, providers, threads, custom_ops, precision)
         self.model: Engine = opened.engine
         self.engine: str = opened.engine.name
@@ -75,7 +76,7 @@ class Calibrator:
         return tensor, segs_px[queries.index], queries, backend, (w, h)
 
     def _run(self, tensors: list[np.ndarray], queries: list[LineQueries]) -> dict[str, np.ndarray]:
-        feeds = {"image": np.stack(tensors), **stack_queries(queries)}
+        feeds = {IMAGE.name: np.stack(tensors), **stack_queries(queries)}
         fixed = self.model.batch_size
         if fixed is None or fixed == len(tensors):
             return self.model.run(feeds)
@@ -98,15 +99,7 @@ class Calibrator:
         ``errors="return"`` keeps going past a bad input (unreadable file, no segments): its
         slot holds the SofiEdgeError that says why, and the other images are still calibrated.
         """
-        check_batch_args(images, segments, errors)
-        prepared: list = []
-        for i, img in enumerate(images):
-            try:
-                prepared.append(self._prepare(img, None if segments is None else segments[i]))
-            except SofiEdgeError as exc:
-                if errors == "raise":
-                    raise
-                prepared.append(exc)
+        prepared = per_image(images, segments, errors, self._prepare)
         good = [p for p in prepared if not isinstance(p, SofiEdgeError)]
         if not good:
             return prepared
