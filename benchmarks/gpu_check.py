@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path[:0] = [str(REPO), str(REPO / "tests")]       # run as a script from a bare checkout
+sys.path.insert(0, str(REPO))       # run as a script from a bare checkout (tests.support, benchmarks)
 
 CUDA, CPU = "CUDAExecutionProvider", "CPUExecutionProvider"
 OP_TOL, FIXTURE_TOL = 1e-5, 1e-4
@@ -118,7 +118,7 @@ def check_op(device: str, workdir: Path) -> list[dict]:
 
 def exports(workdir: Path, cache: Path | None) -> dict[tuple[str, str], Path]:
     """(arch, msda mode) → ONNX file with the fixture case's weights and aux outputs (exported once, cached)."""
-    from official_fixtures import load_case, save_official_checkpoint
+    from tests.support.official_fixtures import load_case, save_official_checkpoint
 
     folder = cache or workdir
     folder.mkdir(parents=True, exist_ok=True)
@@ -139,7 +139,7 @@ def exports(workdir: Path, cache: Path | None) -> dict[tuple[str, str], Path]:
 
 def check_fixtures(device: str, models: dict, workdir: Path) -> list[dict]:
     """Step 2: the official outputs from each export on ``device``."""
-    from official_fixtures import expected_outputs, load_case, model_inputs
+    from tests.support.official_fixtures import expected_outputs, load_case, model_inputs
 
     rows = []
     for arch, case_name, mode in FIXTURE_CASES:
@@ -156,7 +156,7 @@ def check_fixtures(device: str, models: dict, workdir: Path) -> list[dict]:
 
 
 def batched(arch: str, batch: int) -> dict[str, np.ndarray]:
-    from official_fixtures import load_case, model_inputs
+    from tests.support.official_fixtures import load_case, model_inputs
 
     case_name = next(c for a, c, _ in FIXTURE_CASES if a == arch)
     one = model_inputs(arch, load_case(arch, case_name))
