@@ -42,8 +42,12 @@ def run(args: argparse.Namespace) -> int:
             items = items[: max(0, args.limit)]
         extra = {} if args.model == "classical" else {
             "providers": args.provider, "threads": args.threads, "protocol": protocol,
-            "selection": args.selection, "seed": args.seed}
+            "selection": args.selection, "seed": args.seed, "engine": args.engine}
         predictor = load_predictor(args.model, args.layer, lines=args.lines, **extra)
+        engine = getattr(getattr(predictor, "calibrator", predictor), "engine", None)
+        if engine:
+            reason = getattr(predictor, "calibrator", predictor).engine_reason
+            print(f"{prog}: engine {engine} ({reason})", file=sys.stderr)
     except SofiEdgeError as exc:
         return error_exit(prog, exc)
     show = args.progress if args.progress is not None else sys.stderr.isatty()
