@@ -12,7 +12,7 @@ from pathlib import Path
 
 from runtime.archs import ARCHS
 from runtime.constants import DEFAULT_OPSET
-from runtime.cli.common import error_exit
+from runtime.cli.common import add_engine_flag, error_exit
 from runtime.errors import SofiEdgeError
 
 from benchmarks import PARTS
@@ -56,6 +56,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--fixtures", help="folder of the official fixture cases (default ../shared/fixtures/official)")
     p.add_argument("--opset", type=int, default=DEFAULT_OPSET)
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    add_engine_flag(p, "auto: onnxruntime and OpenVINO columns (OpenVINO where installed; the e2e part uses "
+                           "the Calibrator's auto rule); onnxruntime or openvino: that engine's columns only")
     p.set_defaults(func=run)
 
 
@@ -71,7 +73,8 @@ def run(args: argparse.Namespace) -> int:
             budget=Budget(args.warmup, args.runs, args.min_time, max(args.max_runs, args.runs)),
             parts=tuple(args.only), cache=Path(args.cache) if args.cache else None,
             checkpoints=dict(args.checkpoint), opset=args.opset,
-            fixtures=Path(args.fixtures) if args.fixtures else None, use_torch=args.use_torch)
+            fixtures=Path(args.fixtures) if args.fixtures else None, use_torch=args.use_torch,
+            engine=args.engine)
         log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr, flush=True))
         results = suite.run_suite(opts, log)
         paths = report.write_outputs(results, Path(args.out))

@@ -63,7 +63,9 @@ def run(args: argparse.Namespace) -> int:
             calibrator = ClassicalCalibrator(lines=args.lines, on_unreliable="raise")
         else:
             calibrator = Calibrator(args.model, args.provider, args.threads, protocol=args.protocol,
-                                    selection=args.selection, seed=args.seed, lines=args.lines)
+                                    selection=args.selection, seed=args.seed, lines=args.lines,
+                                    engine=args.engine)
+            print(f"{prog}: engine {calibrator.engine} ({calibrator.engine_reason})", file=sys.stderr)
     except SofiEdgeError as exc:
         return error_exit(prog, exc)
     sources, bad = expand_inputs(args.paths)

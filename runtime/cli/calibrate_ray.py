@@ -48,7 +48,7 @@ def _options(args: argparse.Namespace) -> dict:
     if args.model in (None, "classical"):
         return {"lines": args.lines}
     return {"providers": args.provider, "protocol": args.protocol, "selection": args.selection,
-            "seed": args.seed, "lines": args.lines}
+            "seed": args.seed, "lines": args.lines, "engine": getattr(args, "engine", "auto")}
 
 
 def run(args: argparse.Namespace) -> int:

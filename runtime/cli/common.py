@@ -19,12 +19,23 @@ def error_exit(prog: str, message: object) -> int:
 
 
 def add_session_flags(p: argparse.ArgumentParser) -> None:
-    """``--threads`` and ``--provider``: how the model's session runs."""
+    """``--threads``, ``--provider`` and ``--engine``: how the model's session runs."""
     from runtime.pipeline.session import PROVIDER_CHOICES
 
-    p.add_argument("--threads", type=int, metavar="N", help="onnxruntime intra-op threads")
+    p.add_argument("--threads", type=int, metavar="N", help="intra-op threads (OpenVINO: INFERENCE_NUM_THREADS)")
     p.add_argument("--provider", choices=PROVIDER_CHOICES, default="auto",
                    help="auto: CUDA when onnxruntime-gpu sees a GPU, else CPU")
+    add_engine_flag(p)
+
+
+def add_engine_flag(p: argparse.ArgumentParser, help: str | None = None) -> None:
+    """``--engine``: which inference engine runs the model (calibrate, eval, bench)."""
+    from runtime.pipeline.engines import ENGINE_CHOICES
+
+    p.add_argument("--engine", choices=ENGINE_CHOICES, default="auto",
+                   help=help or "inference engine: auto (OpenVINO when installed and able to read the model, "
+                                "else onnxruntime; see docs/engines.md), onnxruntime, or openvino (the openvino "
+                                "extra)")
 
 
 def add_lines_flags(p: argparse.ArgumentParser) -> None:
