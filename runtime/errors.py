@@ -52,6 +52,14 @@ class InputTooLargeError(ImageReadError):
     """An input image or video frame declares more pixels than the configured limit."""
 
 
+class EngineError(SofiEdgeError):
+    """A requested inference engine (onnxruntime, OpenVINO) is unknown or not usable here."""
+
+
+class PrecisionError(EngineError):
+    """A requested inference precision (e.g. bf16) is not available on this engine or CPU."""
+
+
 class UnknownArchError(SofiEdgeError):
     """An architecture name that is none of the declared ones (``runtime.archs.ARCHS``)."""
 

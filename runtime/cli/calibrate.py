@@ -71,7 +71,8 @@ def run(args: argparse.Namespace) -> int:
         else:
             calibrator = Calibrator(args.model, args.provider, threads, protocol=args.protocol,
                                     selection=args.selection, seed=args.seed, lines=args.lines,
-                                    max_pixels=max_pixels)
+                                    engine=args.engine, max_pixels=max_pixels)
+            print(f"{prog}: engine {calibrator.engine} ({calibrator.engine_reason})", file=sys.stderr)
     except SofiEdgeError as exc:
         return error_exit(prog, exc)
     sources, bad = expand_inputs(args.paths)

@@ -16,8 +16,8 @@ from runtime.errors import InputTooLargeError, InvalidOptionError, ModelRunError
 from runtime.pipeline.image import MAX_PIXELS, PROTOCOLS, load_bgr, network_input
 from runtime.pipeline.lines import detect_segments, filter_segments, resolve_backend
 from runtime.pipeline.queries import SELECTIONS, LineQueries, build_queries, stack_queries
+from runtime.pipeline.engines import Engine, open_engine
 from runtime.pipeline.limits import check_max_pixels, check_threads
-from runtime.pipeline.session import LoadedModel, open_model
 
 
 class Calibrator:
@@ -30,19 +30,27 @@ class Calibrator:
     segments in detection order, deterministic) or "official" (512 drawn with
     replacement, weighted by length, from ``seed``). ``lines``: the line-detector
     backend ("auto", "native", "pylsd", "opencv"). ``custom_ops``: see ``open_model``.
+    ``engine``: "auto" (the measured rule of ``runtime.pipeline.engines.choice``), "onnxruntime" or
+    "openvino" (the ``openvino`` extra); ``self.engine`` names the one picked and
+    ``self.engine_reason`` says why. ``precision``: "f32", or "bf16" on OpenVINO where the
+    CPU has AVX512_BF16/AMX (refused elsewhere).
     ``max_pixels``: larger images are refused before decoding (None: no limit).
     """
 
     def __init__(self, model_path: str | Path, providers: str | list[str] | None = None,
                  threads: int | None = None, *, protocol: str = "crop", selection: str = "longest",
                  seed: int | None = 0, lines: str = "auto", custom_ops: str | Path | None = "auto",
+                 engine: str = "auto", precision: str = "f32",
                  max_pixels: int | None = MAX_PIXELS) -> None:
         if protocol not in PROTOCOLS:
             raise InvalidOptionError(f"unknown image protocol {protocol!r}; choose one of {PROTOCOLS}.")
         if selection not in SELECTIONS:
             raise InvalidOptionError(f"unknown segment selection {selection!r}; choose one of {SELECTIONS}.")
         self.max_pixels = check_max_pixels(max_pixels)
-        self.model: LoadedModel = open_model(model_path, providers, check_threads(threads), custom_ops)
+        opened = open_engine(model_path, engine, providers, check_threads(threads), custom_ops, precision)
+        self.model: Engine = opened.engine
+        self.engine: str = opened.engine.name
+        self.engine_reason: str = opened.reason
         self.spec = self.model.spec
         self.protocol, self.selection, self.seed = protocol, selection, seed
         self.lines_backend = resolve_backend(lines)
@@ -88,12 +96,13 @@ class Calibrator:
         except SofiEdgeError:
             raise
         except Exception as exc:
-            if not type(exc).__module__.startswith("onnxruntime"):
+            if type(exc).__module__.split(".")[0] not in ("onnxruntime", "openvino"):
                 raise
-            # onnxruntime's pybind errors (Fail, InvalidArgument, ...): the model, not this image, is at fault.
+            # The engine's own errors (onnxruntime's Fail, InvalidArgument, ...; OpenVINO's): the model,
+            # not this image, is at fault.
             why = " ".join(str(exc).split())
-            raise ModelRunError(f"{self.model.path}: onnxruntime cannot run this model ({why}); the file is "
-                                "malformed or was not written by `sofi-edge export`: re-export it") from None
+            raise ModelRunError(f"{self.model.path}: {self.engine} cannot run this model ({why[:600]}); the file "
+                                "is malformed or was not written by `sofi-edge export`: re-export it") from None
 
     def _run_session(self, tensors: list[np.ndarray], queries: list[LineQueries]) -> dict[str, np.ndarray]:
         feeds = {IMAGE.name: np.stack(tensors), **stack_queries(queries)}
@@ -135,6 +144,7 @@ class Calibrator:
                 self.spec.arch, outputs, w, h, protocol=self.protocol, segments=segs, index=k,
                 semantics=self.spec.output_semantics or None, model_file=str(self.model.path),
                 lines_backend=backend))
+            results[-1].engine = self.engine
             k += 1
         return results
 

@@ -44,7 +44,9 @@ def cli(args: list, **env: str) -> subprocess.CompletedProcess:
 
 
 def stderr_lines(res: subprocess.CompletedProcess) -> list[str]:
-    return [line for line in res.stderr.splitlines() if line.strip()]
+    """stderr's lines, less the note naming the engine the CLI picked."""
+    return [line for line in res.stderr.splitlines()
+            if line.strip() and not line.startswith("sofi-edge calibrate: engine ")]
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,7 @@ CXX=${CXX:-g++}
 start=$(date +%s)
 
 export SOFI_EDGE_SANITIZE=1          # custom_ops.paths: build into and load from _build_sanitize/
-"$PY" -m custom_ops.build --sanitize
+"$PY" -m custom_ops.build --sanitize msda lsd      # not the OpenVINO extension: its SDK is not instrumented
 
 # The interpreter is not instrumented, so libasan must be loaded first; libstdc++ is named with
 # it, or ASan's __cxa_throw interceptor finds no real one and aborts on onnxruntime's first C++
