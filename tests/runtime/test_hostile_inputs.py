@@ -473,3 +473,14 @@ def test_out_of_memory_in_one_input_is_that_inputs_error(headroom_mb, tmp_path):
     assert (kind, "Insufficient memory" in message or "out of memory while preparing" in message) in {
         ("ImageReadError", True), ("InputTooLargeError", True)}, res.stdout
     assert rest == "Calibration (640, 427)"                  # the next image of the batch is calibrated
+
+
+@pytest.mark.parametrize("name", sorted(CRAFTED))
+def test_crafted_level_table_is_refused_by_the_openvino_engine_too(name, files, openvino_extension, tmp_path):
+    # The OpenVINO extension shares validate.h: the baked table is refused when the model is read.
+    path = crafted_msda_model(tmp_path / f"{name}.onnx", *CRAFTED[name])
+    with pytest.raises(ModelLoadError, match=r"its MSDeformAttn node is invalid \(MSDeformAttn: level 0 .* does "
+                                             r"not fit in value's S"):
+        Calibrator(path, threads=1, engine="openvino")
+    good = crafted_msda_model(tmp_path / "good.onnx", [(4, 4)], [0], 16)
+    assert Calibrator(good, threads=1, engine="openvino").calibrate(files["rocket"]).raw["msda_out"].shape == (8, 1)

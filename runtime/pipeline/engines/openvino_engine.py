@@ -127,6 +127,11 @@ class OpenVINOEngine:
             model = core.read_model(str(path))
         except Exception as exc:
             text = str(exc)
+            if extension is not None and f"{C.MSDA_OP}: " in text:
+                # The extension converted the node and its own checks refused it (e.g. a crafted level table).
+                why = text[text.index(f"{C.MSDA_OP}: "):].splitlines()[0].strip()
+                raise ModelLoadError(f"{path}: its {C.MSDA_OP} node is invalid ({why}); the file is malformed or "
+                                     "was not written by `sofi-edge export`: re-export it.") from None
             if C.MSDA_OP in text and C.MSDA_DOMAIN in text:
                 found = "is not built" if extension is None else f"did not convert it ({extension})"
                 raise CustomOpLibraryError(
@@ -140,6 +145,7 @@ class OpenVINOEngine:
         missing = [n for n in spec.inputs if n not in names]
         if missing:
             raise ModelLoadError(f"{path}: metadata declares inputs {missing} the graph lacks; re-export the model.")
+        spec.check_graph([p.get_any_name() for p in model.inputs], [p.get_any_name() for p in model.outputs], str(path))
         config = {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_PRECISION_HINT": precision}
         if threads:
             config["INFERENCE_NUM_THREADS"] = int(threads)
