@@ -13,6 +13,7 @@ NUM_LINES: int = 512                       # line-query slots
 MIN_LINE_LENGTH: float = 10.0              # px, strict ">" as in the official loaders
 SAMPLES_PER_SEGMENT: int = 16              # SOFI's points sampled along each segment
 DEFAULT_OPSET: int = 18
+MAX_IMAGE_PIXELS: int = 100_000_000         # inputs above this are refused before decoding
 
 # Defined with their kernels (custom_ops imports nothing of the project), re-exported here so
 # the runtime and the exporter read every shared constant from one module.

@@ -44,6 +44,14 @@ class EvaluationError(SofiEdgeError):
     """An evaluation cannot run as asked (e.g. a decoder layer the model was not exported with)."""
 
 
+class ModelRunError(SofiEdgeError):
+    """onnxruntime failed to run a loaded model (a malformed or crafted graph, e.g. a bad level table)."""
+
+
+class InputTooLargeError(ImageReadError):
+    """An input image or video frame declares more pixels than the configured limit."""
+
+
 class EngineError(SofiEdgeError):
     """A requested inference engine (onnxruntime, OpenVINO) is unknown or not usable here."""
 
@@ -73,3 +81,7 @@ class MissingExtraError(SofiEdgeError):
 
 class CollectionError(SofiEdgeError):
     """A collection run cannot start or go on (bad output folder, cluster too small, inconsistent resume)."""
+
+
+class InvalidSegmentsError(InvalidOptionError):
+    """Segments given to a calibrator are not a finite numeric ``[N, 4]`` array."""

@@ -15,8 +15,11 @@ namespace sofi_edge {
 // enough to balance two threads on the decoder's 515 queries, large enough to
 // make the per-task dispatch negligible.
 inline int64_t msda_items_per_task(const MsdaDims& d) {
-  const int64_t per_item = d.L * d.P * (d.D > 0 ? d.D : 1) * 4;
-  const int64_t items = (int64_t{1} << 16) / (per_item > 0 ? per_item : 1);
+  constexpr int64_t kWork = int64_t{1} << 16;
+  const int64_t points = d.L * d.P;  // fits: msda_dims bounded items * L * P * 2
+  if (points >= kWork) return 1;     // one item is already enough work (and L*P*D*4 might overflow)
+  const int64_t per_item = points * (d.D > 0 ? d.D : 1) * 4;  // < 2^16 * kMaxHeadDim * 4
+  const int64_t items = kWork / (per_item > 0 ? per_item : 1);
   return items > 0 ? items : 1;
 }
 

@@ -168,6 +168,13 @@ Ort::Status compute_cuda(OrtKernelContext* context, const Tensor<float>& value, 
 // [N, Lq, M, L, P, 2]; symbolic N and Lq are passed through.
 Ort::Status infer_shape(Ort::ShapeInferContext& ctx) {
   using Dim = Ort::ShapeInferContext::SymbolicInteger;
+  // A crafted node may list fewer inputs than the op has. ORT only logs a
+  // returned status here, but fails the model load on an exception.
+  if (ctx.GetInputCount() != 5) {
+    std::string msg = "MSDeformAttn: the node must have 5 inputs (value, spatial_shapes, level_start_index, "
+                            "sampling_locations, attention_weights), it has " + std::to_string(ctx.GetInputCount());
+    ORT_CXX_API_THROW(std::move(msg), ORT_INVALID_GRAPH);
+  }
   const auto& value = ctx.GetInputShape(0);
   const auto& loc = ctx.GetInputShape(3);
   if (value.size() != 4 || loc.size() != 6) {
@@ -177,7 +184,11 @@ Ort::Status infer_shape(Ort::ShapeInferContext& ctx) {
   // ORT writes integer dims verbatim, so an unknown M * D has no integer to
   // give; the output then keeps the type alone.
   if (!channels_known) return Ort::Status(nullptr);
-  return ctx.SetOutputShape(0, {loc[0], loc[1], Dim(value[2].AsInt() * value[3].AsInt())});
+  int64_t channels = 0;  // M and D are the graph's declared dims: a crafted file may make M * D overflow
+  if (!checked_mul(value[2].AsInt(), value[3].AsInt(), channels)) {
+    return Ort::Status("MSDeformAttn: value's declared M * D is too large", ORT_INVALID_ARGUMENT);
+  }
+  return ctx.SetOutputShape(0, {loc[0], loc[1], Dim(channels)});
 }
 
 Ort::Custom::OrtLiteCustomOp* cpu_op() {

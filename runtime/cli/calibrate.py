@@ -3,13 +3,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
 import cv2
 
 from runtime.cli.common import Progress, add_lines_flags, add_progress_flag, add_session_flags, error_exit
-from runtime.errors import ImageReadError, SofiEdgeError
+from runtime.errors import ImageReadError, InputTooLargeError, ModelRunError, SofiEdgeError
 from runtime.pipeline.sources import IMAGE_EXTS, VIDEO_EXTS, Source, expand_inputs, frames  # noqa: F401 - also read from here
 
 PROGRESS_MIN_ITEMS = 10      # below this, a progress bar is noise
@@ -48,7 +49,8 @@ class DrawWriter:
 
 def run(args: argparse.Namespace) -> int:
     from runtime.pipeline.calibrator import Calibrator
-    from runtime.pipeline.image import load_bgr
+    from runtime.pipeline.image import OPENCV_PIXELS_ENV, load_bgr
+    from runtime.pipeline.limits import check_max_pixels, check_threads
 
     prog = "sofi-edge calibrate"
     from runtime.cli import calibrate_ray
@@ -57,14 +59,19 @@ def run(args: argparse.Namespace) -> int:
     if args.every < 1:
         return error_exit(prog, "--every must be >= 1")
     try:
+        threads = check_threads(args.threads)
+        max_pixels = check_max_pixels(args.max_pixels)
+        # Nothing is decoded yet, so OpenCV still takes its limit from the environment: make it
+        # the flag's (the header probe cannot read every format).
+        os.environ[OPENCV_PIXELS_ENV] = str(max_pixels or 2**62)
         if args.model in (None, "classical"):
             from runtime.classical.calibrator import ClassicalCalibrator
             # Per image, "no reliable vanishing points" is then reported and skipped like any failure.
             calibrator = ClassicalCalibrator(lines=args.lines, on_unreliable="raise")
         else:
-            calibrator = Calibrator(args.model, args.provider, args.threads, protocol=args.protocol,
+            calibrator = Calibrator(args.model, args.provider, threads, protocol=args.protocol,
                                     selection=args.selection, seed=args.seed, lines=args.lines,
-                                    engine=args.engine)
+                                    engine=args.engine, max_pixels=max_pixels)
             print(f"{prog}: engine {calibrator.engine} ({calibrator.engine_reason})", file=sys.stderr)
     except SofiEdgeError as exc:
         return error_exit(prog, exc)
@@ -92,12 +99,20 @@ def run(args: argparse.Namespace) -> int:
 
     for source in sources:
         try:
-            for frame, image in frames(source, args.every):
+            for frame, image in frames(source, args.every, max_pixels):
                 name = str(source.path) if frame is None else f"{source.path}#{frame}"
                 try:
-                    bgr = load_bgr(image)
+                    bgr = load_bgr(image, max_pixels)
                     cal = calibrator.calibrate(bgr)
                     drawer.write(source, frame, bgr, cal)
+                except ModelRunError as exc:
+                    # The model, not this input, is broken: every further input would fail alike.
+                    progress.clear()
+                    return error_exit(prog, exc)
+                except MemoryError:
+                    failed += 1
+                    report(name, InputTooLargeError("out of memory while calibrating this input; downscale it or "
+                                                    "lower --max-pixels"))
                 except (SofiEdgeError, cv2.error, OSError, ValueError) as exc:
                     failed += 1
                     report(name, exc)
@@ -120,6 +135,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def register(subparsers) -> None:
+    from runtime import constants as C
     from runtime.pipeline.image import PROTOCOLS
 
     p = subparsers.add_parser(
@@ -134,6 +150,9 @@ def register(subparsers) -> None:
     p.add_argument("--include-lines", action="store_true", help="with --json: every segment with class and score")
     p.add_argument("--draw", metavar="OUT_DIR", help="write images annotated with horizon, zenith and lines")
     add_session_flags(p)
+    p.add_argument("--max-pixels", type=float, default=C.MAX_IMAGE_PIXELS, metavar="N",
+                   help=f"refuse images and video frames of more pixels, before decoding them "
+                        f"(default {C.MAX_IMAGE_PIXELS:.0e} = {C.MAX_IMAGE_PIXELS // 10**6} MP; 0: no limit)")
     p.add_argument("--every", type=int, default=1, metavar="K", help="videos: use every K-th frame (default 1)")
     p.add_argument("--protocol", choices=PROTOCOLS, default="crop",
                    help="crop: centre square for the network (official HLW protocol, default); resize: stretch")

@@ -22,7 +22,8 @@ def add_session_flags(p: argparse.ArgumentParser) -> None:
     """``--threads``, ``--provider`` and ``--engine``: how the model's session runs."""
     from runtime.pipeline.session import PROVIDER_CHOICES
 
-    p.add_argument("--threads", type=int, metavar="N", help="intra-op threads (OpenVINO: INFERENCE_NUM_THREADS)")
+    p.add_argument("--threads", type=int, metavar="N",
+                   help="intra-op threads, 1 to 4 per CPU (OpenVINO: INFERENCE_NUM_THREADS; default: the engine's choice)")
     p.add_argument("--provider", choices=PROVIDER_CHOICES, default="auto",
                    help="auto: CUDA when onnxruntime-gpu sees a GPU, else CPU")
     add_engine_flag(p)

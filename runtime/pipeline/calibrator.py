@@ -12,11 +12,12 @@ import numpy as np
 from runtime.archs import IMAGE
 from runtime.pipeline.calibration import Calibration, per_image
 from runtime.pipeline.decode import decode_outputs
-from runtime.errors import InvalidOptionError, NoSegmentsError, SofiEdgeError
-from runtime.pipeline.image import PROTOCOLS, load_bgr, network_input
+from runtime.errors import InputTooLargeError, InvalidOptionError, ModelRunError, NoSegmentsError, SofiEdgeError
+from runtime.pipeline.image import MAX_PIXELS, PROTOCOLS, load_bgr, network_input
 from runtime.pipeline.lines import detect_segments, filter_segments, resolve_backend
 from runtime.pipeline.queries import SELECTIONS, LineQueries, build_queries, stack_queries
 from runtime.pipeline.engines import Engine, open_engine
+from runtime.pipeline.limits import check_max_pixels, check_threads
 
 
 class Calibrator:
@@ -33,17 +34,20 @@ class Calibrator:
     "openvino" (the ``openvino`` extra); ``self.engine`` names the one picked and
     ``self.engine_reason`` says why. ``precision``: "f32", or "bf16" on OpenVINO where the
     CPU has AVX512_BF16/AMX (refused elsewhere).
+    ``max_pixels``: larger images are refused before decoding (None: no limit).
     """
 
     def __init__(self, model_path: str | Path, providers: str | list[str] | None = None,
                  threads: int | None = None, *, protocol: str = "crop", selection: str = "longest",
                  seed: int | None = 0, lines: str = "auto", custom_ops: str | Path | None = "auto",
-                 engine: str = "auto", precision: str = "f32") -> None:
+                 engine: str = "auto", precision: str = "f32",
+                 max_pixels: int | None = MAX_PIXELS) -> None:
         if protocol not in PROTOCOLS:
             raise InvalidOptionError(f"unknown image protocol {protocol!r}; choose one of {PROTOCOLS}.")
         if selection not in SELECTIONS:
             raise InvalidOptionError(f"unknown segment selection {selection!r}; choose one of {SELECTIONS}.")
-        opened = open_engine(model_path, engine, providers, threads, custom_ops, precision)
+        self.max_pixels = check_max_pixels(max_pixels)
+        opened = open_engine(model_path, engine, providers, check_threads(threads), custom_ops, precision)
         self.model: Engine = opened.engine
         self.engine: str = opened.engine.name
         self.engine_reason: str = opened.reason
@@ -58,13 +62,22 @@ class Calibrator:
     def _prepare(self, image, segments) -> tuple[np.ndarray, np.ndarray, LineQueries, str | None, tuple[int, int]]:
         """One image's network input ``[3, S, S]``, its selected segments ``[K, 4]`` px, queries,
         the detector used (None for given segments) and its size (W, H)."""
-        bgr = load_bgr(image)
+        try:
+            return self._prepare_image(image, segments)
+        except MemoryError:
+            # numpy's _ArrayMemoryError included: this input is too large for this machine, not the batch.
+            where = f"{image}: " if isinstance(image, (str, Path)) else ""
+            raise InputTooLargeError(f"{where}out of memory while preparing this image; downscale it or lower "
+                                     "the pixel limit (max_pixels / --max-pixels)") from None
+
+    def _prepare_image(self, image, segments):
+        bgr = load_bgr(image, self.max_pixels)
         h, w = bgr.shape[:2]
         if segments is None:
             segs_px, backend = detect_segments(bgr, self.lines_backend, min_length=self.spec.min_line_length,
                                                return_backend=True)
         else:
-            segs_px, backend = filter_segments(np.asarray(segments), self.spec.min_line_length), None
+            segs_px, backend = filter_segments(segments, self.spec.min_line_length), None
         if len(segs_px) == 0:
             where = f" ({image})" if isinstance(image, (str, Path)) else ""
             found = f"the {backend} line detector found" if backend else "the given segments have"
@@ -76,6 +89,22 @@ class Calibrator:
         return tensor, segs_px[queries.index], queries, backend, (w, h)
 
     def _run(self, tensors: list[np.ndarray], queries: list[LineQueries]) -> dict[str, np.ndarray]:
+        try:
+            outputs = self._run_session(tensors, queries)
+            self.spec.check_arrays(outputs, len(tensors), str(self.model.path))
+            return outputs
+        except SofiEdgeError:
+            raise
+        except Exception as exc:
+            if type(exc).__module__.split(".")[0] not in ("onnxruntime", "openvino"):
+                raise
+            # The engine's own errors (onnxruntime's Fail, InvalidArgument, ...; OpenVINO's): the model,
+            # not this image, is at fault.
+            why = " ".join(str(exc).split())
+            raise ModelRunError(f"{self.model.path}: {self.engine} cannot run this model ({why[:600]}); the file "
+                                "is malformed or was not written by `sofi-edge export`: re-export it") from None
+
+    def _run_session(self, tensors: list[np.ndarray], queries: list[LineQueries]) -> dict[str, np.ndarray]:
         feeds = {IMAGE.name: np.stack(tensors), **stack_queries(queries)}
         fixed = self.model.batch_size
         if fixed is None or fixed == len(tensors):
@@ -96,8 +125,9 @@ class Calibrator:
                         errors: str = "raise") -> list[Calibration | SofiEdgeError]:
         """Calibrate several images through one session call; ``segments``: one ``[N, 4]`` (or None) each.
 
-        ``errors="return"`` keeps going past a bad input (unreadable file, no segments): its
-        slot holds the SofiEdgeError that says why, and the other images are still calibrated.
+        ``errors="return"`` keeps going past a bad input (unreadable file, no segments, too many
+        pixels, out of memory): its slot holds the SofiEdgeError that says why, and the other images
+        are still calibrated. A model that onnxruntime cannot run raises ModelRunError either way.
         """
         prepared = per_image(images, segments, errors, self._prepare)
         good = [p for p in prepared if not isinstance(p, SofiEdgeError)]

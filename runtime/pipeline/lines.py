@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import ctypes
 import math
+import numbers
 import os
 import tempfile
 from functools import lru_cache
@@ -31,7 +32,7 @@ import numpy as np
 
 from runtime import constants as C
 from custom_ops.paths import BUILD_COMMAND
-from runtime.errors import ImageReadError, InvalidOptionError, LineDetectorError
+from runtime.errors import ImageReadError, InvalidOptionError, InvalidSegmentsError, LineDetectorError
 from runtime.pipeline.image import load_bgr, to_gray
 
 BACKENDS: tuple[str, ...] = ("native", "pylsd", "opencv")
@@ -76,6 +77,40 @@ def resolve_backend(backend: str = "auto") -> str:
     return backend
 
 
+# --------------------------------------------------------------------------- input guards
+
+# Smallest side, in pixels after LSD's sub-sampling by ``scale``, that each library takes.
+# pylsd-nova's C code calls exit(1) on what it rejects, killing the whole process: measured
+# over every H, W <= 12 (random, flat, ramp, checker and line images), it exits for a
+# sub-sampled side of 0 ("new_image_double: invalid image size") and for a 2x2 sub-sampled
+# image ("region2rect: region size <= 1"), so it gets 3. OpenCV's LSD asserts a non-empty
+# image (an exception, not an exit). The native LSD takes any non-empty image.
+MIN_SCALED_SIDE: dict[str, int] = {"pylsd": 3, "opencv": 1, "native": 0}
+_C_INT_MAX = 2**31 - 1        # pylsd's library takes its sizes as C ints
+
+
+def check_lsd_input(gray: np.ndarray, scale: float, backend: str) -> None:
+    """Raise LineDetectorError unless ``backend``'s library can take ``gray`` at ``scale``.
+
+    Called before the library, so that an image it would reject (or exit on) becomes this
+    image's error instead of a crash of the batch.
+    """
+    if gray.ndim != 2 or gray.size == 0:
+        raise LineDetectorError(f"the {backend} line detector needs a non-empty 2-D gray image, got shape "
+                                f"{gray.shape}.")
+    if not (isinstance(scale, numbers.Real) and math.isfinite(scale) and 0 < scale <= 1):
+        raise LineDetectorError(f"LSD scale must be in (0, 1], got {scale!r}; the networks use {C.LSD_SCALE}.")
+    h, w = gray.shape
+    if backend == "pylsd" and max(h, w) > _C_INT_MAX:
+        raise LineDetectorError(f"the {w}x{h} image is too large for pylsd's library; use the native backend.")
+    need = MIN_SCALED_SIDE[backend]
+    side = min(math.floor(h * scale), math.floor(w * scale))
+    if side < need:
+        raise LineDetectorError(
+            f"the {w}x{h} image is too small for the {backend} line detector: at LSD scale {scale:g} its short "
+            f"side becomes {side} px, and {backend} needs at least {need} px; no line segment can be found in it.")
+
+
 # --------------------------------------------------------------------------- backends
 
 def lsd_pylsd(gray: np.ndarray, scale: float = C.LSD_SCALE) -> np.ndarray:
@@ -84,6 +119,7 @@ def lsd_pylsd(gray: np.ndarray, scale: float = C.LSD_SCALE) -> np.ndarray:
     if lib is None:
         raise LineDetectorError("pylsd-nova's library does not load here; use the opencv or native backend.")
     img = np.ascontiguousarray(gray, dtype=np.float64)
+    check_lsd_input(img, scale, "pylsd")
     rows, cols = img.shape
     # The C library writes its result to a named text file ("count dim values..."), as pylsd does.
     fd, name = tempfile.mkstemp(prefix="sofi-edge-lsd-", suffix=".txt")
@@ -145,6 +181,7 @@ def gaussian_subsample(gray: np.ndarray, scale: float = C.LSD_SCALE,
 
 def lsd_opencv(gray: np.ndarray, scale: float = C.LSD_SCALE) -> np.ndarray:
     """OpenCV's LSD on the LSD-sub-sampled, 8-bit-rounded image → ``[N, 4]`` float64, original pixels."""
+    check_lsd_input(np.asarray(gray), scale, "opencv")
     small = gray if scale == 1.0 else gaussian_subsample(gray, scale)
     small = np.clip(np.rint(small), 0, 255).astype(np.uint8)
     detector = cv2.createLineSegmentDetector(cv2.LSD_REFINE_ADV, 1.0, C.LSD_SIGMA_SCALE, C.LSD_QUANT,
@@ -161,6 +198,7 @@ def lsd_native(gray: np.ndarray, scale: float = C.LSD_SCALE) -> np.ndarray:
     module = _native_module()
     if module is None:
         raise LineDetectorError(f"the native LSD is not built; run `{BUILD_COMMAND}`.")
+    check_lsd_input(np.asarray(gray), scale, "native")
     return module.detect(np.asarray(gray, dtype=np.float64), scale=scale)
 
 
@@ -169,13 +207,30 @@ _RUN = {"native": lsd_native, "pylsd": lsd_pylsd, "opencv": lsd_opencv}
 
 # --------------------------------------------------------------------------- public API
 
+MAX_SEGMENT_COORD: float = 1e7     # px; float32 still holds whole pixels exactly, and far beyond any image
+
+
 def filter_segments(raw: np.ndarray, min_length: float = C.MIN_LINE_LENGTH) -> np.ndarray:
-    """Rows of ``raw`` ``[N, ≥4]`` longer than ``min_length`` (strict), first 4 columns, as float32 ``[M, 4]``."""
-    raw = np.asarray(raw, dtype=np.float64)
+    """Rows of ``raw`` ``[N, ≥4]`` longer than ``min_length`` (strict), first 4 columns, as float32 ``[M, 4]``.
+
+    Raises InvalidSegmentsError (a ValueError) for anything but a numeric ``[N, ≥4]`` array of finite
+    coordinates within ±MAX_SEGMENT_COORD: segments a caller passes in (e.g. read from a file) feed
+    the network's line queries, where one NaN or inf would spread to every output.
+    """
+    try:
+        raw = np.asarray(raw, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InvalidSegmentsError(f"segments must be a numeric [N, 4] array (x1, y1, x2, y2): {exc}") from None
     if raw.size == 0:
         return np.zeros((0, 4), np.float32)
     if raw.ndim != 2 or raw.shape[1] < 4:
-        raise InvalidOptionError(f"segments must be [N, 4] (x1, y1, x2, y2), got shape {raw.shape}.")
+        raise InvalidSegmentsError(f"segments must be [N, 4] (x1, y1, x2, y2), got shape {raw.shape}.")
+    coords = raw[:, :4]
+    bad = ~(np.abs(coords) <= MAX_SEGMENT_COORD).all(axis=1)          # NaN fails the comparison too
+    if bad.any():
+        row = int(np.argmax(bad))
+        raise InvalidSegmentsError(f"segment {row} has coordinates {coords[row].tolist()}: every coordinate "
+                                   f"must be finite and within ±{MAX_SEGMENT_COORD:g} px ({int(bad.sum())} such rows).")
     length = np.hypot(raw[:, 2] - raw[:, 0], raw[:, 3] - raw[:, 1])
     return raw[length > min_length, :4].astype(np.float32)
 

@@ -107,7 +107,7 @@ def session_options(threads: int | None = None, library: Path | None = None, opt
                     profile_prefix: str | None = None) -> ort.SessionOptions:
     """The runtime's ``SessionOptions``: quiet log, ``threads`` intra-op threads (one inter-op), the library."""
     so = ort.SessionOptions()
-    so.log_severity_level = 3          # ORT's warnings (e.g. CUDA fallbacks) are reported by us instead
+    so.log_severity_level = 4          # ORT's warnings and errors (e.g. CUDA fallbacks) are reported by us instead
     so.graph_optimization_level = graph_level(optimize)
     if threads:
         so.intra_op_num_threads = int(threads)
@@ -189,6 +189,7 @@ def open_model(model_path: str | Path, providers: str | list[str] | None = None,
     missing = [n for n in spec.inputs if n not in names]
     if missing:
         raise ModelLoadError(f"{path}: metadata declares inputs {missing} the graph lacks; re-export the model.")
+    spec.check_graph([i.name for i in session.get_inputs()], [o.name for o in session.get_outputs()], str(path))
     return LoadedModel(path=path, session=session, spec=spec, providers=used)
 
 

@@ -17,6 +17,10 @@ from runtime.errors import ImageReadError
 IMAGE_EXTS = frozenset({".jpg", ".jpeg", ".jpe", ".png", ".bmp", ".tif", ".tiff", ".webp", ".jp2",
                         ".pgm", ".ppm", ".pbm", ".pnm"})
 VIDEO_EXTS = frozenset({".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv", ".flv"})
+# Containers whose frame count is an index (exact); others (MKV, WebM, ...) estimate it from
+# the duration, so a shortfall within VIDEO_COUNT_SLACK of the count is not called truncation.
+EXACT_COUNT_EXTS = frozenset({".avi", ".mp4", ".mov", ".m4v"})
+VIDEO_COUNT_SLACK = 0.02
 
 
 @dataclass(frozen=True)
@@ -52,15 +56,32 @@ def expand_inputs(paths: list[str]) -> tuple[list[Source], list[tuple[str, str]]
     return sources, bad
 
 
-def frames(source: Source, every: int) -> Iterator[tuple[int | None, np.ndarray | Path]]:
-    """``(frame index or None, image or path)`` items of a source."""
+def _missing_frames(path: Path, read: int, declared: int) -> bool:
+    """Whether ``read`` frames fall short of the ``declared`` count by more than the container's slack."""
+    slack = 0 if path.suffix.lower() in EXACT_COUNT_EXTS else int(declared * VIDEO_COUNT_SLACK) + 1
+    return declared > 0 and read < declared - slack
+
+
+def frames(source: Source, every: int,
+           max_pixels: int | None = None) -> Iterator[tuple[int | None, np.ndarray | Path]]:
+    """``(frame index or None, image or path)`` items of a source.
+
+    A video whose frames exceed ``max_pixels`` is refused before its first frame is decoded;
+    one that ends before the frame count its container declares (truncated, corrupt) yields the
+    frames it has, then raises ImageReadError saying how many were read.
+    """
     if not source.video:
         yield None, source.path
         return
+    from runtime.pipeline.image import check_pixels
+
     cap = cv2.VideoCapture(str(source.path))
     if not cap.isOpened():
         raise ImageReadError(f"{source.path}: OpenCV cannot open this video; check the file or convert it to MP4.")
     try:
+        width, height = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+        check_pixels(width, height, max_pixels, f"{source.path}: each video frame")
+        declared = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
         index = 0
         while cap.grab():
             if index % every == 0:
@@ -70,5 +91,8 @@ def frames(source: Source, every: int) -> Iterator[tuple[int | None, np.ndarray 
             index += 1
         if index == 0:
             raise ImageReadError(f"{source.path}: the video has no decodable frame.")
+        if _missing_frames(source.path, index, declared):
+            raise ImageReadError(f"{source.path}: the video is truncated or corrupt: {index} of the {declared} "
+                                 "frames its container declares could be read")
     finally:
         cap.release()
