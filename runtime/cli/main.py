@@ -9,6 +9,7 @@ exit status. A command whose package or extra is not installed still appears in
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from runtime.cli.common import error_exit
@@ -61,7 +62,13 @@ def _register_unavailable(sub: argparse._SubParsersAction, command: Command, exc
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    return int(args.func(args) or 0)
+    try:
+        return int(args.func(args) or 0)
+    except BrokenPipeError:
+        # The reader went away (`sofi-edge calibrate … | head`): stop quietly, as Unix tools do.
+        # stdout is pointed at /dev/null so the interpreter's final flush cannot raise again.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141  # 128 + SIGPIPE, the status a shell reports for such a pipeline stage
 
 
 if __name__ == "__main__":

@@ -130,3 +130,18 @@ def test_calibrate_without_a_model_uses_vanishing_points(inputs, no_torch, tmp_p
     assert abs(result["roll"] + scene.camera.roll) < 1.0          # roll is minus the GSV column
     assert abs(result["vfov"] - scene.camera.vfov) < 3.0
     assert not (no_torch / "torch_was_imported").exists()
+
+
+def test_a_closed_pipe_ends_quietly_with_sigpipe_status(inputs):
+    """``sofi-edge calibrate … --json | head``: a reader that went away is no traceback, exit 141."""
+    read_end, write_end = os.pipe()
+    os.close(read_end)  # every write to the pipe now fails with EPIPE
+    try:
+        res = subprocess.run([sys.executable, "-m", "runtime.cli", "calibrate", str(inputs["rocket"]),
+                              "--model", str(inputs["model"]), "--json", "--threads", "1", "--provider", "cpu"],
+                             stdout=write_end, stderr=subprocess.PIPE, text=True, cwd=REPO, timeout=120,
+                             env={**os.environ, "PYTHONPATH": str(REPO)})
+    finally:
+        os.close(write_end)
+    assert res.returncode == 141, res.stderr
+    assert "Traceback" not in res.stderr and "BrokenPipeError" not in res.stderr
