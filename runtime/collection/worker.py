@@ -19,8 +19,8 @@ import cv2
 import numpy as np
 
 from runtime.collection.rows import error_row, result_row, rows_to_table
-from runtime.errors import CollectionError, ImageReadError, SofiEdgeError
-from runtime.pipeline.image import load_bgr
+from runtime.errors import CollectionError, SofiEdgeError
+from runtime.pipeline.image import decode_image, load_bgr
 
 # What the single-process CLI reports per input; anything else is an unexpected error (still one row).
 INPUT_ERRORS = (SofiEdgeError, cv2.error, OSError, ValueError)
@@ -28,13 +28,8 @@ MODEL_CACHE = "sofi-edge-models"
 
 
 def decode_bytes(key: str, data: bytes | None) -> np.ndarray:
-    """BGR image from encoded bytes, with ``load_bgr``'s message for a file that does not decode."""
-    buf = np.frombuffer(data or b"", dtype=np.uint8)
-    bgr = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
-    if bgr is None:
-        raise ImageReadError(
-            f"{key}: not a readable image (OpenCV cannot decode it); pass a JPEG, PNG, BMP, TIFF or WebP file.")
-    return load_bgr(bgr)
+    """BGR image from encoded bytes, with ``load_bgr``'s pixel limit and messages."""
+    return decode_image(np.frombuffer(data or b"", dtype=np.uint8), key)
 
 
 def materialise_model(data: bytes, digest: str) -> Path:

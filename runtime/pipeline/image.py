@@ -47,24 +47,26 @@ def check_pixels(width: int, height: int, max_pixels: int | None, what: str) -> 
             f"(--max-pixels, or max_pixels= in the API) or downscale it.")
 
 
-def _decode(path: Path, max_pixels: int | None) -> np.ndarray:
-    # imdecode of the raw bytes, unlike imread, also handles non-ASCII paths.
-    data = np.fromfile(str(path), dtype=np.uint8)
+def decode_image(data: np.ndarray, what: str, max_pixels: int | None = MAX_PIXELS) -> np.ndarray:
+    """BGR image from encoded bytes (uint8 ``[N]``); ``what`` names the input in errors.
+
+    The size the header declares is checked against ``max_pixels`` before anything is decoded.
+    """
     size = declared_size(data[:65536].tobytes()) if data.size else None
     if size is not None:
-        check_pixels(size[0], size[1], max_pixels, f"{path}: the image")
+        check_pixels(size[0], size[1], max_pixels, f"{what}: the image")
     try:
         bgr = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
     except cv2.error as exc:
         if "CV_IO_MAX_IMAGE_PIXELS" in str(exc):
             raise InputTooLargeError(
-                f"{path}: the image has more pixels than OpenCV's limit {OPENCV_PIXELS_ENV}="
+                f"{what}: the image has more pixels than OpenCV's limit {OPENCV_PIXELS_ENV}="
                 f"{os.environ.get(OPENCV_PIXELS_ENV)}; raise that variable before starting if it is a real "
                 "photo.") from None
-        raise ImageReadError(f"{path}: OpenCV cannot decode it ({' '.join(str(exc).split())[-200:]}).") from None
+        raise ImageReadError(f"{what}: OpenCV cannot decode it ({' '.join(str(exc).split())[-200:]}).") from None
     if bgr is None:
         raise ImageReadError(
-            f"{path}: not a readable image (OpenCV cannot decode it); pass a JPEG, PNG, BMP, TIFF or WebP file.")
+            f"{what}: not a readable image (OpenCV cannot decode it); pass a JPEG, PNG, BMP, TIFF or WebP file.")
     return bgr
 
 
@@ -78,7 +80,8 @@ def load_bgr(image: np.ndarray | str | Path, max_pixels: int | None = MAX_PIXELS
         path = Path(image)
         if not path.is_file():
             raise ImageReadError(f"{path}: no such file; check the path.")
-        return _decode(path, max_pixels)
+        # Reading the bytes and decoding them, unlike imread, also handles non-ASCII paths.
+        return decode_image(np.fromfile(str(path), dtype=np.uint8), str(path), max_pixels)
     arr = np.asarray(image)
     if arr.dtype != np.uint8:
         raise ImageReadError(f"image array has dtype {arr.dtype}; pass uint8 BGR (as cv2.imread returns).")

@@ -252,6 +252,20 @@ def test_tiny_png_declaring_a_huge_size_is_refused_before_decoding(files, tmp_pa
     assert res.returncode == 1 and "over the limit of 0.2 MP" in res.stderr
 
 
+def test_image_bytes_get_the_same_limit_and_messages_as_files(tmp_path):
+    # Ray datasets of image bytes are decoded on the workers: the same check before decoding.
+    from runtime.collection.worker import decode_bytes
+
+    huge = png_declaring(tmp_path / "huge.png", 20000, 20000).read_bytes()
+    with pytest.raises(InputTooLargeError, match=r"^k.png: the image is 20000x20000 = 400.0 MP, over the limit "
+                                                 r"of 100 MP; refused before decoding"):
+        decode_bytes("k.png", huge)
+    with pytest.raises(ImageReadError, match=r"^k.jpg: not a readable image"):
+        decode_bytes("k.jpg", b"not an image")
+    ok, encoded = cv2.imencode(".png", photo("rocket"))
+    assert ok and np.array_equal(decode_bytes("r.png", encoded.tobytes()), photo("rocket"))
+
+
 def test_opencv_limit_backs_up_formats_the_probe_does_not_read(tmp_path):
     # The CLI sets OPENCV_IO_MAX_IMAGE_PIXELS from --max-pixels: a PNG the probe is told nothing
     # about (its header cut after the size) still cannot decode past it.
