@@ -129,6 +129,33 @@ def test_toy_model_on_openvino_equals_onnxruntime(tmp_path):
     assert all(np.array_equal(before[k], a[k]) for k in a)
 
 
+
+def test_each_batch_size_runs_a_static_compile_until_the_dynamic_graph_takes_over(tmp_path, monkeypatch):
+    from runtime.pipeline.engines import openvino_engine as OVE
+
+    path = toy_model(tmp_path / "ctrlc.onnx", "ctrlc", camera=CAMERA)
+    engine = open_engine(path, "openvino", threads=1).engine
+    ort_engine = open_engine(path, "onnxruntime", threads=1).engine
+    assert engine.batch_size is None                        # the file's batch axis stays dynamic ...
+    assert list(engine._by_batch) == [1]                    # ... and batch 1 is compiled with it fixed
+    assert engine.compiled.inputs[0].get_partial_shape()[0].get_length() == 1
+    rng = np.random.default_rng(1)
+
+    def feeds(n):
+        return {"image": rng.standard_normal((n, 3, 512, 512), dtype=np.float32),
+                "lines": rng.standard_normal((n, 512, 3), dtype=np.float32), "line_mask": np.ones((n, 512, 1), np.float32)}
+
+    monkeypatch.setattr(OVE, "MAX_STATIC_BATCHES", 3)
+    for n, keys in ((2, [1, 2]), (1, [2, 1]), (3, [2, 1, 3]), (4, [2, 1, 3, None]), (5, [2, 1, 3, None])):
+        f = feeds(n)
+        out, ref = engine.run(f), ort_engine.run(f)
+        assert list(engine._by_batch) == keys, n
+        for key in out:
+            assert out[key].shape[0] == n
+            np.testing.assert_allclose(out[key], ref[key], rtol=0, atol=1e-5, err_msg=f"{key} batch {n}")
+    assert not engine.compiled.inputs[0].get_partial_shape()[0].is_static   # 4 and 5 share the dynamic graph
+
+
 def test_calibrator_engines_agree_and_say_which_ran(tmp_path):
     path = toy_model(tmp_path / "ctrlc.onnx", "ctrlc", camera=CAMERA)
     img = photo("rocket")

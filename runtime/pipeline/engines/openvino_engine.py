@@ -8,6 +8,7 @@ MSDeformAttn kernel as the onnxruntime op.
 from __future__ import annotations
 
 import functools
+from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
@@ -80,6 +81,37 @@ def _precision_of(compiled) -> str:
             "float16": "f16", "f16": "f16"}.get(str(getattr(hint, "type_name", hint)).lower(), str(hint))
 
 
+MAX_STATIC_BATCHES = 4            # batch sizes compiled statically per engine; further ones share the dynamic graph
+
+
+def _static_batch(model) -> int | None:
+    """The graph's fixed batch size, or None when its first input's batch axis is dynamic."""
+    dim = model.inputs[0].get_partial_shape()[0]
+    return dim.get_length() if dim.is_static else None
+
+
+def _with_batch(model, batch: int, path: Path):
+    """A copy of ``model`` with every input's batch axis fixed to ``batch`` (the other axes as declared)."""
+    static = model.clone()
+    try:
+        shapes = {}
+        for port in static.inputs:
+            shape = port.get_partial_shape()
+            shape[0] = batch
+            shapes[port] = shape
+        static.reshape(shapes)
+    except Exception as exc:           # a graph whose shapes do not follow the batch axis
+        raise ModelLoadError(f"OpenVINO cannot fix the batch of {path} to {batch}: {exc}") from exc
+    return static
+
+
+def _compile(core, model, config: dict, path: Path):
+    try:
+        return core.compile_model(model, DEVICE, config)
+    except Exception as exc:
+        raise ModelLoadError(f"OpenVINO cannot compile {path} for the {DEVICE}: {exc}") from exc
+
+
 def _port_name(port, declared: tuple[str, ...]) -> str:
     """The graph's own name of a port. A tensor OpenVINO merged through an Identity has several names
     (e.g. {"h", "pred_hline_logits"}) and ``get_any_name`` may return either: prefer the declared one."""
@@ -95,13 +127,47 @@ class OpenVINOEngine:
 
     name = NAME
 
-    def __init__(self, path: Path, compiled, spec: ModelSpec, precision: str, threads: int | None) -> None:
-        self.path, self.compiled, self.spec, self.precision, self.threads = path, compiled, spec, precision, threads
+    def __init__(self, path: Path, model, core, config: dict, compiled, batch: int | None, spec: ModelSpec,
+                 precision: str, threads: int | None) -> None:
+        self.path, self.spec, self.precision, self.threads = path, spec, precision, threads
         self.providers = [f"{NAME}:{DEVICE}"]
         self._ov = openvino_module()
-        self._request = compiled.create_infer_request()
+        self._model, self._core, self._config = model, core, config
+        # Compiled models by batch size (None: the dynamic-batch one), most recently used last.
+        self._by_batch: OrderedDict[int | None, tuple] = OrderedDict()
+        self._keep(batch, compiled)                    # batch: what ``compiled`` is for (None: any)
         self._inputs = [_port_name(p, spec.inputs) for p in compiled.inputs]
         self._outputs = [_port_name(p, spec.outputs) for p in compiled.outputs]
+
+    @property
+    def compiled(self):
+        """The compiled model used last (the batch-1 one after opening a dynamic-batch file)."""
+        return next(reversed(self._by_batch.values()))[0]
+
+    def _keep(self, batch: int | None, compiled) -> tuple:
+        entry = (compiled, compiled.create_infer_request())
+        self._by_batch[batch] = entry
+        return entry
+
+    def _for_batch(self, batch: int) -> tuple:
+        """(compiled, request) for ``batch`` rows: a model compiled for that static batch (OpenVINO's
+        CPU plugin fuses and tiles better with static shapes: 6–17 % faster at batch 1, docs/engines.md),
+        the file's own graph where its batch is fixed, or the dynamic-batch graph once
+        ``MAX_STATIC_BATCHES`` sizes are compiled or a static copy is refused."""
+        for key in (batch, None):
+            if key in self._by_batch:
+                self._by_batch.move_to_end(key)
+                return self._by_batch[key]
+        if _static_batch(self._model) is not None:     # a fixed-batch graph: only ever one compiled model
+            return next(reversed(self._by_batch.values()))
+        if len(self._by_batch) < MAX_STATIC_BATCHES:
+            try:
+                return self._keep(batch, _compile(self._core, _with_batch(self._model, batch, self.path),
+                                                  self._config, self.path))
+            except ModelLoadError:
+                pass
+        # Many batch sizes (each static compile costs about a second), or a static copy refused.
+        return self._keep(None, _compile(self._core, self._model, self._config, self.path))
 
     @classmethod
     def open(cls, model_path: str | Path, providers=None, threads: int | None = None,
@@ -149,14 +215,22 @@ class OpenVINOEngine:
         config = {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_PRECISION_HINT": precision}
         if threads:
             config["INFERENCE_NUM_THREADS"] = int(threads)
-        try:
-            compiled = core.compile_model(model, DEVICE, config)
-        except Exception as exc:
-            raise ModelLoadError(f"OpenVINO cannot compile {path} for the {DEVICE}: {exc}") from exc
+        # A dynamic batch axis is compiled for batch 1 first (what a photo at a time runs); other batch
+        # sizes are compiled when first fed (_for_batch). Where OpenVINO refuses the static copy, the
+        # dynamic graph serves every batch.
+        fixed = _static_batch(model)
+        batch, compiled = fixed, None
+        if fixed is None:
+            try:
+                batch, compiled = 1, _compile(core, _with_batch(model, 1, path), config, path)
+            except ModelLoadError:
+                batch = None
+        if compiled is None:
+            compiled = _compile(core, model, config, path)
         got = _precision_of(compiled)
         if got != precision:
             raise PrecisionError(f"OpenVINO compiled {path} at {got}, not the requested {precision}.")
-        return cls(path, compiled, spec, got, threads)
+        return cls(path, model, core, config, compiled, batch, spec, got, threads)
 
     @property
     def input_names(self) -> list[str]:
@@ -168,11 +242,14 @@ class OpenVINOEngine:
 
     @property
     def batch_size(self) -> int | None:
-        dim = self.compiled.inputs[0].get_partial_shape()[0]
-        return dim.get_length() if dim.is_static else None
+        return _static_batch(self._model)
 
     def run(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        request = self._request
+        try:
+            batch = int(np.shape(feeds[self._inputs[0]])[0])
+        except (KeyError, IndexError, TypeError) as exc:
+            raise EngineError(f"OpenVINO inference on {self.path}: no batched input {self._inputs[0]!r} ({exc})") from None
+        compiled, request = self._for_batch(batch)
         try:
             # start_async + wait, not infer(): with INFERENCE_NUM_THREADS=1, OpenVINO 2026.5's synchronous
             # infer() drops an exception thrown by a custom op's evaluate (the output is left unwritten),
@@ -185,4 +262,4 @@ class OpenVINOEngine:
             raise EngineError(f"OpenVINO inference on {self.path} failed: {exc}") from exc
         # The request reuses its output buffers on the next call: hand out copies.
         return {name: np.array(request.get_tensor(port).data, copy=True)
-                for name, port in zip(self._outputs, self.compiled.outputs)}
+                for name, port in zip(self._outputs, compiled.outputs)}
