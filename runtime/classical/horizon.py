@@ -20,7 +20,8 @@ horizon (an Atlanta world: one vertical, many horizontal directions). So:
    Manhattan frame's two), scored by MSAC, the best refined, its inliers removed, kept
    while significant (the a-contrario test of ``vanishing.py``). Then every segment goes
    to the VP it fits best and each VP is refitted on its own segments by Gauss–Newton on
-   the angles ``sin θ`` (the algebraic fit is biased when near and far segments mix).
+   the angles ``sin θ``, weighted by length² (the algebraic fit is biased when near and far
+   segments mix; an angle's variance under endpoint noise goes as 1/length²).
    VP ``k`` votes for the offset ``h_k = n·v_k`` with its measurement σ, and with a
    *vote* σ that adds the level model: a direction ε = ``level_deg`` off level moves
    its VP by ε·(f² + |p|²)/f, so far VPs (nearly parallel lines) say little.
@@ -252,7 +253,9 @@ def horizontal_vps(geo: dict, zenith: np.ndarray | None, tau2: float, vp: VPPara
         mine = own == k
         if mine.sum() >= vp.min_inliers:
             v0, _ = point_from_lines(lines_u[mine], length[mine], noise)
-            vps[k], covs[k] = point_from_segments(v0, _take(sub, mine), length[mine], noise)
+            # Weights L²: a segment's angle errs by ~σ_px/L under endpoint noise, so L² is its
+            # inverse variance (L alone let the many short segments of clutter pull the VP).
+            vps[k], covs[k] = point_from_segments(v0, _take(sub, mine), length[mine] ** 2, noise)
             keep.append(k)
     label[:] = -1
     for new_k, k in enumerate(keep):
