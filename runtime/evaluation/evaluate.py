@@ -64,9 +64,11 @@ class LayerCalibrator:
     def calibrate(self, image, segments: np.ndarray | None = None) -> Calibration:
         cal = self.calibrator.calibrate(image, segments)
         w, h = cal.image_size
-        return decode_outputs(self.spec.arch, cal.raw, w, h, protocol=cal.protocol, segments=cal.segments,
-                              layer=self.layer, semantics=self.spec.output_semantics or None,
-                              model_file=cal.model_file, lines_backend=cal.lines_backend)
+        out = decode_outputs(self.spec.arch, cal.raw, w, h, protocol=cal.protocol, segments=cal.segments,
+                             layer=self.layer, semantics=self.spec.output_semantics or None,
+                             model_file=cal.model_file, lines_backend=cal.lines_backend)
+        out.engine = cal.engine                      # the same network run, only another layer decoded
+        return out
 
 
 def load_predictor(model: str, layer: str = "final", *, lines: str = "auto", **calibrator_args):

@@ -223,6 +223,20 @@ def test_cli_aux4_layer_with_official_lines_scores_zero(fixed_camera_set, tmp_pa
     assert "horizon AUC @0.10: 100.00  @0.15: 100.00  @0.25: 100.00" in text and "images/s" in text
 
 
+
+def test_aux4_results_name_the_engine_that_ran(fixed_camera_set, tmp_path):
+    from runtime.evaluation.evaluate import load_predictor
+
+    model = toy_aux_model(tmp_path / "toy.onnx")
+    image = next((fixed_camera_set / "images").iterdir())
+    for engine in ("onnxruntime", "auto"):
+        predictor = load_predictor(str(model), "aux4", lines="native", engine=engine, threads=1)
+        final = predictor.calibrator.calibrate(str(image))
+        aux = predictor.calibrate(str(image))
+        assert aux.engine == final.engine == predictor.calibrator.engine
+        assert aux.to_dict()["model"]["engine"] == predictor.calibrator.engine
+        assert aux.pitch != pytest.approx(final.pitch, abs=1.0)     # another layer was decoded (5° apart)
+
 def test_cli_final_layer_with_lsd_gives_the_known_errors(fixed_camera_set, tmp_path):
     model = toy_aux_model(tmp_path / "toy.onnx")
     out = tmp_path / "final"
