@@ -19,16 +19,10 @@
 #include <string>
 #include <vector>
 
+#include "build_names.h"
 #include "cpu_run.h"
 #include "msda.h"
 #include "validate.h"
-
-#ifndef SOFI_EDGE_DOMAIN
-#error "SOFI_EDGE_DOMAIN must be defined by the build (runtime.constants.MSDA_DOMAIN)"
-#endif
-#ifndef SOFI_EDGE_MSDA_OP
-#error "SOFI_EDGE_MSDA_OP must be defined by the build (runtime.constants.MSDA_OP)"
-#endif
 
 namespace sofi_edge {
 namespace {

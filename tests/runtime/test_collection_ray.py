@@ -26,6 +26,7 @@ from runtime.collection.results import TMP_PREFIX, read_table                   
 from runtime.collection.rows import error_row, result_row, row_to_record, rows_to_table  # noqa: E402
 from runtime.errors import CollectionError                                           # noqa: E402
 from tests.support import REPO                                                      # noqa: E402
+from tests.support.photos import write_clip                                                # noqa: E402
 from tests.support.runtime_models import perfect_outputs, toy_model                   # noqa: E402
 
 N_IMAGES, BAD = 60, ("synth_000010b.jpg", "synth_000030b.png", "synth_000050b.jpg")
@@ -121,10 +122,7 @@ def test_row_round_trip_is_exact():
 
 
 def test_videos_and_missing_paths_are_error_rows(tmp_path):
-    video = tmp_path / "clip.avi"
-    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, (64, 48))
-    writer.write(np.zeros((48, 64, 3), np.uint8))
-    writer.release()
+    video = write_clip(tmp_path / "clip.avi", np.zeros((48, 64, 3), np.uint8), 1, size=(64, 48))
     image = tmp_path / "a.png"
     cv2.imwrite(str(image), np.zeros((8, 8, 3), np.uint8))
     items, failed = list_work([str(tmp_path / "missing.jpg"), str(video), str(image), str(image)])

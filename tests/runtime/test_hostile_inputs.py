@@ -34,7 +34,7 @@ from runtime.pipeline.metadata_schema import SCHEMA
 from runtime.pipeline.session import open_model
 
 from tests.support import REPO
-from tests.support.photos import photo
+from tests.support.photos import photo, write_clip
 from tests.support.runtime_models import toy_model
 
 
@@ -346,12 +346,7 @@ def test_threads_and_pixel_limit_are_range_checked(files):
 # --------------------------------------------------------------------------- video
 
 def test_truncated_video_is_a_failed_input_with_its_frame_count(files, tmp_path):
-    video = tmp_path / "clip.avi"
-    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, (320, 240))
-    base = cv2.resize(photo("rocket"), (320, 240))
-    for i in range(6):
-        writer.write(np.roll(base, 5 * i, axis=1))
-    writer.release()
+    video = write_clip(tmp_path / "clip.avi", photo("rocket"), 6, shift=5)
     full = video.read_bytes()
     cut = tmp_path / "cut.avi"
     cut.write_bytes(full[:len(full) // 2])               # the index stays at the front: it still says 6

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from tests.support.runtime_models import perfect_outputs, toy_model
-from tests.support.photos import photo
+from tests.support.photos import photo, write_clip
 from tests.support import REPO
 
 CAMERA = {k: v[0] for k, v in perfect_outputs("ctrlc", 5.0, -3.0, 480.0, 640, 640).items()
@@ -40,12 +40,7 @@ def inputs(tmp_path_factory) -> dict[str, Path]:
     (root / "photos" / "readme.txt").write_text("not an image, ignored in folders")
     (root / "broken.jpg").write_text("not an image")
     cv2.imwrite(str(root / "flat.png"), np.full((240, 320, 3), 90, np.uint8))
-    video = root / "clip.avi"
-    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, (320, 240))
-    base = cv2.resize(photo("coffee"), (320, 240))
-    for i in range(7):
-        writer.write(np.roll(base, 3 * i, axis=1))
-    writer.release()
+    video = write_clip(root / "clip.avi", photo("coffee"), 7, shift=3)
     return {"root": root, "rocket": root / "photos" / "rocket.jpg", "photos": root / "photos",
             "broken": root / "broken.jpg", "flat": root / "flat.png", "video": video,
             "model": toy_model(root / "toy.onnx", "ctrlc", camera=CAMERA),
