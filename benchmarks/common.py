@@ -52,26 +52,39 @@ class Budget:
         return int(max(self.min_runs, min(self.max_runs, want)))
 
 
-def _timed(fn: Callable[[], object]) -> float:
+# Pause before each timed call. onnxruntime's worker threads spin-wait for a while after a run, and on a
+# 2-core host that slowed whichever variant ran next by ~10 % (CTRL-C on OpenVINO: 238 ms right after an
+# onnxruntime call, 217 ms after another OpenVINO one; 216 / 216 with this pause).
+SETTLE_S = 0.02
+
+
+def _timed(fn: Callable[[], object], settle: float = 0.0) -> float:
+    if settle > 0:
+        time.sleep(settle)
     start = time.perf_counter()
     fn()
     return time.perf_counter() - start
 
 
-def measure_interleaved(fns: dict[str, Callable[[], object]], budget: Budget) -> dict[str, Stats]:
+def measure_interleaved(fns: dict[str, Callable[[], object]], budget: Budget,
+                        settle: float = SETTLE_S) -> dict[str, Stats]:
     """Time each callable of ``fns``, one call of each per round, after ``budget.warmup`` rounds.
 
     The round count comes from the duration of the last warm-up round, so slow
-    models get fewer runs; without warm-up it is ``min_runs``.
+    models get fewer runs; without warm-up it is ``min_runs``. Each timed call follows
+    a ``settle`` s pause (the previous variant's threads go idle), and each round starts
+    one variant later than the last, so no variant always follows the same one.
     """
+    names = list(fns)
     probe: dict[str, float] = {}
     for _ in range(budget.warmup):
-        probe = {name: _timed(fn) for name, fn in fns.items()}
+        probe = {name: _timed(fns[name], settle) for name in names}
     rounds = budget.rounds(sum(probe.values())) if probe else budget.min_runs
-    times: dict[str, list[float]] = {name: [] for name in fns}
-    for _ in range(rounds):
-        for name, fn in fns.items():
-            times[name].append(_timed(fn))
+    times: dict[str, list[float]] = {name: [] for name in names}
+    for r in range(rounds):
+        k = r % len(names) if names else 0
+        for name in names[k:] + names[:k]:
+            times[name].append(_timed(fns[name], settle))
     return {name: Stats.from_seconds(t) for name, t in times.items()}
 
 

@@ -86,13 +86,30 @@ def test_stats_median_and_p90():
 def test_interleaved_rounds_call_each_function_alike():
     calls: list[str] = []
     fns = {"a": lambda: calls.append("a"), "b": lambda: calls.append("b")}
-    stats = measure_interleaved(fns, Budget(warmup=2, min_runs=3, min_time=0.0, max_runs=10))
-    assert calls == ["a", "b"] * 5 and stats["a"].runs == stats["b"].runs == 3
+    stats = measure_interleaved(fns, Budget(warmup=2, min_runs=3, min_time=0.0, max_runs=10), settle=0.0)
+    # two warm-up rounds in order, then each timed round starts one later: no one always follows another
+    assert calls == ["a", "b"] * 2 + ["a", "b", "b", "a", "a", "b"] and stats["a"].runs == stats["b"].runs == 3
     calls.clear()
-    measure_interleaved(fns, Budget(warmup=0, min_runs=2, min_time=100.0))
-    assert calls == ["a", "b"] * 2                  # no warm-up: min_runs exactly
+    measure_interleaved(fns, Budget(warmup=0, min_runs=2, min_time=100.0), settle=0.0)
+    assert calls == ["a", "b", "b", "a"]            # no warm-up: min_runs exactly
     assert Budget(1, 2, 1.0, 50).rounds(0.1) == 10 and Budget(1, 2, 1.0, 5).rounds(0.1) == 5
     assert Budget(1, 4, 1.0, 50).rounds(2.0) == 4
+
+
+def test_each_timed_call_follows_the_settle_pause():
+    import time
+
+    spans: list[tuple[float, float]] = []
+
+    def work():
+        start = time.perf_counter()
+        time.sleep(0.002)
+        spans.append((start, time.perf_counter()))
+
+    stats = measure_interleaved({"a": work, "b": work}, Budget(warmup=0, min_runs=3, min_time=0.0), settle=0.03)
+    gaps = [nxt[0] - prev[1] for prev, nxt in zip(spans, spans[1:])]
+    assert len(spans) == 6 and min(gaps) >= 0.03            # each call waited for the threads to settle
+    assert all(s.median_ms < 25 for s in stats.values())    # and the pause is not part of the timing
 
 
 def test_profile_summary_per_op_type():

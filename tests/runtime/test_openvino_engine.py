@@ -130,9 +130,10 @@ def test_toy_model_on_openvino_equals_onnxruntime(tmp_path):
 
 
 
-def test_each_batch_size_runs_a_static_compile_until_the_dynamic_graph_takes_over(tmp_path, monkeypatch):
+def test_each_batch_size_runs_a_static_compile_until_the_dynamic_graph_takes_over(tmp_path):
     from runtime.pipeline.engines import openvino_engine as OVE
 
+    assert OVE.MAX_STATIC_BATCHES == 3
     path = toy_model(tmp_path / "ctrlc.onnx", "ctrlc", camera=CAMERA)
     engine = open_engine(path, "openvino", threads=1).engine
     ort_engine = open_engine(path, "onnxruntime", threads=1).engine
@@ -145,7 +146,6 @@ def test_each_batch_size_runs_a_static_compile_until_the_dynamic_graph_takes_ove
         return {"image": rng.standard_normal((n, 3, 512, 512), dtype=np.float32),
                 "lines": rng.standard_normal((n, 512, 3), dtype=np.float32), "line_mask": np.ones((n, 512, 1), np.float32)}
 
-    monkeypatch.setattr(OVE, "MAX_STATIC_BATCHES", 3)
     for n, keys in ((2, [1, 2]), (1, [2, 1]), (3, [2, 1, 3]), (4, [2, 1, 3, None]), (5, [2, 1, 3, None])):
         f = feeds(n)
         out, ref = engine.run(f), ort_engine.run(f)

@@ -81,7 +81,8 @@ def _precision_of(compiled) -> str:
             "float16": "f16", "f16": "f16"}.get(str(getattr(hint, "type_name", hint)).lower(), str(hint))
 
 
-MAX_STATIC_BATCHES = 4            # batch sizes compiled statically per engine; further ones share the dynamic graph
+MAX_STATIC_BATCHES = 3            # batch sizes compiled statically per engine (each holds its own buffers:
+                                  # SOFI +0.4 GB at batch 2); further ones share the dynamic graph
 
 
 def _static_batch(model) -> int | None:
@@ -151,7 +152,7 @@ class OpenVINOEngine:
 
     def _for_batch(self, batch: int) -> tuple:
         """(compiled, request) for ``batch`` rows: a model compiled for that static batch (OpenVINO's
-        CPU plugin fuses and tiles better with static shapes: 6–17 % faster at batch 1, docs/engines.md),
+        CPU plugin fuses and tiles better with static shapes: SOFI 1.17× at batch 1, docs/engines.md),
         the file's own graph where its batch is fixed, or the dynamic-batch graph once
         ``MAX_STATIC_BATCHES`` sizes are compiled or a static copy is refused."""
         for key in (batch, None):
