@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 import os
 import platform
+import random
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -72,8 +73,8 @@ def measure_interleaved(fns: dict[str, Callable[[], object]], budget: Budget,
 
     The round count comes from the duration of the last warm-up round, so slow
     models get fewer runs; without warm-up it is ``min_runs``. Each timed call follows
-    a ``settle`` s pause (the previous variant's threads go idle), and each round starts
-    one variant later than the last, so no variant always follows the same one.
+    a ``settle`` s pause (the previous variant's threads go idle), and each round runs the
+    variants in a fresh order (seeded, so reruns match), so none keeps one predecessor.
     """
     names = list(fns)
     probe: dict[str, float] = {}
@@ -81,9 +82,9 @@ def measure_interleaved(fns: dict[str, Callable[[], object]], budget: Budget,
         probe = {name: _timed(fns[name], settle) for name in names}
     rounds = budget.rounds(sum(probe.values())) if probe else budget.min_runs
     times: dict[str, list[float]] = {name: [] for name in names}
-    for r in range(rounds):
-        k = r % len(names) if names else 0
-        for name in names[k:] + names[:k]:
+    order = random.Random(0)
+    for _ in range(rounds):
+        for name in order.sample(names, len(names)):
             times[name].append(_timed(fns[name], settle))
     return {name: Stats.from_seconds(t) for name, t in times.items()}
 

@@ -87,13 +87,28 @@ def test_interleaved_rounds_call_each_function_alike():
     calls: list[str] = []
     fns = {"a": lambda: calls.append("a"), "b": lambda: calls.append("b")}
     stats = measure_interleaved(fns, Budget(warmup=2, min_runs=3, min_time=0.0, max_runs=10), settle=0.0)
-    # two warm-up rounds in order, then each timed round starts one later: no one always follows another
-    assert calls == ["a", "b"] * 2 + ["a", "b", "b", "a", "a", "b"] and stats["a"].runs == stats["b"].runs == 3
+    assert calls[:4] == ["a", "b"] * 2                         # two warm-up rounds in order
+    assert [sorted(calls[i:i + 2]) for i in (4, 6, 8)] == [["a", "b"]] * 3   # then one call of each per round
+    assert stats["a"].runs == stats["b"].runs == 3
     calls.clear()
     measure_interleaved(fns, Budget(warmup=0, min_runs=2, min_time=100.0), settle=0.0)
-    assert calls == ["a", "b", "b", "a"]            # no warm-up: min_runs exactly
+    assert sorted(calls) == ["a", "a", "b", "b"]               # no warm-up: min_runs exactly
     assert Budget(1, 2, 1.0, 50).rounds(0.1) == 10 and Budget(1, 2, 1.0, 5).rounds(0.1) == 5
     assert Budget(1, 4, 1.0, 50).rounds(2.0) == 4
+
+
+def test_no_variant_keeps_one_predecessor():
+    calls: list[str] = []
+    names = ["a", "b", "c", "d"]
+    fns = {n: (lambda n=n: calls.append(n)) for n in names}
+    measure_interleaved(fns, Budget(warmup=0, min_runs=40, min_time=0.0), settle=0.0)
+    rounds = [calls[i:i + 4] for i in range(0, len(calls), 4)]
+    assert len(rounds) == 40 and all(sorted(r) == names for r in rounds)   # each round: every variant once
+    pairs = {(p, q) for p, q in zip(calls, calls[1:]) if p != q}
+    assert pairs == {(p, q) for p in names for q in names if p != q}     # each one follows each other one
+    calls.clear()
+    measure_interleaved(fns, Budget(warmup=0, min_runs=40, min_time=0.0), settle=0.0)
+    assert [calls[i:i + 4] for i in range(0, len(calls), 4)] == rounds   # seeded: a rerun times alike
 
 
 def test_each_timed_call_follows_the_settle_pause():

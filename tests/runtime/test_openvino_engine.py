@@ -154,6 +154,9 @@ def test_each_batch_size_runs_a_static_compile_until_the_dynamic_graph_takes_ove
             assert out[key].shape[0] == n
             np.testing.assert_allclose(out[key], ref[key], rtol=0, atol=1e-5, err_msg=f"{key} batch {n}")
     assert not engine.compiled.inputs[0].get_partial_shape()[0].is_static   # 4 and 5 share the dynamic graph
+    with pytest.raises(EngineError, match="empty batch"):                    # and an empty batch takes no slot
+        engine.run(feeds(0))
+    assert list(engine._by_batch) == [2, 1, 3, None]
 
 
 def test_calibrator_engines_agree_and_say_which_ran(tmp_path):

@@ -9,12 +9,14 @@ from __future__ import annotations
 
 import functools
 from collections import OrderedDict
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from runtime import constants as C
-from runtime.errors import CustomOpLibraryError, EngineError, ModelLoadError, PrecisionError, ProviderError
+from runtime.errors import (CustomOpLibraryError, EngineError, ModelLoadError, PrecisionError, ProviderError,
+                            SofiEdgeError)
 from runtime.pipeline.metadata import ModelSpec
 
 NAME = "openvino"
@@ -123,6 +125,15 @@ def _port_name(port, declared: tuple[str, ...]) -> str:
     return port.get_any_name()
 
 
+@dataclass
+class _Variant:
+    """One compiled form of the model: its infer request and its outputs' names, in port order."""
+
+    compiled: object
+    request: object
+    outputs: list[str]
+
+
 class OpenVINOEngine:
     """A model compiled by OpenVINO for the CPU, latency hint, ``threads`` inference threads."""
 
@@ -134,41 +145,53 @@ class OpenVINOEngine:
         self.providers = [f"{NAME}:{DEVICE}"]
         self._ov = openvino_module()
         self._model, self._core, self._config = model, core, config
-        # Compiled models by batch size (None: the dynamic-batch one), most recently used last.
-        self._by_batch: OrderedDict[int | None, tuple] = OrderedDict()
-        self._keep(batch, compiled)                    # batch: what ``compiled`` is for (None: any)
+        # Compiled variants by batch size (None: the dynamic-batch graph), the one used last at the end.
+        # Not thread-safe: each variant has one infer request (as the engine always had).
+        self._by_batch: OrderedDict[int | None, _Variant] = OrderedDict()
+        self._refused: set[int] = set()                # sizes OpenVINO would not compile statically
+        first = self._keep(batch, compiled)            # batch: what ``compiled`` is for (None: any)
         self._inputs = [_port_name(p, spec.inputs) for p in compiled.inputs]
-        self._outputs = [_port_name(p, spec.outputs) for p in compiled.outputs]
+        self._outputs = first.outputs
 
     @property
     def compiled(self):
         """The compiled model used last (the batch-1 one after opening a dynamic-batch file)."""
-        return next(reversed(self._by_batch.values()))[0]
+        return next(reversed(self._by_batch.values())).compiled
 
-    def _keep(self, batch: int | None, compiled) -> tuple:
-        entry = (compiled, compiled.create_infer_request())
-        self._by_batch[batch] = entry
-        return entry
+    def _keep(self, batch: int | None, compiled) -> "_Variant":
+        try:
+            request = compiled.create_infer_request()
+        except Exception as exc:       # e.g. the buffers of a large batch do not fit in memory
+            raise EngineError(f"OpenVINO cannot prepare {self.path} for batch {batch}: {exc}") from exc
+        variant = _Variant(compiled, request, [_port_name(p, self.spec.outputs) for p in compiled.outputs])
+        self._by_batch[batch] = variant
+        return variant
 
-    def _for_batch(self, batch: int) -> tuple:
-        """(compiled, request) for ``batch`` rows: a model compiled for that static batch (OpenVINO's
+    def _for_batch(self, batch: int) -> "_Variant":
+        """The compiled variant for ``batch`` rows: a model compiled for that static batch (OpenVINO's
         CPU plugin fuses and tiles better with static shapes: SOFI 1.17× at batch 1, docs/engines.md),
-        the file's own graph where its batch is fixed, or the dynamic-batch graph once
-        ``MAX_STATIC_BATCHES`` sizes are compiled or a static copy is refused."""
-        for key in (batch, None):
-            if key in self._by_batch:
-                self._by_batch.move_to_end(key)
-                return self._by_batch[key]
+        the file's own graph where its batch is fixed, or the dynamic-batch graph for sizes beyond the
+        first ``MAX_STATIC_BATCHES`` and for a size whose static copy OpenVINO refused."""
+        if batch in self._by_batch:
+            self._by_batch.move_to_end(batch)
+            return self._by_batch[batch]
         if _static_batch(self._model) is not None:     # a fixed-batch graph: only ever one compiled model
             return next(reversed(self._by_batch.values()))
-        if len(self._by_batch) < MAX_STATIC_BATCHES:
+        statics = sum(1 for k in self._by_batch if k is not None)
+        if statics < MAX_STATIC_BATCHES and batch not in self._refused:
             try:
                 return self._keep(batch, _compile(self._core, _with_batch(self._model, batch, self.path),
                                                   self._config, self.path))
-            except ModelLoadError:
-                pass
-        # Many batch sizes (each static compile costs about a second), or a static copy refused.
-        return self._keep(None, _compile(self._core, self._model, self._config, self.path))
+            except SofiEdgeError:
+                self._refused.add(batch)
+        # Many batch sizes (each static compile costs about a second), or this size's static copy refused.
+        if None in self._by_batch:
+            self._by_batch.move_to_end(None)
+            return self._by_batch[None]
+        try:
+            return self._keep(None, _compile(self._core, self._model, self._config, self.path))
+        except ModelLoadError as exc:
+            raise EngineError(f"OpenVINO cannot run {self.path} at batch {batch}: {exc}") from None
 
     @classmethod
     def open(cls, model_path: str | Path, providers=None, threads: int | None = None,
@@ -248,9 +271,12 @@ class OpenVINOEngine:
     def run(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         try:
             batch = int(np.shape(feeds[self._inputs[0]])[0])
-        except (KeyError, IndexError, TypeError) as exc:
+        except (KeyError, IndexError, TypeError, ValueError) as exc:
             raise EngineError(f"OpenVINO inference on {self.path}: no batched input {self._inputs[0]!r} ({exc})") from None
-        compiled, request = self._for_batch(batch)
+        if batch < 1:
+            raise EngineError(f"OpenVINO inference on {self.path}: input {self._inputs[0]!r} has an empty batch")
+        variant = self._for_batch(batch)
+        request = variant.request
         try:
             # start_async + wait, not infer(): with INFERENCE_NUM_THREADS=1, OpenVINO 2026.5's synchronous
             # infer() drops an exception thrown by a custom op's evaluate (the output is left unwritten),
@@ -263,4 +289,4 @@ class OpenVINOEngine:
             raise EngineError(f"OpenVINO inference on {self.path} failed: {exc}") from exc
         # The request reuses its output buffers on the next call: hand out copies.
         return {name: np.array(request.get_tensor(port).data, copy=True)
-                for name, port in zip(self._outputs, compiled.outputs)}
+                for name, port in zip(variant.outputs, variant.compiled.outputs)}
