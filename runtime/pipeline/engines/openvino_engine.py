@@ -8,12 +8,15 @@ MSDeformAttn kernel as the onnxruntime op.
 from __future__ import annotations
 
 import functools
+from collections import OrderedDict
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from runtime import constants as C
-from runtime.errors import CustomOpLibraryError, EngineError, ModelLoadError, PrecisionError, ProviderError
+from runtime.errors import (CustomOpLibraryError, EngineError, ModelLoadError, PrecisionError, ProviderError,
+                            SofiEdgeError)
 from runtime.pipeline.metadata import ModelSpec
 
 NAME = "openvino"
@@ -80,6 +83,38 @@ def _precision_of(compiled) -> str:
             "float16": "f16", "f16": "f16"}.get(str(getattr(hint, "type_name", hint)).lower(), str(hint))
 
 
+MAX_STATIC_BATCHES = 3            # batch sizes compiled statically per engine (each holds its own buffers:
+                                  # SOFI +0.4 GB at batch 2); further ones share the dynamic graph
+
+
+def _static_batch(model) -> int | None:
+    """The graph's fixed batch size, or None when its first input's batch axis is dynamic."""
+    dim = model.inputs[0].get_partial_shape()[0]
+    return dim.get_length() if dim.is_static else None
+
+
+def _with_batch(model, batch: int, path: Path):
+    """A copy of ``model`` with every input's batch axis fixed to ``batch`` (the other axes as declared)."""
+    static = model.clone()
+    try:
+        shapes = {}
+        for port in static.inputs:
+            shape = port.get_partial_shape()
+            shape[0] = batch
+            shapes[port] = shape
+        static.reshape(shapes)
+    except Exception as exc:           # a graph whose shapes do not follow the batch axis
+        raise ModelLoadError(f"OpenVINO cannot fix the batch of {path} to {batch}: {exc}") from exc
+    return static
+
+
+def _compile(core, model, config: dict, path: Path):
+    try:
+        return core.compile_model(model, DEVICE, config)
+    except Exception as exc:
+        raise ModelLoadError(f"OpenVINO cannot compile {path} for the {DEVICE}: {exc}") from exc
+
+
 def _port_name(port, declared: tuple[str, ...]) -> str:
     """The graph's own name of a port. A tensor OpenVINO merged through an Identity has several names
     (e.g. {"h", "pred_hline_logits"}) and ``get_any_name`` may return either: prefer the declared one."""
@@ -90,18 +125,73 @@ def _port_name(port, declared: tuple[str, ...]) -> str:
     return port.get_any_name()
 
 
+@dataclass
+class _Variant:
+    """One compiled form of the model: its infer request and its outputs' names, in port order."""
+
+    compiled: object
+    request: object
+    outputs: list[str]
+
+
 class OpenVINOEngine:
     """A model compiled by OpenVINO for the CPU, latency hint, ``threads`` inference threads."""
 
     name = NAME
 
-    def __init__(self, path: Path, compiled, spec: ModelSpec, precision: str, threads: int | None) -> None:
-        self.path, self.compiled, self.spec, self.precision, self.threads = path, compiled, spec, precision, threads
+    def __init__(self, path: Path, model, core, config: dict, compiled, batch: int | None, spec: ModelSpec,
+                 precision: str, threads: int | None) -> None:
+        self.path, self.spec, self.precision, self.threads = path, spec, precision, threads
         self.providers = [f"{NAME}:{DEVICE}"]
         self._ov = openvino_module()
-        self._request = compiled.create_infer_request()
+        self._model, self._core, self._config = model, core, config
+        # Compiled variants by batch size (None: the dynamic-batch graph), the one used last at the end.
+        # Not thread-safe: each variant has one infer request (as the engine always had).
+        self._by_batch: OrderedDict[int | None, _Variant] = OrderedDict()
+        self._refused: set[int] = set()                # sizes OpenVINO would not compile statically
+        first = self._keep(batch, compiled)            # batch: what ``compiled`` is for (None: any)
         self._inputs = [_port_name(p, spec.inputs) for p in compiled.inputs]
-        self._outputs = [_port_name(p, spec.outputs) for p in compiled.outputs]
+        self._outputs = first.outputs
+
+    @property
+    def compiled(self):
+        """The compiled model used last (the batch-1 one after opening a dynamic-batch file)."""
+        return next(reversed(self._by_batch.values())).compiled
+
+    def _keep(self, batch: int | None, compiled) -> "_Variant":
+        try:
+            request = compiled.create_infer_request()
+        except Exception as exc:       # e.g. the buffers of a large batch do not fit in memory
+            raise EngineError(f"OpenVINO cannot prepare {self.path} for batch {batch}: {exc}") from exc
+        variant = _Variant(compiled, request, [_port_name(p, self.spec.outputs) for p in compiled.outputs])
+        self._by_batch[batch] = variant
+        return variant
+
+    def _for_batch(self, batch: int) -> "_Variant":
+        """The compiled variant for ``batch`` rows: a model compiled for that static batch (OpenVINO's
+        CPU plugin fuses and tiles better with static shapes: SOFI 1.17× at batch 1, docs/engines.md),
+        the file's own graph where its batch is fixed, or the dynamic-batch graph for sizes beyond the
+        first ``MAX_STATIC_BATCHES`` and for a size whose static copy OpenVINO refused."""
+        if batch in self._by_batch:
+            self._by_batch.move_to_end(batch)
+            return self._by_batch[batch]
+        if _static_batch(self._model) is not None:     # a fixed-batch graph: only ever one compiled model
+            return next(reversed(self._by_batch.values()))
+        statics = sum(1 for k in self._by_batch if k is not None)
+        if statics < MAX_STATIC_BATCHES and batch not in self._refused:
+            try:
+                return self._keep(batch, _compile(self._core, _with_batch(self._model, batch, self.path),
+                                                  self._config, self.path))
+            except SofiEdgeError:
+                self._refused.add(batch)
+        # Many batch sizes (each static compile costs about a second), or this size's static copy refused.
+        if None in self._by_batch:
+            self._by_batch.move_to_end(None)
+            return self._by_batch[None]
+        try:
+            return self._keep(None, _compile(self._core, self._model, self._config, self.path))
+        except ModelLoadError as exc:
+            raise EngineError(f"OpenVINO cannot run {self.path} at batch {batch}: {exc}") from None
 
     @classmethod
     def open(cls, model_path: str | Path, providers=None, threads: int | None = None,
@@ -149,14 +239,22 @@ class OpenVINOEngine:
         config = {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_PRECISION_HINT": precision}
         if threads:
             config["INFERENCE_NUM_THREADS"] = int(threads)
-        try:
-            compiled = core.compile_model(model, DEVICE, config)
-        except Exception as exc:
-            raise ModelLoadError(f"OpenVINO cannot compile {path} for the {DEVICE}: {exc}") from exc
+        # A dynamic batch axis is compiled for batch 1 first (what a photo at a time runs); other batch
+        # sizes are compiled when first fed (_for_batch). Where OpenVINO refuses the static copy, the
+        # dynamic graph serves every batch.
+        fixed = _static_batch(model)
+        batch, compiled = fixed, None
+        if fixed is None:
+            try:
+                batch, compiled = 1, _compile(core, _with_batch(model, 1, path), config, path)
+            except ModelLoadError:
+                batch = None
+        if compiled is None:
+            compiled = _compile(core, model, config, path)
         got = _precision_of(compiled)
         if got != precision:
             raise PrecisionError(f"OpenVINO compiled {path} at {got}, not the requested {precision}.")
-        return cls(path, compiled, spec, got, threads)
+        return cls(path, model, core, config, compiled, batch, spec, got, threads)
 
     @property
     def input_names(self) -> list[str]:
@@ -168,11 +266,17 @@ class OpenVINOEngine:
 
     @property
     def batch_size(self) -> int | None:
-        dim = self.compiled.inputs[0].get_partial_shape()[0]
-        return dim.get_length() if dim.is_static else None
+        return _static_batch(self._model)
 
     def run(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        request = self._request
+        try:
+            batch = int(np.shape(feeds[self._inputs[0]])[0])
+        except (KeyError, IndexError, TypeError, ValueError) as exc:
+            raise EngineError(f"OpenVINO inference on {self.path}: no batched input {self._inputs[0]!r} ({exc})") from None
+        if batch < 1:
+            raise EngineError(f"OpenVINO inference on {self.path}: input {self._inputs[0]!r} has an empty batch")
+        variant = self._for_batch(batch)
+        request = variant.request
         try:
             # start_async + wait, not infer(): with INFERENCE_NUM_THREADS=1, OpenVINO 2026.5's synchronous
             # infer() drops an exception thrown by a custom op's evaluate (the output is left unwritten),
@@ -185,4 +289,4 @@ class OpenVINOEngine:
             raise EngineError(f"OpenVINO inference on {self.path} failed: {exc}") from exc
         # The request reuses its output buffers on the next call: hand out copies.
         return {name: np.array(request.get_tensor(port).data, copy=True)
-                for name, port in zip(self._outputs, self.compiled.outputs)}
+                for name, port in zip(variant.outputs, variant.compiled.outputs)}
