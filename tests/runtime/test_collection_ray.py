@@ -203,7 +203,9 @@ def test_an_actor_killed_mid_run(ray_session, collection, reference, tmp_path, n
     assert not summary.pending
     assert_same_as_single_process(read_table(out), reference)          # every input exactly once
     if no_restart:
-        assert summary.attempts >= 2        # the execution failed; the rest ran in a new one
+        # Either the execution failed and the rest ran in a new one, or — when the actor had no batch in
+        # flight as it died — Ray Data went on with the other actor (seen in CI): nothing lost either way.
+        assert 1 <= summary.attempts <= 3
     else:
         assert summary.attempts == 1        # Ray restarted the actor and reran its batch
 
