@@ -197,15 +197,16 @@ def test_an_actor_killed_mid_run(ray_session, collection, reference, tmp_path, n
             killed.append(summary.computed)
 
     out = tmp_path / "killed.parquet"
-    summary = calibrate_dataset([collection], out=out, actors=2, batch_size=4, part_rows=8, progress=False,
-                                on_batch=kill_one)
+    # Killed for good, the only actor: Ray Data cannot go on, so the execution fails and ours restarts.
+    summary = calibrate_dataset([collection], out=out, actors=1 if no_restart else 2, batch_size=4, part_rows=8,
+                                progress=False, on_batch=kill_one)
     assert killed and killed[0] < N_IMAGES + len(BAD)
     assert not summary.pending
     assert_same_as_single_process(read_table(out), reference)          # every input exactly once
     if no_restart:
-        # Either the execution failed and the rest ran in a new one, or — when the actor had no batch in
-        # flight as it died — Ray Data went on with the other actor (seen in CI): nothing lost either way.
-        assert 1 <= summary.attempts <= 3
+        # The execution failed and the rest ran in a new one. (With two actors, an actor killed with no
+        # batch in flight can leave Ray Data to finish on the other in one execution: seen in CI.)
+        assert summary.attempts >= 2
     else:
         assert summary.attempts == 1        # Ray restarted the actor and reran its batch
 
