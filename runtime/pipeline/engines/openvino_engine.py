@@ -139,9 +139,9 @@ class OpenVINOEngine:
 
     name = NAME
 
-    def __init__(self, path: Path, model, core, config: dict, compiled, batch: int | None, spec: ModelSpec,
-                 precision: str, threads: int | None) -> None:
-        self.path, self.spec, self.precision, self.threads = path, spec, precision, threads
+    def __init__(self, path: Path, model, core, config: dict, spec: ModelSpec, threads: int | None) -> None:
+        """Compiles ``model`` for batch 1 (or for the file's own fixed batch) right away."""
+        self.path, self.spec, self.threads = path, spec, threads
         self.providers = [f"{NAME}:{DEVICE}"]
         self._ov = openvino_module()
         self._model, self._core, self._config = model, core, config
@@ -149,9 +149,10 @@ class OpenVINOEngine:
         # Not thread-safe: each variant has one infer request (as the engine always had).
         self._by_batch: OrderedDict[int | None, _Variant] = OrderedDict()
         self._refused: set[int] = set()                # sizes OpenVINO would not compile statically
-        first = self._keep(batch, compiled)            # batch: what ``compiled`` is for (None: any)
-        self._inputs = [_port_name(p, spec.inputs) for p in compiled.inputs]
+        self._inputs = [_port_name(p, spec.inputs) for p in model.inputs]
+        first = self._for_batch(_static_batch(model) or 1)
         self._outputs = first.outputs
+        self.precision = _precision_of(first.compiled)
 
     @property
     def compiled(self):
@@ -168,15 +169,19 @@ class OpenVINOEngine:
         return variant
 
     def _for_batch(self, batch: int) -> "_Variant":
-        """The compiled variant for ``batch`` rows: a model compiled for that static batch (OpenVINO's
-        CPU plugin fuses and tiles better with static shapes: SOFI 1.17× at batch 1, docs/engines.md),
-        the file's own graph where its batch is fixed, or the dynamic-batch graph for sizes beyond the
-        first ``MAX_STATIC_BATCHES`` and for a size whose static copy OpenVINO refused."""
+        """The compiled variant for ``batch`` rows, compiling it on first use: a model compiled for that
+        static batch (OpenVINO's CPU plugin fuses and tiles better with static shapes: SOFI 1.17× at
+        batch 1, docs/engines.md), the file's own graph where its batch is fixed, or the dynamic-batch
+        graph for sizes beyond the first ``MAX_STATIC_BATCHES`` and for a size whose static copy
+        OpenVINO refused. A graph that does not compile at all is a ModelLoadError."""
         if batch in self._by_batch:
             self._by_batch.move_to_end(batch)
             return self._by_batch[batch]
-        if _static_batch(self._model) is not None:     # a fixed-batch graph: only ever one compiled model
-            return next(reversed(self._by_batch.values()))
+        fixed = _static_batch(self._model)
+        if fixed is not None:                          # a fixed-batch graph: only ever one compiled model
+            if self._by_batch:                         # (another batch size: OpenVINO names the mismatch)
+                return next(reversed(self._by_batch.values()))
+            return self._keep(fixed, _compile(self._core, self._model, self._config, self.path))
         statics = sum(1 for k in self._by_batch if k is not None)
         if statics < MAX_STATIC_BATCHES and batch not in self._refused:
             try:
@@ -188,10 +193,7 @@ class OpenVINOEngine:
         if None in self._by_batch:
             self._by_batch.move_to_end(None)
             return self._by_batch[None]
-        try:
-            return self._keep(None, _compile(self._core, self._model, self._config, self.path))
-        except ModelLoadError as exc:
-            raise EngineError(f"OpenVINO cannot run {self.path} at batch {batch}: {exc}") from None
+        return self._keep(None, _compile(self._core, self._model, self._config, self.path))
 
     @classmethod
     def open(cls, model_path: str | Path, providers=None, threads: int | None = None,
@@ -240,21 +242,11 @@ class OpenVINOEngine:
         if threads:
             config["INFERENCE_NUM_THREADS"] = int(threads)
         # A dynamic batch axis is compiled for batch 1 first (what a photo at a time runs); other batch
-        # sizes are compiled when first fed (_for_batch). Where OpenVINO refuses the static copy, the
-        # dynamic graph serves every batch.
-        fixed = _static_batch(model)
-        batch, compiled = fixed, None
-        if fixed is None:
-            try:
-                batch, compiled = 1, _compile(core, _with_batch(model, 1, path), config, path)
-            except ModelLoadError:
-                batch = None
-        if compiled is None:
-            compiled = _compile(core, model, config, path)
-        got = _precision_of(compiled)
-        if got != precision:
-            raise PrecisionError(f"OpenVINO compiled {path} at {got}, not the requested {precision}.")
-        return cls(path, model, core, config, compiled, batch, spec, got, threads)
+        # sizes are compiled when first fed (_for_batch).
+        engine = cls(path, model, core, config, spec, threads)
+        if engine.precision != precision:
+            raise PrecisionError(f"OpenVINO compiled {path} at {engine.precision}, not the requested {precision}.")
+        return engine
 
     @property
     def input_names(self) -> list[str]:
@@ -275,7 +267,10 @@ class OpenVINOEngine:
             raise EngineError(f"OpenVINO inference on {self.path}: no batched input {self._inputs[0]!r} ({exc})") from None
         if batch < 1:
             raise EngineError(f"OpenVINO inference on {self.path}: input {self._inputs[0]!r} has an empty batch")
-        variant = self._for_batch(batch)
+        try:
+            variant = self._for_batch(batch)
+        except ModelLoadError as exc:                 # the dynamic graph, compiled only now, was refused
+            raise EngineError(f"OpenVINO cannot run {self.path} at batch {batch}: {exc}") from None
         request = variant.request
         try:
             # start_async + wait, not infer(): with INFERENCE_NUM_THREADS=1, OpenVINO 2026.5's synchronous
