@@ -14,6 +14,7 @@ from __future__ import annotations
 import importlib
 import importlib.metadata as md
 import re
+import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -53,10 +54,6 @@ def _from_metadata() -> list[Command] | None:
 
 
 def _pyproject() -> dict:
-    try:
-        import tomllib
-    except ImportError:         # Python 3.10: no TOML reader in the standard library
-        return {}
     try:
         return tomllib.loads(_PYPROJECT.read_text())
     except (OSError, ValueError):
