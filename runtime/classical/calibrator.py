@@ -29,8 +29,8 @@ Ensemble. The RANSAC of ``fit_manhattan`` is seeded, and on real photos its seed
 near-equal local optima of the Manhattan frame (a focal 3 % off, a roll 0.1° off) carry different
 horizontal-VP votes. ``ensemble=N`` fits the frame with the seeds ``seed … seed + N − 1`` and returns the
 member whose horizon is nearest the members' median (the medoid, so that the camera, VPs and quality
-fields stay those of one consistent fit). On Eurasian Cities one seed scores AUC 90.6 ± 0.4 (seeds 0–9),
-three 90.7 ± 0.5, at N times the cost beyond LSD (docs/classical.md).
+fields stay those of one consistent fit). On Eurasian Cities one seed scores AUC 90.7 ± 0.4 (seeds 0–9),
+three 90.8 ± 0.5, at N times the cost beyond LSD (docs/classical.md).
 
 ``confidence`` in [0, 1] is a heuristic: ``e(S)·exp(−σ_h/0.02)·(1 − rival)·(1 or 0.6)`` with
 ``e(S) = min(S, 20)/20`` the evidence (S = −log10 NFA of the zenith VP, or of the weaker

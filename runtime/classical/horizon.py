@@ -29,7 +29,10 @@ horizon (an Atlanta world: one vertical, many horizontal directions). So:
    its VP by ε·(f² + |p|²)/f, so far VPs (nearly parallel lines) say little.
 3. **Consensus.** The votes — the ``h_k`` and the Manhattan ``−f²/d_z``, whose focal
    counts with σ ≥ ``min_focal_sigma`` (a wrong horizontal pair fits a wrong focal
-   tightly) — are scored *horizon first*: each vote's line by how well the segments are
+   tightly) and whose σ holds the principal point's offset from the image centre
+   (``pp_sigma``: the vote is a distance from the assumed principal point, and for a level
+   camera it says only "through the centre"; the VPs' own offsets do not depend on it) —
+   are scored *horizon first*: each vote's line by how well the segments are
    explained by a few VPs on it (``line_support``; a tight cluster of VPs of one sloped roof
    or ragged façade does not make a line through the others). The best supported wins, and
    the votes within ``consensus_sigmas`` of it are
@@ -72,6 +75,8 @@ class HorizonParams:
     evidence_cap: float = 20.0       # −log10 NFA at which a VP's vote saturates (the zenith estimate votes this)
     level_deg: float = 0.5           # elevation scatter of real "horizontal" directions (not exactly level)
     min_focal_sigma: float = 0.1     # the Manhattan focal's σ(log f) is at least this (a far VP biases it)
+    pp_sigma: float = 0.04           # the principal point's offset from the image centre (2 % of the short
+                                     # side): the Manhattan vote is measured from the centre and inherits it
     outlier_density: float = 0.25    # ρ of the votes' outlier class: uniform over ~4 normalised units
     consensus_sigmas: float = 2.5    # a vote counts for the winning candidate within this many σ
     noise_floor_deg: float = 0.15    # smallest angular noise of a segment assumed in a VP's covariance
@@ -418,8 +423,11 @@ def estimate_horizon(fit: ManhattanFit, geo: dict, zen_label: np.ndarray, tau2: 
     f_fit = fit.focal_sigma if fit.focal_observed else vp.prior_focal_sigma
     s_z = f_m * f_m * sig_inv_dz
     h_all = np.concatenate([offs, [h_m]])
-    sv_all = np.concatenate([s_vote, [math.hypot(2 * abs(h_m) * f_vote, s_z)]])
-    sn_all = np.concatenate([s_noise, [math.hypot(2 * abs(h_m) * f_fit, s_z)]])
+    # Both σ of the Manhattan vote carry the principal point's: −f²/d_z is a distance *from* it, and with the
+    # zenith at infinity (a level camera) it says "the horizon passes through the image centre" and
+    # nothing else — the horizontal VPs lie on the horizon wherever the principal point is.
+    sv_all = np.concatenate([s_vote, [math.hypot(2 * abs(h_m) * f_vote, s_z, hp.pp_sigma)]])
+    sn_all = np.concatenate([s_noise, [math.hypot(2 * abs(h_m) * f_fit, s_z, hp.pp_sigma)]])
     w_all = np.concatenate([np.minimum(-nfas, hp.evidence_cap), [hp.evidence_cap if fit.significant[0] else 1.0]])
     ok = np.isfinite(h_all) & np.isfinite(sv_all) & np.isfinite(sn_all)
     if not ok.any():                                  # nothing to vote with: the Manhattan camera as it is

@@ -54,6 +54,30 @@ def test_non_orthogonal_horizontal_directions_give_the_horizon(pitch, roll_csv, 
     assert metrics.horizon_error(manhattan, truth, h) > 1.5 * err   # … and its horizon worse
 
 
+@pytest.mark.parametrize("roll_csv, azimuths, pp", [(0.0, (30.0, 120.0), (308.0, 252.0)),
+                                                   (1.0, (10.0, 100.0), (330.0, 226.0))])
+def test_a_principal_point_off_the_centre_does_not_pull_a_level_horizon(roll_csv, azimuths, pp):
+    # A level camera whose principal point is 12–17 px off the image centre (York Urban's is 12 px off):
+    # its horizontal VPs lie on the true horizon, through the principal point, while the Manhattan vote
+    # −f²/d_z = 0 says "through the image centre". With the principal point's σ in that vote the VPs
+    # decide; without it (pp_sigma=0) the horizon is pulled ~10 px towards the centre.
+    w, h = 640, 480
+    focal = (h / 2) / math.tan(math.radians(45.0) / 2)
+    segs = project_segments(atlanta_frame(0.0, roll_csv, azimuths), focal, w, h, per_direction=40, seed=1,
+                            principal_point=pp)
+    K = np.array([[focal, 0.0, pp[0]], [0.0, focal, pp[1]], [0.0, 0.0, 1.0]])
+    line = np.linalg.inv(K).T @ csv_up(0.0, roll_csv)                 # the true horizon, px
+    truth = -(line[0] * np.array([0.0, w]) + line[2]) / line[1] - h / 2  # y at x = 0, W (centred, y down)
+
+    def error_px(hp: HorizonParams) -> float:
+        cal = ClassicalCalibrator(horizon=hp).calibrate(BLANK, segs)
+        assert cal.reliable and cal.horizontal_vps == 2
+        return h * metrics.horizon_error(metrics.horizon_y_pixels(cal.horizon, w, h), truth, h)
+
+    assert error_px(HorizonParams()) < 0.25
+    assert error_px(HorizonParams(pp_sigma=0.0)) > 8.0
+
+
 def test_clutter_and_a_sloped_direction_do_not_move_the_horizon():
     # Two horizontal directions plus a ramp (10° above level, 30 segments) and random clutter.
     pitch, roll_csv, w, h = 6.0, 3.0, 640, 480

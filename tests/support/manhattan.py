@@ -21,10 +21,13 @@ def manhattan_frame(pitch: float, roll_csv: float, yaw: float) -> np.ndarray:
 
 
 def project_segments(frame: np.ndarray, focal: float, width: int, height: int, per_direction: int = 40,
-                     noise_px: float = 0.0, seed: int = 0) -> np.ndarray:
-    """``[M, 4]`` px segments of 3D lines along each row of ``frame``, seen by a pinhole camera at the origin."""
+                     noise_px: float = 0.0, seed: int = 0,
+                     principal_point: tuple[float, float] | None = None) -> np.ndarray:
+    """``[M, 4]`` px segments of 3D lines along each row of ``frame``, seen by a pinhole camera at the origin
+    (principal point at the image centre unless given, px)."""
     rng = np.random.default_rng(seed)
-    K = np.array([[focal, 0, width / 2], [0, focal, height / 2], [0, 0, 1.0]])
+    cx, cy = principal_point if principal_point is not None else (width / 2, height / 2)
+    K = np.array([[focal, 0, cx], [0, focal, cy], [0, 0, 1.0]])
     out = []
     for d in frame:
         start = rng.uniform([-8, -8, 4], [8, 8, 25], (20 * per_direction, 3))
