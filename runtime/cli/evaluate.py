@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import statistics
 import sys
 from pathlib import Path
 
@@ -31,7 +32,68 @@ def _print_summary(summary: dict, paths: dict) -> None:
     print(f"wrote {paths['csv']}, {paths['summary']}, {paths['plot']}")
 
 
+MAX_SEEDS = 100                    # --seeds runs the whole evaluation once per seed
+
+
+def parse_seeds(spec: str) -> list[int]:
+    """``--seeds``: ``A-B`` (inclusive) or ``A,B,C`` → distinct non-negative seeds, in order."""
+    try:
+        if "-" in spec:
+            lo, hi = (int(v) for v in spec.split("-"))
+            seeds = list(range(lo, hi + 1))
+            if hi < lo:
+                raise ValueError
+        else:
+            seeds = [int(v) for v in spec.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected A-B (A ≤ B) or A,B,C with integers, got {spec!r}") from None
+    if not seeds or min(seeds) < 0 or len(set(seeds)) != len(seeds) or len(seeds) > MAX_SEEDS:
+        raise argparse.ArgumentTypeError(f"expected 1 to {MAX_SEEDS} distinct seeds ≥ 0, got {spec!r}")
+    return seeds
+
+
+def _seed_spread(per_seed: dict[int, dict]) -> dict:
+    """Mean, standard deviation (n − 1), min and max of each AUC over the seeds' summaries."""
+    keys = [f"auc@{t}" for t in next(iter(per_seed.values()))["auc"]]
+    values = {k: [s["auc"][k.removeprefix("auc@")] for s in per_seed.values()] for k in keys}
+    for name in next(iter(per_seed.values())).get("subsets", {}):
+        values[f"subset {name} auc@0.25"] = [s["subsets"][name]["auc@0.25"] for s in per_seed.values()]
+    return {k: {"mean": statistics.fmean(v), "std": statistics.stdev(v) if len(v) > 1 else 0.0,
+                "min": min(v), "max": max(v)} for k, v in values.items()}
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.seeds is None:
+        return _run_one(args, Path(args.out or f"eval-{args.dataset}"))
+    # Each seed is a whole evaluation in OUT/seed-S; then the spread of the AUCs (docs/evaluation.md).
+    import json
+
+    if args.seed != 0:
+        return error_exit("sofi-edge eval", "give --seed S or --seeds A-B, not both")
+    out = Path(args.out or f"eval-{args.dataset}")
+    codes, per_seed = [], {}
+    for seed in args.seeds:
+        summary: dict = {}
+        codes.append(_run_one(argparse.Namespace(**{**vars(args), "seed": seed}), out / f"seed-{seed}", summary))
+        if not summary:                               # nothing could run (the data, the model): no other seed can
+            return codes[-1]
+        per_seed[seed] = summary
+    spread = _seed_spread(per_seed)
+    report = {"seeds": list(per_seed), "ensemble": args.ensemble, "spread": spread,
+              "per_seed": {str(s): {"auc": v["auc"], "subsets": v.get("subsets", {})} for s, v in per_seed.items()}}
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "seeds.json").write_text(json.dumps(report, indent=2))
+    except OSError as exc:
+        return error_exit("sofi-edge eval", exc)
+    for k, v in spread.items():
+        print(f"{k} over {len(per_seed)} seeds: {v['mean']:.2f} ± {v['std']:.2f} ({v['min']:.2f}–{v['max']:.2f})")
+    print(f"wrote {out / 'seeds.json'}")
+    return max(codes)
+
+
+def _run_one(args: argparse.Namespace, out: Path, summary_out: dict | None = None) -> int:
+    """One evaluation with ``args`` (``args.seed``) into ``out``; its summary also into ``summary_out``."""
     from runtime.evaluation.datasets import read_dataset
     from runtime.evaluation.evaluate import DEFAULT_PROTOCOL, evaluate, load_predictor, summarize, write_outputs
 
@@ -63,9 +125,11 @@ def run(args: argparse.Namespace) -> int:
             "lines": lines, "selection": args.selection, "seed": args.seed, "ensemble": args.ensemble}
     summary = summarize(run_, **meta)
     try:
-        paths = write_outputs(run_, summary, Path(args.out or f"eval-{args.dataset}"))
+        paths = write_outputs(run_, summary, out)
     except (SofiEdgeError, OSError) as exc:
         return error_exit(prog, exc)
+    if summary_out is not None:
+        summary_out.update(summary)
     for name, msg in run_.failures:
         print(f"{prog}: {name}: {msg}; skipped", file=sys.stderr)
     _print_summary(summary, paths)
@@ -99,6 +163,10 @@ def register(subparsers) -> None:
                    help="network input: default resize for gsv/holicity (official), crop for hlw (official) "
                         "and synthetic")
     add_lines_flags(p)
+    p.add_argument("--seeds", type=parse_seeds, metavar="A-B|A,B,C",
+                   help="evaluate once per seed (instead of --seed), each into OUT/seed-S, and report the mean ± sd "
+                        "of the AUCs over them in OUT/seeds.json: the classical calibrator's RANSAC and the "
+                        "networks' --selection official move with the seed")
     add_session_flags(p)
     add_progress_flag(p)
     p.set_defaults(func=run)

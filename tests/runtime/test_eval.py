@@ -2,10 +2,12 @@
 graph through the CLI (final vs. aux4 layer, official line files vs. LSD); the outputs written."""
 from __future__ import annotations
 
+import argparse
 import csv
 import hashlib
 import json
 import math
+import statistics
 from pathlib import Path
 
 import cv2
@@ -17,6 +19,7 @@ from onnx import TensorProto, helper, numpy_helper
 from runtime import decode_outputs
 
 from runtime.cli import main as cli
+from runtime.cli.evaluate import parse_seeds
 
 from runtime.evaluation import synth
 from runtime import constants as C
@@ -306,6 +309,44 @@ def test_cli_classical_seed_and_ensemble(fixed_camera_set, tmp_path, capsys):
         assert "--ensemble is for the classical calibrator" in capsys.readouterr().err
     assert cli.main(["calibrate", str(tmp_path), "--ensemble", "0"]) == 2
     assert "--ensemble must be from 1 to 32, got 0" in capsys.readouterr().err
+
+
+def test_cli_seeds_reports_the_spread_of_the_separate_runs(fixed_camera_set, tmp_path, capsys):
+    """--seeds A-B runs one evaluation per seed into OUT/seed-S — each the same as --seed S alone — and
+    writes the mean ± sd of the AUCs over them to OUT/seeds.json."""
+    base = ["eval", "--dataset", "synthetic", "--root", str(fixed_camera_set), "--model", "classical",
+            "--official-lines", "--no-progress"]
+    out = tmp_path / "seeds"
+    code = cli.main(base + ["--seeds", "1-3", "--out", str(out)])
+    text = capsys.readouterr().out
+    report = json.loads((out / "seeds.json").read_text())
+    assert report["seeds"] == [1, 2, 3] and report["ensemble"] == 1
+    aucs = []
+    for seed in (1, 2, 3):
+        single = tmp_path / f"single-{seed}"
+        assert cli.main(base + ["--seed", str(seed), "--out", str(single)]) == code
+        alone = json.loads((single / "summary.json").read_text())
+        in_seeds = json.loads((out / f"seed-{seed}" / "summary.json").read_text())
+        assert in_seeds["seed"] == seed and in_seeds["auc"] == alone["auc"]
+        assert report["per_seed"][str(seed)]["auc"] == alone["auc"]
+        aucs.append(alone["auc"]["0.25"])
+    spread = report["spread"]["auc@0.25"]
+    assert spread["mean"] == pytest.approx(sum(aucs) / 3, rel=1e-12)
+    assert spread["std"] == pytest.approx(statistics.stdev(aucs), rel=1e-12, abs=1e-12)
+    assert (spread["min"], spread["max"]) == (min(aucs), max(aucs))
+    assert f"auc@0.25 over 3 seeds: {spread['mean']:.2f} ± {spread['std']:.2f}" in text
+
+
+def test_cli_seeds_rejects_bad_specs_and_stops_when_nothing_can_run(tmp_path, capsys):
+    assert parse_seeds("0-3") == [0, 1, 2, 3] and parse_seeds("5,2,9") == [5, 2, 9] and parse_seeds("7") == [7]
+    for spec in ("3-1", "a-b", "1,1", "-1", "", "0-100"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            parse_seeds(spec)
+    base = ["eval", "--dataset", "synthetic", "--root", str(tmp_path), "--model", "classical"]
+    assert cli.main(base + ["--seeds", "0-2", "--seed", "4"]) == 2
+    assert "not both" in capsys.readouterr().err
+    assert cli.main(base + ["--seeds", "0-2"]) == 2                  # no dataset: said once, not once per seed
+    assert capsys.readouterr().err.count("sofi-edge synth") == 1
 
 
 def test_cli_synth(tmp_path, capsys):
