@@ -32,6 +32,7 @@ def _print_summary(summary: dict, paths: dict) -> None:
     print(f"wrote {paths['csv']}, {paths['summary']}, {paths['plot']}")
 
 
+PROG = "sofi-edge eval"
 MAX_SEEDS = 100                    # --seeds runs the whole evaluation once per seed
 
 
@@ -54,9 +55,9 @@ def parse_seeds(spec: str) -> list[int]:
 
 def _seed_spread(per_seed: dict[int, dict]) -> dict:
     """Mean, standard deviation (n − 1), min and max of each AUC over the seeds' summaries."""
-    keys = [f"auc@{t}" for t in next(iter(per_seed.values()))["auc"]]
-    values = {k: [s["auc"][k.removeprefix("auc@")] for s in per_seed.values()] for k in keys}
-    for name in next(iter(per_seed.values())).get("subsets", {}):
+    first = next(iter(per_seed.values()))
+    values = {f"auc@{t}": [s["auc"][t] for s in per_seed.values()] for t in first["auc"]}
+    for name in first.get("subsets", {}):
         values[f"subset {name} auc@0.25"] = [s["subsets"][name]["auc@0.25"] for s in per_seed.values()]
     return {k: {"mean": statistics.fmean(v), "std": statistics.stdev(v) if len(v) > 1 else 0.0,
                 "min": min(v), "max": max(v)} for k, v in values.items()}
@@ -69,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
     import json
 
     if args.seed != 0:
-        return error_exit("sofi-edge eval", "give --seed S or --seeds A-B, not both")
+        return error_exit(PROG, "give --seed S or --seeds A-B, not both")
     out = Path(args.out or f"eval-{args.dataset}")
     codes, per_seed = [], {}
     for seed in args.seeds:
@@ -85,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
         out.mkdir(parents=True, exist_ok=True)
         (out / "seeds.json").write_text(json.dumps(report, indent=2))
     except OSError as exc:
-        return error_exit("sofi-edge eval", exc)
+        return error_exit(PROG, exc)
     for k, v in spread.items():
         print(f"{k} over {len(per_seed)} seeds: {v['mean']:.2f} ± {v['std']:.2f} ({v['min']:.2f}–{v['max']:.2f})")
     print(f"wrote {out / 'seeds.json'}")
@@ -97,9 +98,8 @@ def _run_one(args: argparse.Namespace, out: Path, summary_out: dict | None = Non
     from runtime.evaluation.datasets import read_dataset
     from runtime.evaluation.evaluate import DEFAULT_PROTOCOL, evaluate, load_predictor, summarize, write_outputs
 
-    prog = "sofi-edge eval"
     if (why := check_ensemble(args)) is not None:
-        return error_exit(prog, why)
+        return error_exit(PROG, why)
     protocol = args.protocol or DEFAULT_PROTOCOL[args.dataset]
     try:
         items, split = read_dataset(args.dataset, args.root, args.split)
@@ -112,9 +112,9 @@ def _run_one(args: argparse.Namespace, out: Path, summary_out: dict | None = Non
         engine = getattr(getattr(predictor, "calibrator", predictor), "engine", None)
         if engine:
             reason = getattr(predictor, "calibrator", predictor).engine_reason
-            print(f"{prog}: engine {engine} ({reason})", file=sys.stderr)
+            print(f"{PROG}: engine {engine} ({reason})", file=sys.stderr)
     except SofiEdgeError as exc:
-        return error_exit(prog, exc)
+        return error_exit(PROG, exc)
     show = args.progress if args.progress is not None else sys.stderr.isatty()
     progress = Progress(len(items), show)
     run_ = evaluate(items, predictor, official_lines=args.official_lines, progress=progress.step)
@@ -127,11 +127,11 @@ def _run_one(args: argparse.Namespace, out: Path, summary_out: dict | None = Non
     try:
         paths = write_outputs(run_, summary, out)
     except (SofiEdgeError, OSError) as exc:
-        return error_exit(prog, exc)
+        return error_exit(PROG, exc)
     if summary_out is not None:
         summary_out.update(summary)
     for name, msg in run_.failures:
-        print(f"{prog}: {name}: {msg}; skipped", file=sys.stderr)
+        print(f"{PROG}: {name}: {msg}; skipped", file=sys.stderr)
     _print_summary(summary, paths)
     return 1 if run_.failures else 0
 
