@@ -17,7 +17,8 @@ focal comes from the vanishing points when two finite orthogonal ones fix it, or
 finite zenith and the horizon of the horizontal VPs (f² = −d_z·h)
 (``focal_source="vanishing points"``), else it is the prior FoV
 (``focal_source="default"``, e.g. a level camera whose vertical VP is at infinity
-and a single horizontal VP). Without a reliable up direction the result is the
+and a single horizontal VP) — unless the caller gives it (``focal_px=``, ``focal_source="given"``;
+``principal_point=`` likewise replaces the image centre). Without a reliable up direction the result is the
 *prior camera* — level (pitch = roll = 0; tilted, by at most 30°, just enough to
 be orthogonal to a lone significant horizontal VP, which fixes the pitch of a
 camera looking down a road) with the default FoV — flagged ``reliable=False``, ``confidence=0``,
@@ -50,11 +51,11 @@ import numpy as np
 from runtime import constants as C
 from runtime.geometry import focal_from_fov, fov_from_focal, intrinsics, pixel_points
 from runtime.pipeline.calibration import Calibration, per_image
-from runtime.pipeline.decode import decode_outputs
+from runtime.pipeline.decode import decode_outputs, horizon_border_points
 from runtime.errors import InvalidOptionError, NoVanishingPointsError, SofiEdgeError
 from runtime.pipeline.image import load_bgr
 from runtime.pipeline.lines import detect_segments, filter_segments, resolve_backend
-from runtime.classical.horizon import HorizonParams, fit_horizon
+from runtime.classical.horizon import KNOWN_PP_SIGMA, HorizonParams, fit_horizon
 from runtime.classical.vanishing import ManhattanFit, VPParams, fit_manhattan, vps_of
 
 ARCH = "classical"
@@ -67,6 +68,7 @@ _HORIZON_SIGMA_SCALE = 0.02       # σ of the horizon (fraction of the image hei
 _DEFAULT_FOCAL_FACTOR = 0.6
 _PRIOR_TILT_MAX_DEG = 30.0         # a lone horizontal VP tilts the flagged prior camera at most this much
 MAX_ENSEMBLE = 32                  # seeded fits per image at most (each costs one classical run)
+KNOWN_FOCAL_RANGE = (0.01, 1000.0)  # a given focal / half the short side: FoV 178.9° to 0.11° across it
 
 
 @dataclass
@@ -174,32 +176,50 @@ class ClassicalCalibrator:
     (default: return the prior camera marked ``reliable=False``) or "raise"
     (``NoVanishingPointsError``); ``ensemble``: seeded fits per image, the medoid horizon's
     returned (1: one fit; more are steadier on real photos, at that many times the cost).
+
+    A known camera (a lens calibration, or the camera's metadata): ``focal_px`` is used as the
+    focal (the horizon then follows from the zenith, and the FoV is exact; ``focal_source`` "given"),
+    and ``principal_point`` ``(cx, cy)`` px replaces the image centre, which every image-space
+    output (``K``, ``zenith_vp``, ``horizon``, ``horizon_points``, ``vanishing_points``) then
+    refers to: a cropped or off-centre sensor otherwise tilts the horizon and biases the focal
+    (docs/classical.md). Both hold for every image calibrated, which must contain the point.
     """
 
     def __init__(self, lines: str = "auto", *, params: VPParams | None = None, on_unreliable: str = "flag",
-                 horizon: HorizonParams | None = None, ensemble: int = 1) -> None:
+                 horizon: HorizonParams | None = None, ensemble: int = 1, focal_px: float | None = None,
+                 principal_point: tuple[float, float] | None = None) -> None:
         if on_unreliable not in ON_UNRELIABLE:
             raise InvalidOptionError(f"unknown on_unreliable {on_unreliable!r}; choose one of {ON_UNRELIABLE}.")
         if isinstance(ensemble, bool) or not isinstance(ensemble, int) or not 1 <= ensemble <= MAX_ENSEMBLE:
             raise InvalidOptionError(f"ensemble must be an integer from 1 to {MAX_ENSEMBLE}, got {ensemble!r}.")
+        self.focal_px = None if focal_px is None else _positive_number(focal_px, "focal_px")
+        self.principal_point = None if principal_point is None else _point(principal_point)
         self.ensemble = ensemble
         self.lines_backend = resolve_backend(lines)
         self.params = params or VPParams()
         self.horizon_params = horizon or HorizonParams()
+        if self.principal_point is not None:          # the Manhattan vote's distance is then from the true point
+            self.horizon_params = replace(self.horizon_params, pp_sigma=min(self.horizon_params.pp_sigma, KNOWN_PP_SIGMA))
         self.on_unreliable = on_unreliable
 
     def calibrate(self, image: np.ndarray | str | Path, segments: np.ndarray | None = None) -> ClassicalCalibration:
         """Calibrate one image (uint8 BGR array or path); ``segments`` ``[N, 4]`` px skip the detector."""
         bgr = load_bgr(image)
         h, w = bgr.shape[:2]
+        where = f" ({image})" if isinstance(image, (str, Path)) else ""
+        shift, known = self._shift(w, h, where), self._known_focal(w, h, where)
         if segments is None:
             segs, backend = detect_segments(bgr, self.lines_backend, return_backend=True)
         else:
             segs, backend = _long_segments(segments), None
-        where = f" ({image})" if isinstance(image, (str, Path)) else ""
-        members = [self._from_fit(fit_manhattan(segs, w, h, replace(self.params, seed=self.params.seed + k)),
-                                  segs, w, h, backend)
+        # A known principal point: the fit runs on the segments moved so that it lies at the image centre
+        # (where the method assumes it), and the image-space results are moved back.
+        fitted = segs + np.tile(shift, 2) if shift is not None else segs
+        members = [self._from_fit(fit_manhattan(fitted, w, h, replace(self.params, seed=self.params.seed + k)),
+                                  fitted, w, h, backend, known)
                    for k in range(self.ensemble)]
+        if shift is not None:
+            members = [_moved(m, -shift, segs) for m in members]
         reliable = [m for m in members if m.reliable]
         if not reliable and self.on_unreliable == "raise":
             raise NoVanishingPointsError(
@@ -207,6 +227,28 @@ class ClassicalCalibrator:
                 "classical calibrator needs straight edges in two or three orthogonal directions (buildings, "
                 "rooms, furniture): use a photo with such structure, or a network model (--model MODEL.onnx).")
         return _medoid(reliable) if reliable else members[0]
+
+    def _shift(self, w: int, h: int, where: str) -> np.ndarray | None:
+        """``[2]`` px from the known principal point to the image centre (None without one)."""
+        if self.principal_point is None:
+            return None
+        cx, cy = self.principal_point
+        if not (0 <= cx <= w and 0 <= cy <= h):
+            raise InvalidOptionError(f"the principal point ({cx:g}, {cy:g}) lies outside the {w}x{h} image{where}; "
+                                     "it is in pixels of this image, (0, 0) its top-left corner.")
+        return np.array([w / 2 - cx, h / 2 - cy])
+
+    def _known_focal(self, w: int, h: int, where: str) -> float | None:
+        """The given focal, normalised (half the short side is 1), or None; one whose FoV across the short
+        side is outside ~0.1°–179° is refused (the camera's angles would not be numbers)."""
+        if self.focal_px is None:
+            return None
+        f_n = self.focal_px / (min(w, h) / 2)
+        if not KNOWN_FOCAL_RANGE[0] <= f_n <= KNOWN_FOCAL_RANGE[1]:
+            raise InvalidOptionError(f"focal_px {self.focal_px:g} does not fit the {w}x{h} image{where}: it must be "
+                                     f"{KNOWN_FOCAL_RANGE[0]:g}–{KNOWN_FOCAL_RANGE[1]:g} times half its short side "
+                                     f"({min(w, h) / 2:g} px); give the focal in pixels of this image.")
+        return f_n
 
     def calibrate_batch(self, images: list, segments: list | None = None,
                         errors: str = "raise") -> list[ClassicalCalibration | SofiEdgeError]:
@@ -217,18 +259,19 @@ class ClassicalCalibrator:
         return per_image(images, segments, errors, self.calibrate)
 
     def _from_fit(self, fit: ManhattanFit | None, segs: np.ndarray, w: int, h: int,
-                  backend: str | None) -> ClassicalCalibration:
+                  backend: str | None, known: float | None = None) -> ClassicalCalibration:
         if fit is None:
             ok, evidence, why = False, 0.0, f"only {len(segs)} segment(s) longer than {C.MIN_LINE_LENGTH:g} px"
         else:
             ok, evidence, why = _up_evidence(fit)
         hz = None
         if ok:
-            hz = fit_horizon(fit, segs, w, h, self.params, self.horizon_params)
+            hz = fit_horizon(fit, segs, w, h, self.params, self.horizon_params, known)
             up, focal_n = hz.up, hz.focal_n
             status = "ok" if hz.focal_observed else "ok, focal from the default FoV"
         else:
-            up, focal_n = _prior_up(fit), focal_from_fov(math.radians(self.params.prior_fov_deg), 2)
+            up = _prior_up(fit)
+            focal_n = known if known is not None else focal_from_fov(math.radians(self.params.prior_fov_deg), 2)
             status = f"{UNRELIABLE}: {why}"
         base = _camera(up, focal_n, w, h)
         values = {f.name: getattr(base, f.name) for f in fields(Calibration)}
@@ -238,7 +281,8 @@ class ClassicalCalibrator:
         quality: dict = {"reliable": ok, "status": status}
         if fit is not None:
             frame, f_n = (_turn_frame(fit.directions, hz.up), hz.focal_n) if hz else (fit.directions, fit.focal_n)
-            quality.update(focal_source="vanishing points" if (ok and hz.focal_observed) else "default",
+            source = "given" if known is not None else "vanishing points" if (ok and hz.focal_observed) else "default"
+            quality.update(focal_source=source,
                            vanishing_points=_pixel_vps(frame, f_n * min(w, h) / 2, w, h),
                            vp_inliers=fit.inliers.astype(np.int64), vp_log10_nfa=fit.log10_nfa.copy(),
                            up_sigma_deg=fit.up_sigma_deg)
@@ -259,6 +303,44 @@ class ClassicalCalibrator:
         tau = math.sin(math.radians(self.params.threshold_deg))
         score = np.where(fit.label >= 0, np.clip(1 - (fit.sin_residual / tau) ** 2, 0, 1), 0)
         return cls, score.astype(np.float32)
+
+
+def _positive_number(value, name: str) -> float:
+    """``value`` as a finite float > 0, or InvalidOptionError naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
+            or not math.isfinite(value) or value <= 0:
+        raise InvalidOptionError(f"{name} must be a finite number of pixels > 0, got {value!r}.")
+    return float(value)
+
+
+def _point(value) -> tuple[float, float]:
+    """``value`` as two finite floats ``(cx, cy)``, or InvalidOptionError."""
+    try:
+        cx, cy = value
+    except (TypeError, ValueError):
+        raise InvalidOptionError(f"principal_point must be two numbers (cx, cy) in pixels, got {value!r}.") from None
+    for v in (cx, cy):
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not math.isfinite(v):
+            raise InvalidOptionError(f"principal_point must be two finite numbers (cx, cy) in pixels, got {value!r}.")
+    return float(cx), float(cy)
+
+
+def _moved(cal: ClassicalCalibration, d: np.ndarray, segments: np.ndarray) -> ClassicalCalibration:
+    """``cal`` (fitted with the principal point at the image centre) with every image-space output moved by
+    ``d`` ``[2]`` px — onto the true principal point — and ``segments``, the image's own, in place of the
+    moved ones. Angles, the focal and the quality figures do not change."""
+    def points(p: np.ndarray) -> np.ndarray:                # homogeneous rows (x, y, 1), or (dx, dy, 0) at infinity
+        p = np.array(p, np.float64)
+        p[..., :2] += p[..., 2:3] * d
+        return p
+    K = np.array(cal.K, np.float64)
+    K[:2, 2] += d
+    a, b, c = (float(v) for v in cal.horizon)
+    horizon = np.array([a, b, c - a * d[0] - b * d[1]])   # a·(x − dx) + b·(y − dy) + c = 0
+    w, h = cal.image_size
+    return replace(cal, K=K, zenith_vp=points(cal.zenith_vp), horizon=horizon,
+                   horizon_points=horizon_border_points(horizon, w, h), vanishing_points=points(cal.vanishing_points),
+                   segments=np.asarray(segments, np.float32))
 
 
 def _medoid(results: list[ClassicalCalibration]) -> ClassicalCalibration:

@@ -49,7 +49,8 @@ horizon (an Atlanta world: one vertical, many horizontal directions). So:
 4. **Focal.** ``f² = −d_z·h`` when the horizon comes from horizontal VPs and the zenith
    is finite on the other side of the principal point, combined in log f with the
    Manhattan focal (or, when the segments did not fix it, the prior), each by its
-   precision. The camera's up is then ``(n, −h/f)`` normalised.
+   precision — or, when the caller knows the focal (``focal_n``), that one, which also sets the Manhattan
+   vote. The camera's up is then ``(n, −h/f)`` normalised.
 
 Everything is in the normalised frame of ``vanishing.py`` (origin at the image
 centre, y down, unit ``min(W, H)/2`` px).
@@ -62,6 +63,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from runtime.classical.vanishing import ManhattanFit, VPParams, log10_binomial_tail, segment_geometry, sin2_to_points
+
+
+KNOWN_FOCAL_SIGMA = 0.01           # σ(log f) of a focal the caller gives (a lens calibration's, about 1 %)
+KNOWN_PP_SIGMA = 0.004             # pp_sigma when the caller gives the principal point (about 1 px at 640×480)
 
 
 @dataclass(frozen=True)
@@ -385,10 +390,15 @@ def _chi2_99(dof: int) -> float:
 
 
 def estimate_horizon(fit: ManhattanFit, geo: dict, zen_label: np.ndarray, tau2: float, vp: VPParams,
-                     hp: HorizonParams = HorizonParams()) -> Horizon:
-    """The horizon of a Manhattan fit (``geo``: the fit's segment set, ``zen_label``: its zenith inliers)."""
+                     hp: HorizonParams = HorizonParams(), focal_n: float | None = None) -> Horizon:
+    """The horizon of a Manhattan fit (``geo``: the fit's segment set, ``zen_label``: its zenith inliers).
+
+    ``focal_n``: the camera's known focal (normalised); it then replaces the fitted one in the Manhattan
+    vote and the level model, at σ ``KNOWN_FOCAL_SIGMA``, and is the returned focal."""
     noise = math.sin(math.radians(hp.noise_floor_deg))
-    up, f_m = fit.directions[0], fit.focal_n
+    up, f_frame = fit.directions[0], fit.focal_n
+    known = focal_n is not None
+    f_m = float(focal_n) if known else f_frame
     zen, zen_cov = _zenith(fit, geo, zen_label, noise)
     # The roll: the refitted zenith's direction from the principal point (_zenith points it up, y ≤ 0), or
     # the frame's when the zenith lies on the principal point (a camera looking straight up or down).
@@ -396,7 +406,7 @@ def estimate_horizon(fit: ManhattanFit, geo: dict, zen_label: np.ndarray, tau2: 
         n = _unit(zen[:2])
     else:
         n = _unit(up[:2]) if up[1] < 0 else -_unit(up[:2])
-    seeds = [np.array([f_m * d[0], f_m * d[1], d[2]]) for d in fit.directions[1:]]
+    seeds = [np.array([f_frame * d[0], f_frame * d[1], d[2]]) for d in fit.directions[1:]]   # the frame's VPs
     vps, covs, nfas, label = horizontal_vps(geo, zen, tau2, vp, hp, seeds)
 
     # Votes of the horizontal VPs: offset, measurement σ, and σ with the level model — a direction ε
@@ -419,8 +429,11 @@ def estimate_horizon(fit: ManhattanFit, geo: dict, zen_label: np.ndarray, tau2: 
         g = np.array([-zen[2] * zen[0] / r ** 3, -zen[2] * zen[1] / r ** 3, 1 / r])
         sig_inv_dz = math.sqrt(max(float(g @ zen_cov @ g), 0.0))
     h_m = -f_m * f_m * inv_dz
-    f_vote = max(fit.focal_sigma, hp.min_focal_sigma) if fit.focal_observed else vp.prior_focal_sigma
-    f_fit = fit.focal_sigma if fit.focal_observed else vp.prior_focal_sigma
+    if known:
+        f_vote = f_fit = KNOWN_FOCAL_SIGMA
+    else:
+        f_vote = max(fit.focal_sigma, hp.min_focal_sigma) if fit.focal_observed else vp.prior_focal_sigma
+        f_fit = fit.focal_sigma if fit.focal_observed else vp.prior_focal_sigma
     s_z = f_m * f_m * sig_inv_dz
     h_all = np.concatenate([offs, [h_m]])
     # Both σ of the Manhattan vote carry the principal point's: −f²/d_z is a distance *from* it, and with the
@@ -433,7 +446,7 @@ def estimate_horizon(fit: ManhattanFit, geo: dict, zen_label: np.ndarray, tau2: 
     if not ok.any():                                  # nothing to vote with: the Manhattan camera as it is
         return Horizon(normal=n, offset=h_m, offset_sigma=math.inf, focal_n=f_m, focal_sigma=f_fit, up=up.copy(),
                        vps=vps, vp_offsets=offs, vp_sigmas=s_vote, vp_log10_nfa=nfas, votes=0, label=label,
-                       rival=1.0, focal_observed=bool(fit.focal_observed))
+                       rival=1.0, focal_observed=bool(known or fit.focal_observed))
     # Horizon first: the segments' own support of each candidate line picks the winning vote, and then
     # the offset within its 1-σ (the votes' average carries the bias of VPs fitted one by one).
     line, flat = None, _take(geo, _not_vertical(geo, zen, hp))
@@ -454,6 +467,10 @@ def estimate_horizon(fit: ManhattanFit, geo: dict, zen_label: np.ndarray, tau2: 
 
     # Focal, in log f: the Manhattan one (or the prior), and f² = −d_z·h when the horizon comes from
     # horizontal VPs (else it would return the focal itself) and the zenith is finite on the other side.
+    if known:                                         # the caller's focal is the camera's: nothing to combine
+        return Horizon(normal=n, offset=h, offset_sigma=h_sig, focal_n=f_m, focal_sigma=KNOWN_FOCAL_SIGMA,
+                       up=_unit(np.array([n[0], n[1], -h / f_m])), vps=vps, vp_offsets=offs, vp_sigmas=s_vote,
+                       vp_log10_nfa=nfas, votes=int(agree.sum()), label=label, rival=rival, focal_observed=True)
     if fit.focal_observed:
         terms = [(math.log(f_m), max(fit.focal_sigma, 1e-6))]
     else:
@@ -471,10 +488,11 @@ def estimate_horizon(fit: ManhattanFit, geo: dict, zen_label: np.ndarray, tau2: 
 
 
 def fit_horizon(fit: ManhattanFit, segments: np.ndarray, width: int, height: int, vp: VPParams,
-                hp: HorizonParams = HorizonParams()) -> Horizon:
-    """``estimate_horizon`` on the segments ``fit_manhattan`` used (the ``vp.max_segments`` longest)."""
+                hp: HorizonParams = HorizonParams(), focal_n: float | None = None) -> Horizon:
+    """``estimate_horizon`` on the segments ``fit_manhattan`` used (the ``vp.max_segments`` longest);
+    ``focal_n``: a known focal (normalised), or None to estimate it."""
     geo_all = segment_geometry(np.asarray(segments, np.float64).reshape(-1, 4), width, height)
     order = np.argsort(-geo_all["length"], kind="stable")[:vp.max_segments]
     geo = {k: (v[:, order] if k == "feats" else v[order]) for k, v in geo_all.items()}
     tau2 = math.sin(math.radians(vp.threshold_deg)) ** 2
-    return estimate_horizon(fit, geo, fit.label[order] == 0, tau2, vp, hp)
+    return estimate_horizon(fit, geo, fit.label[order] == 0, tau2, vp, hp, focal_n)

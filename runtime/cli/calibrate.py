@@ -9,8 +9,8 @@ from pathlib import Path
 
 import cv2
 
-from runtime.cli.common import (Progress, add_lines_flags, add_progress_flag, add_session_flags, check_ensemble,
-                                classical_options, error_exit)
+from runtime.cli.common import (Progress, add_camera_flags, add_lines_flags, add_progress_flag, add_session_flags,
+                                check_camera, check_ensemble, classical_options, error_exit)
 from runtime.errors import ImageReadError, InputTooLargeError, ModelRunError, SofiEdgeError
 from runtime.pipeline.sources import IMAGE_EXTS, VIDEO_EXTS, Source, expand_inputs, frames  # noqa: F401 - also read from here
 
@@ -55,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
 
     prog = "sofi-edge calibrate"
     from runtime.cli import calibrate_ray
-    if (why := check_ensemble(args)) is not None:
+    if (why := check_ensemble(args) or check_camera(args)) is not None:
         return error_exit(prog, why)
     if calibrate_ray.wants_ray(args):
         return calibrate_ray.run(args)
@@ -160,6 +160,7 @@ def register(subparsers) -> None:
     p.add_argument("--protocol", choices=PROTOCOLS, default="crop",
                    help="crop: centre square for the network (official HLW protocol, default); resize: stretch")
     add_lines_flags(p)
+    add_camera_flags(p)
     add_progress_flag(p, "when stderr is a terminal and there are many inputs")
     from runtime.cli.calibrate_ray import add_arguments as add_ray_arguments
     add_ray_arguments(p)

@@ -7,6 +7,7 @@ means the same everywhere and every command fails the same way: one line
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 
 EXIT_UNUSABLE = 2            # nothing could run (bad arguments, unusable model or data)
@@ -57,9 +58,34 @@ def add_lines_flags(p: argparse.ArgumentParser) -> None:
                         "(default 1)")
 
 
+def _pixel_pair(text: str) -> tuple[float, float]:
+    """``"CX,CY"`` → two finite floats (argparse type of ``--principal-point``)."""
+    parts = text.split(",")
+    try:
+        if len(parts) != 2:
+            raise ValueError
+        cx, cy = (float(v) for v in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected CX,CY in pixels (e.g. 320.5,240), got {text!r}") from None
+    if not (math.isfinite(cx) and math.isfinite(cy)):
+        raise argparse.ArgumentTypeError(f"expected two finite numbers, got {text!r}")
+    return cx, cy
+
+
+def add_camera_flags(p: argparse.ArgumentParser) -> None:
+    """``--focal-px`` and ``--principal-point``: a known camera, for the classical calibrator."""
+    p.add_argument("--focal-px", type=float, default=None, metavar="F",
+                   help="classical calibrator only: the camera's known focal length in pixels (the FoV is then "
+                        "this one, and the horizon follows from the zenith)")
+    p.add_argument("--principal-point", type=_pixel_pair, default=None, metavar="CX,CY",
+                   help="classical calibrator only: the camera's known principal point in pixels (default: the "
+                        "image centre); K, the horizon and the vanishing points then refer to it")
+
+
 def classical_options(args: argparse.Namespace) -> dict:
-    """``ClassicalCalibrator`` keywords of the lines flags (``--lines``, ``--seed``, ``--ensemble``); the
-    defaults are left out, so that a collection run's recorded options stay those of earlier versions."""
+    """``ClassicalCalibrator`` keywords of the lines flags (``--lines``, ``--seed``, ``--ensemble``) and the
+    camera flags; the defaults are left out, so that a collection run's recorded options stay those of
+    earlier versions."""
     from runtime.classical.vanishing import VPParams
 
     opts: dict = {"lines": args.lines}
@@ -67,7 +93,24 @@ def classical_options(args: argparse.Namespace) -> dict:
         opts["params"] = VPParams(seed=args.seed)
     if args.ensemble != 1:
         opts["ensemble"] = args.ensemble
+    if getattr(args, "focal_px", None) is not None:
+        opts["focal_px"] = args.focal_px
+    if getattr(args, "principal_point", None) is not None:
+        opts["principal_point"] = args.principal_point
     return opts
+
+
+def check_camera(args: argparse.Namespace) -> str | None:
+    """Why ``--focal-px`` / ``--principal-point`` cannot run as given, or None."""
+    given = [flag for flag, key in (("--focal-px", "focal_px"), ("--principal-point", "principal_point"))
+             if getattr(args, key, None) is not None]
+    if given and args.model not in (None, "classical"):
+        return (f"{' and '.join(given)} are for the classical calibrator (no --model): the networks were trained "
+                "with the principal point at the image centre and estimate the focal themselves")
+    focal = getattr(args, "focal_px", None)
+    if focal is not None and not (math.isfinite(focal) and focal > 0):
+        return f"--focal-px must be a finite number of pixels > 0, got {focal:g}"
+    return None
 
 
 def check_ensemble(args: argparse.Namespace) -> str | None:

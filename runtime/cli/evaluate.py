@@ -6,8 +6,8 @@ import statistics
 import sys
 from pathlib import Path
 
-from runtime.cli.common import (Progress, add_lines_flags, add_progress_flag, add_session_flags, check_ensemble,
-                                classical_options, error_exit)
+from runtime.cli.common import (Progress, add_camera_flags, add_lines_flags, add_progress_flag, add_session_flags,
+                                check_camera, check_ensemble, classical_options, error_exit)
 from runtime.errors import SofiEdgeError
 
 
@@ -98,7 +98,7 @@ def _run_one(args: argparse.Namespace, out: Path, summary_out: dict | None = Non
     from runtime.evaluation.datasets import read_dataset
     from runtime.evaluation.evaluate import DEFAULT_PROTOCOL, evaluate, load_predictor, summarize, write_outputs
 
-    if (why := check_ensemble(args)) is not None:
+    if (why := check_ensemble(args) or check_camera(args)) is not None:
         return error_exit(PROG, why)
     protocol = args.protocol or DEFAULT_PROTOCOL[args.dataset]
     try:
@@ -122,7 +122,8 @@ def _run_one(args: argparse.Namespace, out: Path, summary_out: dict | None = Non
     lines = "official line files" if args.official_lines else f"LSD ({predictor.lines_backend})"
     meta = {"dataset": args.dataset, "root": str(args.root), "split": str(split), "model": args.model,
             "layer": args.layer, "protocol": protocol if args.model != "classical" else "none",
-            "lines": lines, "selection": args.selection, "seed": args.seed, "ensemble": args.ensemble}
+            "lines": lines, "selection": args.selection, "seed": args.seed, "ensemble": args.ensemble,
+            "focal_px": args.focal_px, "principal_point": args.principal_point}
     summary = summarize(run_, **meta)
     try:
         paths = write_outputs(run_, summary, out)
@@ -163,6 +164,7 @@ def register(subparsers) -> None:
                    help="network input: default resize for gsv/holicity (official), crop for hlw (official) "
                         "and synthetic")
     add_lines_flags(p)
+    add_camera_flags(p)
     p.add_argument("--seeds", type=parse_seeds, metavar="A-B|A,B,C",
                    help="evaluate once per seed (instead of --seed), each into OUT/seed-S, and report the mean ± sd "
                         "of the AUCs over them in OUT/seeds.json: the classical calibrator's RANSAC and the "

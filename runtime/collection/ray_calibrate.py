@@ -55,7 +55,8 @@ SHIP_MAX_BYTES = 1 << 30          # "auto" ships models up to 1 GiB through the 
 MAX_BLOCKS = 10_000               # input blocks of the path list (a block is about one batch)
 TASK_RETRIES = 2                  # Ray reruns of a batch whose actor died (then our own restart)
 log = logging.getLogger("sofi_edge.collection")
-RESULT_OPTIONS = ("protocol", "selection", "seed", "lines", "on_unreliable", "params", "ensemble")
+RESULT_OPTIONS = ("protocol", "selection", "seed", "lines", "on_unreliable", "params", "ensemble", "focal_px",
+                  "principal_point")
 
 
 def require_ray():
@@ -152,7 +153,8 @@ class _Model:
 
     def identity(self, options: dict[str, Any], include_lines: bool) -> dict[str, Any]:
         """What decides the rows' values (checked when a run resumes into the same folder)."""
-        chosen = {k: (repr(v) if k == "params" else v) for k, v in sorted(options.items()) if k in RESULT_OPTIONS}
+        chosen = {k: (repr(v) if k == "params" else list(v) if isinstance(v, tuple) else v)   # as JSON reads it back
+                  for k, v in sorted(options.items()) if k in RESULT_OPTIONS}
         return {"version": 1, "calibrator": "classical" if self.name is None else "model",
                 "model_sha256": self.digest, "options": chosen, "include_lines": bool(include_lines)}
 

@@ -14,7 +14,8 @@ Conventions (all angles in degrees):
   is rolled counter-clockwise as seen from behind it. It is the **negative** of the
   Google Street View CSV column 4 (roll), as the official decomposition is.
 * ``vfov``/``hfov``: FoV across the full image height/width for ``focal_px``.
-* ``K = [[f, 0, W/2], [0, f, H/2], [0, 0, 1]]``; ``zenith_vp = K·up``, scaled so its
+* ``K = [[f, 0, W/2], [0, f, H/2], [0, 0, 1]]`` (the classical calibrator given a known
+  ``principal_point`` puts it there instead, and the horizon and VPs refer to it); ``zenith_vp = K·up``, scaled so its
   third coordinate is 1 (pixels) unless the vanishing point is at infinity (then 0).
 * ``horizon``: the line ``a·x + b·y + c = 0`` in pixels with ``a² + b² = 1`` and
   ``b ≥ 0``; ``horizon_points``: its intersections with the left (x = 0) and right
@@ -86,7 +87,7 @@ class Calibration:
 
     def draw(self, image: np.ndarray | str | Path) -> np.ndarray:
         """A BGR copy of ``image`` with the segments (grey other, green vertical, orange horizontal),
-        the horizon (red), the zenith direction from the centre (yellow) and the angles."""
+        the horizon (red), the zenith direction from the principal point (yellow) and the angles."""
         from runtime.pipeline.image import load_bgr
 
         out = load_bgr(image).copy()
@@ -102,7 +103,7 @@ class Calibration:
             cv2.line(out, a, b, (0, 0, 255), 2 * thick + 1, cv2.LINE_AA)
         direction = np.asarray(self.up[:2], float)
         if np.linalg.norm(direction) > 1e-9:
-            centre = np.array([w / 2, h / 2])
+            centre = np.asarray(self.K, float)[:2, 2]          # the principal point (the image centre unless given)
             tip = centre + direction / np.linalg.norm(direction) * 0.25 * min(w, h)
             cv2.arrowedLine(out, tuple(int(v) for v in np.round(centre)), tuple(int(v) for v in np.round(tip)),
                             (0, 220, 255), 2 * thick, cv2.LINE_AA, tipLength=0.15)

@@ -307,6 +307,19 @@ def test_resuming_with_another_calibrator_is_refused(ray_session, collection, cl
         calibrate_dataset([collection], model, out=classical_table[0].out, progress=False)
 
 
+def test_resuming_with_another_camera_is_refused_and_the_same_one_is_recognised(ray_session, collection,
+                                                                                classical_table):
+    from runtime.collection.ray_calibrate import _Model
+
+    with pytest.raises(CollectionError, match=r"differs in options"):
+        calibrate_dataset([collection], out=classical_table[0].out, options={"principal_point": (300.0, 200.0)},
+                          progress=False)
+    # The identity holds the camera as the folder's JSON reads it back, so the same camera resumes.
+    identity = _Model(ray, None, {}, False).identity({"focal_px": 500.0, "principal_point": (300.0, 200.0)}, False)
+    assert json.loads(json.dumps(identity)) == identity
+    assert identity["options"] == {"focal_px": 500.0, "principal_point": [300.0, 200.0]}
+
+
 def test_the_lazy_dataset_of_rows(ray_session, collection, reference):
     from runtime.collection.ray_calibrate import calibration_dataset
 

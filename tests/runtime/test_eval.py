@@ -311,6 +311,21 @@ def test_cli_classical_seed_and_ensemble(fixed_camera_set, tmp_path, capsys):
     assert "--ensemble must be from 1 to 32, got 0" in capsys.readouterr().err
 
 
+def test_cli_classical_with_the_known_camera(fixed_camera_set, tmp_path):
+    """--focal-px and --principal-point reach the classical calibrator: with the renders' focal the FoV error
+    is 0 on every image, and both are recorded in the summary."""
+    focal = (SIZE / 2) / math.tan(math.radians(HFOV) / 2)
+    out = tmp_path / "known"
+    code = cli.main(["eval", "--dataset", "synthetic", "--root", str(fixed_camera_set), "--model", "classical",
+                     "--official-lines", "--focal-px", f"{focal!r}", "--principal-point", f"{SIZE / 2},{SIZE / 2}",
+                     "--out", str(out), "--no-progress"])
+    summary = json.loads((out / "summary.json").read_text())
+    assert code == (1 if summary["failed"] else 0) and summary["images"] >= 1
+    assert summary["focal_px"] == focal and summary["principal_point"] == [SIZE / 2, SIZE / 2]
+    rows = list(csv.DictReader((out / "per_image.csv").open()))
+    assert [float(r["fovy-err"]) for r in rows] == pytest.approx([0.0] * len(rows), abs=1e-9)
+
+
 def test_cli_seeds_reports_the_spread_of_the_separate_runs(fixed_camera_set, tmp_path, capsys):
     """--seeds A-B runs one evaluation per seed into OUT/seed-S — each the same as --seed S alone — and
     writes the mean ± sd of the AUCs over them to OUT/seeds.json."""

@@ -1,0 +1,153 @@
+"""The classical calibrator with a known camera: ``focal_px`` and ``principal_point`` (and their CLI flags)."""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from runtime.classical.calibrator import ClassicalCalibrator
+from runtime.cli.main import main
+from runtime.errors import InvalidOptionError
+from runtime.evaluation import metrics
+
+from tests.support.runtime_models import csv_up
+from tests.support.manhattan import BLANK, manhattan_frame, project_segments, random_segments
+
+W, H = 640, 480
+
+
+def truth_y(up: np.ndarray, focal: float, pp: tuple[float, float]) -> np.ndarray:
+    """y (centred px, y down) of the true horizon at x = 0 and x = W for a camera with principal point ``pp``."""
+    K = np.array([[focal, 0.0, pp[0]], [0.0, focal, pp[1]], [0.0, 0.0, 1.0]])
+    line = np.linalg.inv(K).T @ up
+    return -(line[0] * np.array([0.0, W]) + line[2]) / line[1] - H / 2
+
+
+def error_px(cal, up: np.ndarray, focal: float, pp: tuple[float, float]) -> float:
+    return H * metrics.horizon_error(metrics.horizon_y_pixels(cal.horizon, W, H), truth_y(up, focal, pp), H)
+
+
+@pytest.mark.parametrize("pitch, roll_csv, yaw, pp", [(12.0, -4.0, 30.0, (336.0, 252.0)),
+                                                      (-9.0, 3.0, 55.0, (305.0, 226.0))])
+def test_a_known_principal_point_gives_the_exact_camera_of_an_off_centre_sensor(pitch, roll_csv, yaw, pp):
+    # A tilted camera whose principal point is 16 px and 12 px off the image centre (a cropped photo).
+    # Assumed at the centre, the zenith's direction from it is wrong, and so are the roll and the horizon;
+    # given, the fit runs with it at the centre and the image-space outputs are moved back onto it.
+    focal = (H / 2) / math.tan(math.radians(50.0) / 2)
+    up = csv_up(pitch, roll_csv)
+    segs = project_segments(manhattan_frame(pitch, roll_csv, yaw), focal, W, H, per_direction=40, seed=2,
+                            principal_point=pp)
+    blind = ClassicalCalibrator().calibrate(BLANK, segs)
+    known = ClassicalCalibrator(principal_point=pp).calibrate(BLANK, segs)
+    assert blind.reliable and known.reliable
+    assert error_px(blind, up, focal, pp) > 1.5 and metrics.up_vector_errors(blind.up, up)[0] > 0.5
+    assert error_px(known, up, focal, pp) < 0.25
+    assert metrics.up_vector_errors(known.up, up)[0] < 0.02
+    assert known.focal_px == pytest.approx(focal, rel=2e-3)
+    assert known.focal_source == "vanishing points"
+    # Every image-space output refers to the given principal point, consistently.
+    np.testing.assert_allclose(known.K, [[known.focal_px, 0, pp[0]], [0, known.focal_px, pp[1]], [0, 0, 1]])
+    zvp = known.K @ known.up
+    np.testing.assert_allclose(known.zenith_vp, zvp / zvp[2], rtol=1e-9)
+    a, b, c = known.horizon
+    assert a * a + b * b == pytest.approx(1.0) and b >= 0
+    np.testing.assert_allclose(np.c_[known.horizon_points, [1, 1]] @ known.horizon, 0, atol=1e-9)
+    assert known.horizon_points[0, 0] == 0 and known.horizon_points[1, 0] == W
+    # The horizon is the zenith's polar line through K: l ∝ K⁻ᵀ·up.
+    line = np.linalg.inv(known.K).T @ known.up
+    np.testing.assert_allclose(known.horizon, line / np.hypot(line[0], line[1]) * np.sign(line[1]), atol=1e-9)
+    for vp in known.vanishing_points[1:]:                          # the horizontal VPs lie on the horizon
+        if vp[2] == 1:
+            assert abs(vp @ known.horizon) < 0.5
+    np.testing.assert_array_equal(known.segments, segs.astype(np.float32))   # the image's own segments
+
+
+def test_a_known_focal_is_the_focal_and_fixes_the_horizon_where_the_vanishing_points_do_not():
+    # Three horizontal directions 55–65° apart: a Manhattan frame fits them only with a focal far off. Given
+    # the focal, the FoV is exact and the horizon and the up direction follow.
+    pitch, roll_csv = 10.0, -5.0
+    focal = (H / 2) / math.tan(math.radians(50.0) / 2)
+    base = manhattan_frame(pitch, roll_csv, 0.0)
+    rows = [base[0]] + [math.cos(math.radians(a)) * base[1] + math.sin(math.radians(a)) * base[2]
+                        for a in (10.0, 65.0, 130.0)]
+    segs = project_segments(np.stack(rows), focal, W, H, per_direction=30)
+    cal = ClassicalCalibrator(focal_px=focal).calibrate(BLANK, segs)
+    assert cal.reliable and cal.focal_source == "given"
+    assert cal.focal_px == pytest.approx(focal, rel=1e-12) and cal.K[0, 0] == cal.focal_px
+    assert cal.vfov == pytest.approx(math.degrees(2 * math.atan(H / 2 / focal)), abs=1e-9)
+    up = csv_up(pitch, roll_csv)
+    assert error_px(cal, up, focal, (W / 2, H / 2)) < 0.25
+    assert metrics.up_vector_errors(cal.up, up)[0] < 0.02
+    assert cal.to_dict()["quality"]["focal_source"] == "given"
+
+
+def test_without_structure_the_flagged_prior_camera_keeps_the_given_camera():
+    cal = ClassicalCalibrator(focal_px=700.0, principal_point=(300.0, 250.0)).calibrate(BLANK, random_segments(80))
+    assert not cal.reliable and cal.confidence == 0
+    assert cal.focal_px == pytest.approx(700.0, rel=1e-12)
+    np.testing.assert_allclose(cal.K, [[700, 0, 300], [0, 700, 250], [0, 0, 1]])
+    assert cal.pitch == 0 and cal.roll == 0
+    np.testing.assert_allclose(cal.horizon_points[:, 1], [250.0, 250.0])   # level: through the principal point
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"focal_px": 0.0}, "focal_px must be a finite number of pixels > 0"),
+    ({"focal_px": float("nan")}, "focal_px must be a finite number of pixels > 0"),
+    ({"focal_px": True}, "focal_px must be a finite number of pixels > 0"),
+    ({"focal_px": "800"}, "focal_px must be a finite number of pixels > 0"),
+    ({"principal_point": (1.0, 2.0, 3.0)}, "principal_point must be two numbers"),
+    ({"principal_point": 5.0}, "principal_point must be two numbers"),
+    ({"principal_point": (1.0, float("inf"))}, "principal_point must be two finite numbers"),
+    ({"principal_point": ("320", 240)}, "principal_point must be two finite numbers"),
+])
+def test_a_malformed_camera_is_refused_with_its_cause(kwargs, message):
+    with pytest.raises(InvalidOptionError, match=message):
+        ClassicalCalibrator(**kwargs)
+
+
+@pytest.mark.parametrize("focal", [1e-300, 2.0, 1e6, 1e300])
+def test_a_focal_that_does_not_fit_the_image_is_refused_per_image(focal):
+    # 2 px and 1e6 px on a 640x480 image: FoV 179.5° and 0.03° — no camera; 1e-300 would underflow.
+    with pytest.raises(InvalidOptionError, match=r"does not fit the 640x480 image: it must be 0.01–1000 times half"):
+        ClassicalCalibrator(focal_px=focal).calibrate(BLANK, random_segments(20))
+
+
+def test_a_principal_point_outside_the_image_is_refused_per_image():
+    cal = ClassicalCalibrator(principal_point=(700.0, 100.0))
+    with pytest.raises(InvalidOptionError, match=r"\(700, 100\) lies outside the 640x480 image"):
+        cal.calibrate(BLANK, random_segments(20))
+    # In a batch it is that image's error; the others are calibrated.
+    wide = np.zeros((480, 800, 3), np.uint8)
+    out = cal.calibrate_batch([BLANK, wide], [random_segments(20), random_segments(20, width=800)], errors="return")
+    assert isinstance(out[0], InvalidOptionError) and out[1].K[0, 2] == 700.0
+
+
+def test_the_cli_takes_the_camera_and_refuses_it_for_a_network(tmp_path, capsys):
+    import cv2
+
+    focal = (H / 2) / math.tan(math.radians(50.0) / 2)
+    segs = project_segments(manhattan_frame(8.0, 2.0, 35.0), focal, W, H, per_direction=40, seed=3,
+                            principal_point=(330.0, 250.0))
+    image = np.full((H, W, 3), 255, np.uint8)
+    for x1, y1, x2, y2 in segs:                                  # the segments, drawn for LSD to find again
+        cv2.line(image, (round(x1), round(y1)), (round(x2), round(y2)), (0, 0, 0), 2, cv2.LINE_AA)
+    path = tmp_path / "scene.png"
+    cv2.imwrite(str(path), image)
+    assert main(["calibrate", str(path), "--json", "--focal-px", f"{focal}", "--principal-point", "330,250"]) == 0
+    row = json.loads(capsys.readouterr().out)
+    row = row[0] if isinstance(row, list) else row
+    assert row["focal_px"] == pytest.approx(focal) and row["quality"]["focal_source"] == "given"
+    assert row["K"][0][2] == 330.0 and row["K"][1][2] == 250.0
+    assert abs(row["pitch"] - 8.0) < 0.5 and abs(row["roll"] + 2.0) < 0.5
+    for argv, message in [(["--principal-point", "330"], "expected CX,CY"),
+                          (["--principal-point", "a,b"], "expected CX,CY"),
+                          (["--focal-px", "-1"], "--focal-px must be a finite number of pixels > 0"),
+                          (["--model", str(tmp_path / "m.onnx"), "--focal-px", "500"],
+                           "are for the classical calibrator")]:
+        with pytest.raises(SystemExit) as exit_info:
+            code = main(["calibrate", str(path), *argv])
+            raise SystemExit(code)
+        assert exit_info.value.code == 2
+        assert message in capsys.readouterr().err
