@@ -59,7 +59,7 @@ from runtime.classical.horizon import KNOWN_PP_SIGMA, HorizonParams, fit_horizon
 from runtime.classical.vanishing import ManhattanFit, VPParams, fit_manhattan, vps_of
 
 ARCH = "classical"
-PROTOCOL = "none"                  # no network input: the whole image, principal point at its centre
+PROTOCOL = "none"                  # no network input: the whole image (principal point at its centre unless given)
 UNRELIABLE = "no reliable vanishing points"
 ON_UNRELIABLE = ("flag", "raise")
 _SEMANTICS = {"zvp": "unit_homogeneous", "hl": "unit_homogeneous", "fovy": "radians"}
@@ -78,7 +78,7 @@ class ClassicalCalibration(Calibration):
     reliable: bool = False
     confidence: float = 0.0
     status: str = ""
-    focal_source: str = "default"                  # "vanishing points" or "default"
+    focal_source: str = "default"                  # "vanishing points", "default" or "given" (focal_px=)
     vanishing_points: np.ndarray = field(default_factory=lambda: np.full((3, 3), np.nan))   # [3, 3] px, row 0 zenith
     vp_inliers: np.ndarray = field(default_factory=lambda: np.zeros(3, np.int64))          # [3] segments per VP
     vp_log10_nfa: np.ndarray = field(default_factory=lambda: np.full(3, np.inf))           # [3] see vanishing.py
@@ -140,7 +140,7 @@ def _camera(up: np.ndarray, focal_n: float, width: int, height: int) -> Calibrat
     return decode_outputs(ARCH, outputs, width, height, protocol="crop", semantics=_SEMANTICS)
 
 
-def _prior_up(fit: ManhattanFit | None) -> np.ndarray:
+def _prior_up(fit: ManhattanFit | None, focal_n: float | None = None) -> np.ndarray:
     """The flagged result's up ``[3]``: level ``(0, −1, 0)``, or with one significant horizontal VP (and
     no zenith VP) the up orthogonal to it nearest to level, when that is within ``_PRIOR_TILT_MAX_DEG``
     of level — e.g. the road's VP of a camera looking down a street fixes the pitch, not the roll."""
@@ -148,6 +148,9 @@ def _prior_up(fit: ManhattanFit | None) -> np.ndarray:
     if fit is None or fit.significant[0] or fit.significant[1:].sum() != 1:
         return level
     d = fit.directions[1 + int(np.argmax(fit.significant[1:]))]
+    if focal_n is not None:                           # a given focal: the direction of the same image point under it
+        d = np.array([fit.focal_n * d[0], fit.focal_n * d[1], focal_n * d[2]])
+        d /= np.linalg.norm(d)
     if abs(d[1]) > math.sin(math.radians(_PRIOR_TILT_MAX_DEG)):     # the tilt from level is asin|d_y|
         return level
     up = level - (level @ d) * d
@@ -183,6 +186,7 @@ class ClassicalCalibrator:
     output (``K``, ``zenith_vp``, ``horizon``, ``horizon_points``, ``vanishing_points``) then
     refers to: a cropped or off-centre sensor otherwise tilts the horizon and biases the focal
     (docs/classical.md). Both hold for every image calibrated, which must contain the point.
+    ``raw``'s normalised numbers stay those of the fit, relative to the given point.
     """
 
     def __init__(self, lines: str = "auto", *, params: VPParams | None = None, on_unreliable: str = "flag",
@@ -270,7 +274,7 @@ class ClassicalCalibrator:
             up, focal_n = hz.up, hz.focal_n
             status = "ok" if hz.focal_observed else "ok, focal from the default FoV"
         else:
-            up = _prior_up(fit)
+            up = _prior_up(fit, known)
             focal_n = known if known is not None else focal_from_fov(math.radians(self.params.prior_fov_deg), 2)
             status = f"{UNRELIABLE}: {why}"
         base = _camera(up, focal_n, w, h)
@@ -305,12 +309,23 @@ class ClassicalCalibrator:
         return cls, score.astype(np.float32)
 
 
+def _finite_float(value) -> float | None:
+    """``value`` (a real number, not a bool) as a finite float, or None (also for ints beyond float's range)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        return None
+    try:
+        v = float(value)
+    except OverflowError:
+        return None
+    return v if math.isfinite(v) else None
+
+
 def _positive_number(value, name: str) -> float:
     """``value`` as a finite float > 0, or InvalidOptionError naming ``name``."""
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
-            or not math.isfinite(value) or value <= 0:
+    v = _finite_float(value)
+    if v is None or v <= 0:
         raise InvalidOptionError(f"{name} must be a finite number of pixels > 0, got {value!r}.")
-    return float(value)
+    return v
 
 
 def _point(value) -> tuple[float, float]:
@@ -319,10 +334,10 @@ def _point(value) -> tuple[float, float]:
         cx, cy = value
     except (TypeError, ValueError):
         raise InvalidOptionError(f"principal_point must be two numbers (cx, cy) in pixels, got {value!r}.") from None
-    for v in (cx, cy):
-        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not math.isfinite(v):
-            raise InvalidOptionError(f"principal_point must be two finite numbers (cx, cy) in pixels, got {value!r}.")
-    return float(cx), float(cy)
+    x, y = _finite_float(cx), _finite_float(cy)
+    if x is None or y is None:
+        raise InvalidOptionError(f"principal_point must be two finite numbers (cx, cy) in pixels, got {value!r}.")
+    return x, y
 
 
 def _moved(cal: ClassicalCalibration, d: np.ndarray, segments: np.ndarray) -> ClassicalCalibration:

@@ -132,6 +132,18 @@ def _digest(path: Path) -> str:
     return h.hexdigest()
 
 
+def _as_json(key: str, value: Any) -> Any:
+    """An option's value as the results folder's JSON holds it (and reads it back): the parameters' repr, the
+    camera's numbers as floats (numpy scalars and arrays included)."""
+    if key == "params":
+        return repr(value)
+    if key == "focal_px":
+        return float(value)
+    if key == "principal_point":
+        return [float(v) for v in value]
+    return value
+
+
 class _Model:
     """The model side of a run, checked on the driver before any worker starts."""
 
@@ -153,8 +165,7 @@ class _Model:
 
     def identity(self, options: dict[str, Any], include_lines: bool) -> dict[str, Any]:
         """What decides the rows' values (checked when a run resumes into the same folder)."""
-        chosen = {k: (repr(v) if k == "params" else list(v) if isinstance(v, tuple) else v)   # as JSON reads it back
-                  for k, v in sorted(options.items()) if k in RESULT_OPTIONS}
+        chosen = {k: _as_json(k, v) for k, v in sorted(options.items()) if k in RESULT_OPTIONS}
         return {"version": 1, "calibrator": "classical" if self.name is None else "model",
                 "model_sha256": self.digest, "options": chosen, "include_lines": bool(include_lines)}
 

@@ -64,6 +64,16 @@ def test_a_known_principal_point_gives_the_exact_camera_of_an_off_centre_sensor(
     np.testing.assert_array_equal(known.segments, segs.astype(np.float32))   # the image's own segments
 
 
+def test_an_ensemble_with_a_known_principal_point_moves_its_medoid_back_too():
+    pitch, roll_csv, pp = 7.0, 2.0, (300.0, 255.0)
+    focal = (H / 2) / math.tan(math.radians(55.0) / 2)
+    segs = project_segments(manhattan_frame(pitch, roll_csv, 40.0), focal, W, H, per_direction=40, seed=6,
+                            noise_px=0.2, principal_point=pp)
+    cal = ClassicalCalibrator(principal_point=pp, ensemble=3).calibrate(BLANK, segs)
+    assert cal.reliable and tuple(cal.K[:2, 2]) == pp
+    assert error_px(cal, csv_up(pitch, roll_csv), focal, pp) < 1.0
+
+
 def test_a_known_focal_is_the_focal_and_fixes_the_horizon_where_the_vanishing_points_do_not():
     # Three horizontal directions 55–65° apart: a Manhattan frame fits them only with a focal far off. Given
     # the focal, the FoV is exact and the horizon and the up direction follow.
@@ -92,6 +102,21 @@ def test_without_structure_the_flagged_prior_camera_keeps_the_given_camera():
     np.testing.assert_allclose(cal.horizon_points[:, 1], [250.0, 250.0])   # level: through the principal point
 
 
+def test_the_prior_camera_of_a_lone_vp_passes_through_it_under_the_given_focal():
+    # A camera looking down a road (one significant horizontal VP, no zenith): the flagged prior camera is tilted
+    # to be orthogonal to that VP's direction, which must be the direction of the VP's image point under the
+    # focal the camera is given, so that its horizon passes through the VP.
+    focal = 900.0
+    d = np.array([0.15, 0.12, 1.0])                          # its VP: 0.15·f right of and 0.12·f below the centre
+    segs = project_segments(d[None] / np.linalg.norm(d), focal, W, H, per_direction=40, seed=4)
+    segs = np.concatenate([segs, random_segments(40, seed=5)])
+    cal = ClassicalCalibrator(focal_px=focal).calibrate(BLANK, segs)
+    assert not cal.reliable and cal.focal_px == pytest.approx(focal, rel=1e-12)
+    vp = np.array([W / 2 + focal * d[0], H / 2 + focal * d[1], 1.0])
+    assert abs(vp @ cal.horizon) < 0.5, vp @ cal.horizon     # px
+    assert cal.pitch == pytest.approx(math.degrees(math.atan2(d[1], math.hypot(1, d[0]))), abs=0.3)   # looks up
+
+
 @pytest.mark.parametrize("kwargs, message", [
     ({"focal_px": 0.0}, "focal_px must be a finite number of pixels > 0"),
     ({"focal_px": float("nan")}, "focal_px must be a finite number of pixels > 0"),
@@ -101,6 +126,8 @@ def test_without_structure_the_flagged_prior_camera_keeps_the_given_camera():
     ({"principal_point": 5.0}, "principal_point must be two numbers"),
     ({"principal_point": (1.0, float("inf"))}, "principal_point must be two finite numbers"),
     ({"principal_point": ("320", 240)}, "principal_point must be two finite numbers"),
+    ({"principal_point": (10**400, 240)}, "principal_point must be two finite numbers"),
+    ({"focal_px": 10**400}, "focal_px must be a finite number of pixels > 0"),
 ])
 def test_a_malformed_camera_is_refused_with_its_cause(kwargs, message):
     with pytest.raises(InvalidOptionError, match=message):

@@ -324,6 +324,13 @@ def test_cli_classical_with_the_known_camera(fixed_camera_set, tmp_path):
     assert summary["focal_px"] == focal and summary["principal_point"] == [SIZE / 2, SIZE / 2]
     rows = list(csv.DictReader((out / "per_image.csv").open()))
     assert [float(r["fovy-err"]) for r in rows] == pytest.approx([0.0] * len(rows), abs=1e-9)
+    # A principal point 20 px off the renders' true one reaches the calibrator too: every horizon moves.
+    moved = tmp_path / "moved"
+    cli.main(["eval", "--dataset", "synthetic", "--root", str(fixed_camera_set), "--model", "classical",
+              "--official-lines", "--focal-px", f"{focal!r}", "--principal-point", f"{SIZE / 2 + 20},{SIZE / 2}",
+              "--out", str(moved), "--no-progress"])
+    other = {r["filename"]: float(r["hl-err"]) for r in csv.DictReader((moved / "per_image.csv").open())}
+    assert other and all(abs(other[r["filename"]] - float(r["hl-err"])) > 1e-4 for r in rows if r["filename"] in other)
 
 
 def test_cli_seeds_reports_the_spread_of_the_separate_runs(fixed_camera_set, tmp_path, capsys):
