@@ -180,8 +180,9 @@ class ClassicalCalibrator:
     (``NoVanishingPointsError``); ``ensemble``: seeded fits per image, the medoid horizon's
     returned (1: one fit; more are steadier on real photos, at that many times the cost).
 
-    A known camera (a lens calibration, or the camera's metadata): ``focal_px`` is used as the
-    focal (the horizon then follows from the zenith, and the FoV is exact; ``focal_source`` "given"),
+    A known camera (a lens calibration): ``focal_px`` is the focal (the frame is fitted under it, the
+    horizon follows from the zenith, the FoV is exact; ``focal_source`` "given"; a focal more than ~3 %
+    off does more harm than good),
     and ``principal_point`` ``(cx, cy)`` px replaces the image centre, which every image-space
     output (``K``, ``zenith_vp``, ``horizon``, ``horizon_points``, ``vanishing_points``) then
     refers to: a cropped or off-centre sensor otherwise tilts the horizon and biases the focal
@@ -219,7 +220,7 @@ class ClassicalCalibrator:
         # A known principal point: the fit runs on the segments moved so that it lies at the image centre
         # (where the method assumes it), and the image-space results are moved back.
         fitted = segs + np.tile(shift, 2) if shift is not None else segs
-        members = [self._from_fit(fit_manhattan(fitted, w, h, replace(self.params, seed=self.params.seed + k)),
+        members = [self._from_fit(fit_manhattan(fitted, w, h, replace(self.params, seed=self.params.seed + k), known),
                                   fitted, w, h, backend, known)
                    for k in range(self.ensemble)]
         if shift is not None:

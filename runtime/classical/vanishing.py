@@ -30,6 +30,9 @@ direction ``d`` has the vanishing point ``v = (f_n·d_x, f_n·d_y, d_z)``.
    of ``n`` segments is kept when ``NFA = N_tests·P[Binomial(n, p) ≥ k] < nfa_max``,
    ``N_tests = n(n−1)/2`` (the candidate points). The focal counts as fitted only
    with two such vanishing points.
+
+A known focal (``fit_manhattan(..., focal_n=)``) makes every hypothesis three segments and that
+focal, and is held through the refinement.
 """
 from __future__ import annotations
 
@@ -152,12 +155,14 @@ def _frames_from_two(d1: np.ndarray, d2: np.ndarray) -> np.ndarray:
     return np.stack([d1, d2, np.cross(d1, d2)], axis=1)
 
 
-def hypotheses(geo: dict[str, np.ndarray], params: VPParams, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Candidate frames ``[M, 3, 3]`` (rows: directions) and focals ``[M]`` (normalised), all valid."""
+def hypotheses(geo: dict[str, np.ndarray], params: VPParams, rng: np.random.Generator,
+               focal_n: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Candidate frames ``[M, 3, 3]`` (rows: directions) and focals ``[M]`` (normalised), all valid;
+    with a known ``focal_n`` every hypothesis is three segments and that focal."""
     n = len(geo["length"])
-    m_half = params.hypotheses // 2
+    m_half = params.hypotheses // 2 if focal_n is None else 0
     prob = geo["length"] / geo["length"].sum()
-    idx = rng.choice(n, size=(2 * m_half, 4), p=prob)
+    idx = rng.choice(n, size=(2 * m_half if focal_n is None else params.hypotheses, 4), p=prob)
     lines = geo["lines"]
     f_lo, f_hi = (1 / math.tan(math.radians(x) / 2) for x in params.fov_range_deg[::-1])
 
@@ -175,7 +180,7 @@ def hypotheses(geo: dict[str, np.ndarray], params: VPParams, rng: np.random.Gene
     # Three segments and a focal from a grid around the prior: the second VP on the first's polar line.
     b = idx[m_half:]
     grid = np.array([params.prior_fov_deg * k for k in (0.7, 0.85, 1.0, 1.2, 1.45)])
-    fb = 1 / np.tan(np.radians(np.resize(grid, m_half)) / 2)
+    fb = 1 / np.tan(np.radians(np.resize(grid, len(b))) / 2) if focal_n is None else np.full(len(b), float(focal_n))
     w1 = np.cross(lines[b[:, 0]], lines[b[:, 1]])
     db1 = _unit(np.stack([w1[:, 0], w1[:, 1], fb * w1[:, 2]], axis=1))
     polar = np.stack([db1[:, 0] / fb, db1[:, 1] / fb, db1[:, 2]], axis=1)
@@ -185,7 +190,7 @@ def hypotheses(geo: dict[str, np.ndarray], params: VPParams, rng: np.random.Gene
     frames = _frames_from_two(np.concatenate([da1, db1]), np.concatenate([da2, db2]))
     focal = np.concatenate([fa, fb])
     # A segment drawn twice gives v = l × l = 0: its "frame" is not a rotation.
-    ok = np.concatenate([ok_a, np.ones(m_half, bool)]) & (np.abs(np.linalg.det(frames)) > 0.5)
+    ok = np.concatenate([ok_a, np.ones(len(b), bool)]) & (np.abs(np.linalg.det(frames)) > 0.5)
     return frames[ok], focal[ok]
 
 
@@ -337,12 +342,13 @@ def _distinct(frames: np.ndarray, order: np.ndarray, k: int, min_angle_deg: floa
 
 
 def _refine_candidate(frame: np.ndarray, f: float, geo: dict, tau2: float,
-                      params: VPParams) -> tuple[np.ndarray, float, bool]:
-    """Alternate assignment and LM from one hypothesis; returns frame, focal, whether the focal was fitted."""
+                      params: VPParams, known: bool = False) -> tuple[np.ndarray, float, bool]:
+    """Alternate assignment and LM from one hypothesis; returns frame, focal, whether the focal was fitted
+    (``known``: ``f`` is the camera's, held throughout)."""
     f_prior = 1 / math.tan(math.radians(params.prior_fov_deg) / 2)
     f_lo, f_hi = (1 / math.tan(math.radians(x) / 2) for x in params.fov_range_deg[::-1])
     log10_max = math.log10(params.nfa_max)
-    fixed: float | None = None
+    fixed: float | None = f if known else None
     for _ in range(params.rounds):
         label, _ = _assign(frame, f, geo, tau2)
         # A lone segment is no evidence of a VP, yet it can pull an ill-conditioned focal
@@ -364,8 +370,10 @@ def _refine_candidate(frame: np.ndarray, f: float, geo: dict, tau2: float,
     return frame, f, fixed is None
 
 
-def fit_manhattan(segments: np.ndarray, width: int, height: int, params: VPParams = VPParams()) -> ManhattanFit | None:
-    """The Manhattan frame and focal of ``[N, 4]`` px segments, or None with fewer than 4 segments."""
+def fit_manhattan(segments: np.ndarray, width: int, height: int, params: VPParams = VPParams(),
+                  focal_n: float | None = None) -> ManhattanFit | None:
+    """The Manhattan frame and focal of ``[N, 4]`` px segments, or None with fewer than 4 segments;
+    ``focal_n``: the camera's known focal (normalised), held (and reported as observed, σ 0)."""
     seg = np.asarray(segments, np.float64).reshape(-1, 4)
     n_all = len(seg)
     if n_all < 4:
@@ -376,13 +384,13 @@ def fit_manhattan(segments: np.ndarray, width: int, height: int, params: VPParam
     tau2 = math.sin(math.radians(params.threshold_deg)) ** 2
     rng = np.random.default_rng(params.seed)
 
-    frames, focal = hypotheses(geo, params, rng)
+    frames, focal = hypotheses(geo, params, rng, focal_n)
     if len(frames) == 0:
         return None
     scores = score_frames(frames, focal, geo, tau2)
     best = None
     for i in _distinct(frames, np.argsort(-scores, kind="stable"), params.candidates):
-        frame, f, observed = _refine_candidate(frames[i], float(focal[i]), geo, tau2, params)
+        frame, f, observed = _refine_candidate(frames[i], float(focal[i]), geo, tau2, params, focal_n is not None)
         score = float(score_frames(frame[None], np.array([f]), geo, tau2)[0])
         if best is None or score > best[0]:
             best = (score, frame, f, observed)
@@ -397,9 +405,12 @@ def fit_manhattan(segments: np.ndarray, width: int, height: int, params: VPParam
     sin_res[order] = np.sqrt(np.minimum(sin2_used, 1.0))
     counts, nfa = _significance(label_used, len(order), params)
     significant = nfa < math.log10(params.nfa_max)
-    up_sigma, f_sigma = _uncertainty(frame, f, label_used, significant, geo, None if observed else f,
+    known = focal_n is not None
+    up_sigma, f_sigma = _uncertainty(frame, f, label_used, significant, geo, f if known or not observed else None,
                                      _noise_floor(params))
-    if not observed:
+    if known:
+        observed, f_sigma = True, 0.0
+    elif not observed:
         # A held focal moves a finite zenith VP's up direction: θ (to the optical axis) changes by
         # −sin θ·cos θ per unit of log f.
         up_z = abs(float(frame[0, 2]))

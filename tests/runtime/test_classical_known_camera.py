@@ -178,3 +178,21 @@ def test_the_cli_takes_the_camera_and_refuses_it_for_a_network(tmp_path, capsys)
             raise SystemExit(code)
         assert exit_info.value.code == 2
         assert message in capsys.readouterr().err
+
+
+def test_the_manhattan_frame_is_fitted_under_a_known_focal():
+    # A level camera looking straight down a street: one finite VP at the centre, the other two directions'
+    # lines parallel in the image. Nothing there fixes the focal (the blind fit holds its prior); given it,
+    # the frame is fitted under it, hypotheses included, and reported as observed.
+    from runtime.classical.vanishing import fit_manhattan
+
+    focal = 700.0
+    frame = manhattan_frame(0.0, 0.0, 0.0)
+    segs = project_segments(frame, focal, W, H, per_direction=40, seed=7)
+    blind = fit_manhattan(segs, W, H)
+    assert not blind.focal_observed
+    f_n = focal / (min(W, H) / 2)
+    fit = fit_manhattan(segs, W, H, focal_n=f_n)
+    assert fit.focal_observed and fit.focal_n == f_n and fit.focal_sigma == 0.0
+    for row in frame:                                          # each true direction is one of the fitted ones
+        assert np.degrees(np.arccos(np.abs(fit.directions @ row).max())) < 0.05
