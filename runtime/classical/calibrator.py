@@ -202,10 +202,18 @@ class ClassicalCalibrator:
         self.ensemble = ensemble
         self.lines_backend = resolve_backend(lines)
         self.params = params or VPParams()
-        self.horizon_params = horizon or HorizonParams()
+        self._horizon_given = horizon or HorizonParams()
+        self.horizon_params = self._horizon_given
         if self.principal_point is not None:          # the Manhattan vote's distance is then from the true point
             self.horizon_params = replace(self.horizon_params, pp_sigma=min(self.horizon_params.pp_sigma, KNOWN_PP_SIGMA))
         self.on_unreliable = on_unreliable
+
+    def with_camera(self, focal_px: float | None = None,
+                    principal_point: tuple[float, float] | None = None) -> ClassicalCalibrator:
+        """This calibrator with another known camera (None: not known), e.g. each image's own in an evaluation."""
+        return ClassicalCalibrator(self.lines_backend, params=self.params, on_unreliable=self.on_unreliable,
+                                   horizon=self._horizon_given, ensemble=self.ensemble, focal_px=focal_px,
+                                   principal_point=principal_point)
 
     def calibrate(self, image: np.ndarray | str | Path, segments: np.ndarray | None = None) -> ClassicalCalibration:
         """Calibrate one image (uint8 BGR array or path); ``segments`` ``[N, 4]`` px skip the detector."""

@@ -93,12 +93,25 @@ def run(args: argparse.Namespace) -> int:
     return max(codes)
 
 
+def _check_dataset_camera(args: argparse.Namespace) -> str | None:
+    """Why ``--camera dataset`` cannot run as given, or None."""
+    if args.camera is None:
+        return None
+    if args.model != "classical":
+        return "--camera dataset is for the classical calibrator (--model classical); a network estimates its camera"
+    if args.focal_px is not None or args.principal_point is not None:
+        return "--camera dataset gives each image its own camera; leave out --focal-px and --principal-point"
+    if args.dataset in ("ecd", "hlw"):
+        return f"--camera dataset needs a dataset that annotates the camera; {args.dataset} gives only the horizon"
+    return None
+
+
 def _run_one(args: argparse.Namespace, out: Path, summary_out: dict | None = None) -> int:
     """One evaluation with ``args`` (``args.seed``) into ``out``; its summary also into ``summary_out``."""
     from runtime.evaluation.datasets import read_dataset
     from runtime.evaluation.evaluate import DEFAULT_PROTOCOL, evaluate, load_predictor, summarize, write_outputs
 
-    if (why := check_ensemble(args) or check_camera(args)) is not None:
+    if (why := check_ensemble(args) or check_camera(args) or _check_dataset_camera(args)) is not None:
         return error_exit(PROG, why)
     protocol = args.protocol or DEFAULT_PROTOCOL[args.dataset]
     try:
@@ -117,13 +130,13 @@ def _run_one(args: argparse.Namespace, out: Path, summary_out: dict | None = Non
         return error_exit(PROG, exc)
     show = args.progress if args.progress is not None else sys.stderr.isatty()
     progress = Progress(len(items), show)
-    run_ = evaluate(items, predictor, official_lines=args.official_lines, progress=progress.step)
+    run_ = evaluate(items, predictor, official_lines=args.official_lines, progress=progress.step, camera=args.camera)
     progress.clear()
     lines = "official line files" if args.official_lines else f"LSD ({predictor.lines_backend})"
     meta = {"dataset": args.dataset, "root": str(args.root), "split": str(split), "model": args.model,
             "layer": args.layer, "protocol": protocol if args.model != "classical" else "none",
             "lines": lines, "selection": args.selection, "seed": args.seed, "ensemble": args.ensemble,
-            "focal_px": args.focal_px, "principal_point": args.principal_point}
+            "focal_px": args.focal_px, "principal_point": args.principal_point, "camera": args.camera}
     summary = summarize(run_, **meta)
     try:
         paths = write_outputs(run_, summary, out)
@@ -165,6 +178,9 @@ def register(subparsers) -> None:
                         "and synthetic")
     add_lines_flags(p)
     add_camera_flags(p)
+    p.add_argument("--camera", choices=("dataset",), default=None,
+                   help="classical calibrator only: give each image the camera its annotation holds (focal; "
+                        "principal point for YUD) — the calibrated-camera protocol, beside the blind one")
     p.add_argument("--seeds", type=parse_seeds, metavar="A-B|A,B,C",
                    help="evaluate once per seed (instead of --seed), each into OUT/seed-S, and report the mean ± sd "
                         "of the AUCs over them in OUT/seeds.json: the classical calibrator's RANSAC and the "

@@ -120,17 +120,36 @@ class EvalRun:
     seconds: float = 0.0
 
 
+def dataset_camera(item: Item, width: int, height: int) -> dict[str, float | tuple[float, float] | None]:
+    """The camera ``item``'s annotation gives, as ``ClassicalCalibrator.with_camera`` keywords: the focal
+    (GSV, synthetic, YUD; Holicity's from its vertical FoV) and the principal point (YUD; else the centre)."""
+    gt = item.gt
+    if not gt.has_camera:
+        raise EvaluationError(f"{item.name}: the annotation has no camera (only a horizon), so --camera dataset "
+                              "cannot give it one; evaluate it blind.")
+    focal = gt.focal_px if gt.focal_px is not None else (height / 2) / math.tan(math.radians(gt.fov) / 2)
+    return {"focal_px": float(focal), "principal_point": gt.principal_point}
+
+
 def evaluate(items: list[Item], predictor, *, official_lines: bool = False,
-             progress: Callable[[str], None] | None = None) -> EvalRun:
-    """Run ``predictor`` on every item; an image that fails (unreadable, no segments…) is recorded, not fatal."""
+             progress: Callable[[str], None] | None = None, camera: str | None = None) -> EvalRun:
+    """Run ``predictor`` on every item; an image that fails (unreadable, no segments…) is recorded, not fatal.
+
+    ``camera="dataset"``: each image is calibrated with the camera its annotation gives (``dataset_camera``;
+    a predictor with ``with_camera``, the classical calibrator) — the calibrated-camera protocol."""
+    if camera not in (None, "dataset"):
+        raise EvaluationError(f"unknown camera {camera!r}; choose 'dataset' or None.")
+    if camera and not hasattr(predictor, "with_camera"):
+        raise EvaluationError("--camera dataset is for the classical calibrator; a network estimates its camera.")
     run = EvalRun()
     start = time.perf_counter()
     for item in items:
         try:
             image = load_bgr(item.image)
             segments = read_segments(item.lines) if official_lines else None
+            use = predictor.with_camera(**dataset_camera(item, image.shape[1], image.shape[0])) if camera else predictor
             t0 = time.perf_counter()
-            cal = predictor.calibrate(image, segments)
+            cal = use.calibrate(image, segments)
             seconds = time.perf_counter() - t0
             h, w = image.shape[:2]
             row = {"filename": str(Path(item.name).with_suffix("")), **image_errors(cal, item, w, h),

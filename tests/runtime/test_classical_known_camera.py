@@ -196,3 +196,19 @@ def test_the_manhattan_frame_is_fitted_under_a_known_focal():
     assert fit.focal_observed and fit.focal_n == f_n and fit.focal_sigma == 0.0
     for row in frame:                                          # each true direction is one of the fitted ones
         assert np.degrees(np.arccos(np.abs(fit.directions @ row).max())) < 0.05
+
+
+def test_with_camera_keeps_every_other_option():
+    from runtime.classical.horizon import KNOWN_PP_SIGMA, HorizonParams
+    from runtime.classical.vanishing import VPParams
+
+    base = ClassicalCalibrator("opencv", params=VPParams(seed=3), horizon=HorizonParams(pp_sigma=0.05), ensemble=2,
+                               on_unreliable="raise", principal_point=(1.0, 2.0))
+    other = base.with_camera(focal_px=600.0)
+    assert (other.lines_backend, other.params.seed, other.ensemble, other.on_unreliable) == ("opencv", 3, 2, "raise")
+    assert other.focal_px == 600.0 and other.principal_point is None
+    assert other.horizon_params.pp_sigma == 0.05                      # the given σ, not the known point's
+    assert base.horizon_params.pp_sigma == KNOWN_PP_SIGMA
+    assert base.with_camera(principal_point=(5.0, 6.0)).horizon_params.pp_sigma == KNOWN_PP_SIGMA
+    with pytest.raises(InvalidOptionError, match="focal_px must be"):
+        base.with_camera(focal_px=-1.0)

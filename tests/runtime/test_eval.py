@@ -23,6 +23,7 @@ from runtime.cli.evaluate import parse_seeds
 
 from runtime.evaluation import synth
 from runtime import constants as C
+from runtime.errors import EvaluationError
 from runtime.evaluation.datasets import read_dataset
 from runtime.evaluation.evaluate import CSV_COLUMNS, evaluate, summarize, write_outputs
 from runtime.pipeline.metadata import OUTPUT_SEMANTICS, ModelSpec
@@ -331,6 +332,34 @@ def test_cli_classical_with_the_known_camera(fixed_camera_set, tmp_path):
               "--out", str(moved), "--no-progress"])
     other = {r["filename"]: float(r["hl-err"]) for r in csv.DictReader((moved / "per_image.csv").open())}
     assert other and all(abs(other[r["filename"]] - float(r["hl-err"])) > 1e-4 for r in rows if r["filename"] in other)
+
+
+def test_cli_classical_with_each_images_own_camera(fixed_camera_set, tmp_path, capsys):
+    """--camera dataset gives each image the focal of its annotation: the FoV error is 0 on every image, the
+    rows are those of the API's with_camera, and the flag is refused where it cannot apply."""
+    from runtime.classical.calibrator import ClassicalCalibrator
+    from runtime.evaluation.evaluate import dataset_camera
+
+    out = tmp_path / "own"
+    code = cli.main(["eval", "--dataset", "synthetic", "--root", str(fixed_camera_set), "--model", "classical",
+                     "--official-lines", "--camera", "dataset", "--out", str(out), "--no-progress"])
+    summary = json.loads((out / "summary.json").read_text())
+    assert code == (1 if summary["failed"] else 0) and summary["camera"] == "dataset" and summary["images"] >= 1
+    rows = list(csv.DictReader((out / "per_image.csv").open()))
+    assert [float(r["fovy-err"]) for r in rows] == pytest.approx([0.0] * len(rows), abs=1e-9)
+    items, _ = read_dataset("synthetic", fixed_camera_set)
+    camera = dataset_camera(items[0], SIZE, SIZE)
+    assert camera == {"focal_px": items[0].gt.focal_px, "principal_point": None}
+    direct = evaluate(items, ClassicalCalibrator(), official_lines=True, camera="dataset")
+    assert [float(r["hl-err"]) for r in rows] == pytest.approx([r["hl-err"] for r in direct.rows], rel=1e-9)
+    for argv, message in [(["--model", "m.onnx"], "--camera dataset is for the classical calibrator"),
+                          (["--model", "classical", "--focal-px", "500"], "leave out --focal-px"),
+                          (["--model", "classical", "--dataset", "ecd"], "ecd gives only the horizon")]:
+        base = ["eval", "--dataset", "synthetic", "--root", str(fixed_camera_set), "--camera", "dataset"]
+        assert cli.main(base + argv) == 2
+        assert message in capsys.readouterr().err
+    with pytest.raises(EvaluationError, match="unknown camera"):
+        evaluate(items, ClassicalCalibrator(), camera="exif")
 
 
 def test_cli_seeds_reports_the_spread_of_the_separate_runs(fixed_camera_set, tmp_path, capsys):
