@@ -362,6 +362,18 @@ def test_cli_classical_with_each_images_own_camera(fixed_camera_set, tmp_path, c
         evaluate(items, ClassicalCalibrator(), camera="exif")
 
 
+def test_dataset_camera_of_each_annotation_kind(tmp_path):
+    from runtime.evaluation.datasets import GroundTruth, Item
+    from runtime.evaluation.evaluate import dataset_camera
+
+    holicity = Item("a", tmp_path / "a.jpg", None, GroundTruth(pitch=1.0, roll=0.0, fov=60.0))
+    assert dataset_camera(holicity, 640, 480) == {"focal_px": pytest.approx(240 / math.tan(math.radians(30))),
+                                                  "principal_point": None}
+    hlw = Item("b", tmp_path / "b.jpg", None, GroundTruth(horizon_hlw=(-1.0, 0.0, 1.0, 0.0)))
+    with pytest.raises(EvaluationError, match="no camera"):
+        dataset_camera(hlw, 640, 480)
+
+
 def test_cli_seeds_reports_the_spread_of_the_separate_runs(fixed_camera_set, tmp_path, capsys):
     """--seeds A-B runs one evaluation per seed into OUT/seed-S — each the same as --seed S alone — and
     writes the mean ± sd of the AUCs over them to OUT/seeds.json."""

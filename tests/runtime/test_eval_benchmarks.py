@@ -223,6 +223,21 @@ def test_yud_without_lists_takes_the_folders_in_order_and_the_cli_writes_the_out
     assert plot.shape == (480, 1280, 3)                   # horizon panel and the camera-error panel
 
 
+def test_yud_with_camera_dataset_gives_each_image_the_calibrated_camera(tmp_path):
+    from runtime.evaluation.evaluate import dataset_camera
+
+    _write_yud(tmp_path / "yud", [_yud_camera(4.0, 2.0, 25.0)], ["P1"], with_lists=False)
+    items, _ = read_dataset("yud", tmp_path / "yud")
+    camera = dataset_camera(items[0], 640, 480)
+    assert camera["focal_px"] == pytest.approx(YUD_FOCAL_MM / YUD_PIXEL_MM)
+    assert camera["principal_point"] == pytest.approx((YUD_PP[0] - 1, YUD_PP[1] - 1))   # made 0-based
+    out = tmp_path / "out"
+    assert cli.main(["eval", "--dataset", "yud", "--root", str(tmp_path / "yud"), "--model", "classical",
+                     "--camera", "dataset", "--out", str(out), "--no-progress"]) == 0
+    row, = csv.DictReader(open(out / "per_image.csv"))
+    assert float(row["fovy-err"]) == pytest.approx(0.0, abs=1e-9)
+
+
 def test_yud_reader_names_what_is_wrong(tmp_path):
     root = tmp_path / "yud"
     _write_yud(root, [_yud_camera(0.0, 0.0, 10.0)], ["P1"])
