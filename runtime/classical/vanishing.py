@@ -160,9 +160,10 @@ def hypotheses(geo: dict[str, np.ndarray], params: VPParams, rng: np.random.Gene
     """Candidate frames ``[M, 3, 3]`` (rows: directions) and focals ``[M]`` (normalised), all valid;
     with a known ``focal_n`` every hypothesis is three segments and that focal."""
     n = len(geo["length"])
-    m_half = params.hypotheses // 2 if focal_n is None else 0
+    m_half = params.hypotheses // 2 if focal_n is None else 0         # four-segment hypotheses
+    m_three = params.hypotheses // 2 if focal_n is None else params.hypotheses
     prob = geo["length"] / geo["length"].sum()
-    idx = rng.choice(n, size=(2 * m_half if focal_n is None else params.hypotheses, 4), p=prob)
+    idx = rng.choice(n, size=(m_half + m_three, 4), p=prob)
     lines = geo["lines"]
     f_lo, f_hi = (1 / math.tan(math.radians(x) / 2) for x in params.fov_range_deg[::-1])
 
@@ -180,7 +181,7 @@ def hypotheses(geo: dict[str, np.ndarray], params: VPParams, rng: np.random.Gene
     # Three segments and a focal from a grid around the prior: the second VP on the first's polar line.
     b = idx[m_half:]
     grid = np.array([params.prior_fov_deg * k for k in (0.7, 0.85, 1.0, 1.2, 1.45)])
-    fb = 1 / np.tan(np.radians(np.resize(grid, len(b))) / 2) if focal_n is None else np.full(len(b), float(focal_n))
+    fb = 1 / np.tan(np.radians(np.resize(grid, m_three)) / 2) if focal_n is None else np.full(m_three, float(focal_n))
     w1 = np.cross(lines[b[:, 0]], lines[b[:, 1]])
     db1 = _unit(np.stack([w1[:, 0], w1[:, 1], fb * w1[:, 2]], axis=1))
     polar = np.stack([db1[:, 0] / fb, db1[:, 1] / fb, db1[:, 2]], axis=1)
@@ -190,7 +191,7 @@ def hypotheses(geo: dict[str, np.ndarray], params: VPParams, rng: np.random.Gene
     frames = _frames_from_two(np.concatenate([da1, db1]), np.concatenate([da2, db2]))
     focal = np.concatenate([fa, fb])
     # A segment drawn twice gives v = l × l = 0: its "frame" is not a rotation.
-    ok = np.concatenate([ok_a, np.ones(len(b), bool)]) & (np.abs(np.linalg.det(frames)) > 0.5)
+    ok = np.concatenate([ok_a, np.ones(m_three, bool)]) & (np.abs(np.linalg.det(frames)) > 0.5)
     return frames[ok], focal[ok]
 
 
@@ -405,10 +406,10 @@ def fit_manhattan(segments: np.ndarray, width: int, height: int, params: VPParam
     sin_res[order] = np.sqrt(np.minimum(sin2_used, 1.0))
     counts, nfa = _significance(label_used, len(order), params)
     significant = nfa < math.log10(params.nfa_max)
-    known = focal_n is not None
-    up_sigma, f_sigma = _uncertainty(frame, f, label_used, significant, geo, f if known or not observed else None,
+    # (A known focal was held, so observed is False here and the uncertainty holds it too.)
+    up_sigma, f_sigma = _uncertainty(frame, f, label_used, significant, geo, None if observed else f,
                                      _noise_floor(params))
-    if known:
+    if focal_n is not None:
         observed, f_sigma = True, 0.0
     elif not observed:
         # A held focal moves a finite zenith VP's up direction: θ (to the optical axis) changes by
