@@ -18,7 +18,8 @@ finite zenith and the horizon of the horizontal VPs (f² = −d_z·h)
 (``focal_source="vanishing points"``), else it is the prior FoV
 (``focal_source="default"``, e.g. a level camera whose vertical VP is at infinity
 and a single horizontal VP) — unless the caller gives it (``focal_px=``, ``focal_source="given"``; with
-``focal_sigma=`` it is a prior instead, combined with the vanishing points', ``focal_source="prior"``;
+``focal_sigma=`` it is a prior instead, combined with the vanishing points', ``focal_source="prior"``; without
+``focal_px``, a photo file's EXIF focal is such a prior, ``focal_source="exif"``;
 ``principal_point=`` likewise replaces the image centre). Without a reliable up direction the result is the
 *prior camera* — level (pitch = roll = 0; tilted, by at most 30°, just enough to
 be orthogonal to a lone significant horizontal VP, which fixes the pitch of a
@@ -54,6 +55,7 @@ from runtime.geometry import focal_from_fov, fov_from_focal, intrinsics, pixel_p
 from runtime.pipeline.calibration import Calibration, per_image
 from runtime.pipeline.decode import decode_outputs, horizon_border_points
 from runtime.errors import InvalidOptionError, NoVanishingPointsError, SofiEdgeError
+from runtime.pipeline.exif import ExifError, ExifFocal, exif_reading
 from runtime.pipeline.image import load_bgr
 from runtime.pipeline.lines import detect_segments, filter_segments, resolve_backend
 from runtime.classical.horizon import KNOWN_FOCAL_SIGMA, KNOWN_PP_SIGMA, HorizonParams, fit_horizon
@@ -72,6 +74,8 @@ MAX_ENSEMBLE = 32                  # seeded fits per image at most (each costs o
 FOCAL_SIGMA_RANGE = (KNOWN_FOCAL_SIGMA, 1.0)   # a focal prior's σ of log f: tighter is a held focal (give no
                                                  # focal_sigma), wider says nothing
 KNOWN_FOCAL_RANGE = (0.01, 1000.0)  # a given focal / half the short side: FoV 178.9° to 0.11° across it
+EXIF_FOCAL_SIGMA = 0.1             # σ of log f of a focal from EXIF (a prior: crops, digital zoom, rounding)
+NOT_READ = object()                # calibrate()'s exif= default: read a path's own, none for an array
 
 
 @dataclass
@@ -81,8 +85,9 @@ class ClassicalCalibration(Calibration):
     reliable: bool = False
     confidence: float = 0.0
     status: str = ""
-    focal_source: str = "default"                  # "vanishing points", "default", "given" (focal_px=) or
-                                                   # "prior" (focal_px= with focal_sigma=)
+    focal_source: str = "default"                  # "vanishing points", "default", "given" (focal_px=),
+                                                   # "prior" (focal_px= with focal_sigma=) or "exif"
+    exif: str = ""                                 # what the file's EXIF said of the focal ("": not read)
     vanishing_points: np.ndarray = field(default_factory=lambda: np.full((3, 3), np.nan))   # [3, 3] px, row 0 zenith
     vp_inliers: np.ndarray = field(default_factory=lambda: np.zeros(3, np.int64))          # [3] segments per VP
     vp_log10_nfa: np.ndarray = field(default_factory=lambda: np.full(3, np.inf))           # [3] see vanishing.py
@@ -96,7 +101,7 @@ class ClassicalCalibration(Calibration):
         d = super().to_dict(include_lines)
         d["quality"] = {
             "reliable": bool(self.reliable), "confidence": float(self.confidence), "status": self.status,
-            "focal_source": self.focal_source,
+            "focal_source": self.focal_source, "exif": self.exif,
             "vanishing_points": [_finite(row) for row in np.asarray(self.vanishing_points, float)],
             "vp_inliers": [int(v) for v in self.vp_inliers], "vp_log10_nfa": _finite(self.vp_log10_nfa),
             "up_sigma_deg": _finite([self.up_sigma_deg])[0],
@@ -195,11 +200,18 @@ class ClassicalCalibrator:
     refers to: a cropped or off-centre sensor otherwise tilts the horizon and biases the focal
     (docs/classical.md). Both hold for every image calibrated, which must contain the point.
     ``raw``'s normalised numbers stay those of the fit, relative to the given point.
+
+    ``exif`` (default True): with no ``focal_px``, the focal a photo file's EXIF records (its 35 mm
+    equivalent, or its focal and sensor density; ``runtime.pipeline.exif``) is a prior of σ
+    ``EXIF_FOCAL_SIGMA`` (``focal_source`` "exif"); the result's ``exif`` says what was found, used or
+    ignored and why. Read from a path given to ``calibrate``, or passed in as ``exif=`` by a caller that
+    read the file itself.
     """
 
     def __init__(self, lines: str = "auto", *, params: VPParams | None = None, on_unreliable: str = "flag",
                  horizon: HorizonParams | None = None, ensemble: int = 1, focal_px: float | None = None,
-                 principal_point: tuple[float, float] | None = None, focal_sigma: float | None = None) -> None:
+                 principal_point: tuple[float, float] | None = None, focal_sigma: float | None = None,
+                 exif: bool = True) -> None:
         if on_unreliable not in ON_UNRELIABLE:
             raise InvalidOptionError(f"unknown on_unreliable {on_unreliable!r}; choose one of {ON_UNRELIABLE}.")
         if isinstance(ensemble, bool) or not isinstance(ensemble, int) or not 1 <= ensemble <= MAX_ENSEMBLE:
@@ -207,6 +219,9 @@ class ClassicalCalibrator:
         self.focal_px = None if focal_px is None else _positive_number(focal_px, "focal_px")
         self.principal_point = None if principal_point is None else _point(principal_point)
         self.focal_sigma = None if focal_sigma is None else _focal_sigma(focal_sigma)
+        if not isinstance(exif, bool):
+            raise InvalidOptionError(f"exif must be True or False, got {exif!r}.")
+        self.exif = exif
         self.ensemble = ensemble
         self.lines_backend = resolve_backend(lines)
         self.params = params or VPParams()
@@ -222,15 +237,24 @@ class ClassicalCalibrator:
         its ``focal_sigma`` applies to that focal."""
         return ClassicalCalibrator(self.lines_backend, params=self.params, on_unreliable=self.on_unreliable,
                                    horizon=self._horizon_given, ensemble=self.ensemble, focal_px=focal_px,
-                                   principal_point=principal_point, focal_sigma=self.focal_sigma)
+                                   principal_point=principal_point, focal_sigma=self.focal_sigma, exif=self.exif)
 
-    def calibrate(self, image: np.ndarray | str | Path, segments: np.ndarray | None = None) -> ClassicalCalibration:
-        """Calibrate one image (uint8 BGR array or path); ``segments`` ``[N, 4]`` px skip the detector."""
+    def calibrate(self, image: np.ndarray | str | Path, segments: np.ndarray | None = None,
+                  exif: ExifFocal | ExifError | None | object = NOT_READ) -> ClassicalCalibration:
+        """Calibrate one image (uint8 BGR array or path); ``segments`` ``[N, 4]`` px skip the detector;
+        ``exif``: the file's EXIF as ``exif_reading`` gives it (None: the file has none), for an image
+        passed as an array; by default a path's own is read, and an array has none read."""
         bgr = load_bgr(image)
         h, w = bgr.shape[:2]
         where = f" ({image})" if isinstance(image, (str, Path)) else ""
         shift, known = self._shift(w, h, where), self._known_focal(w, h, where)
-        held = known if self.focal_sigma is None else None   # a prior leaves the frame's focal free
+        sigma, source, exif_note = self.focal_sigma, ("prior" if self.focal_sigma is not None else "given"), ""
+        if exif is NOT_READ and isinstance(image, (str, Path)) and self.exif and known is None:
+            exif = exif_reading(image)
+        if exif is not NOT_READ and self.exif and known is None:
+            known, exif_note = _exif_focal(exif, w, h)
+            sigma, source = EXIF_FOCAL_SIGMA, "exif"
+        held = known if sigma is None else None       # a prior leaves the frame's focal free
         if segments is None:
             segs, backend = detect_segments(bgr, self.lines_backend, return_backend=True)
         else:
@@ -239,7 +263,7 @@ class ClassicalCalibrator:
         # (where the method assumes it), and the image-space results are moved back.
         fitted = segs + np.tile(shift, 2) if shift is not None else segs
         members = [self._from_fit(fit_manhattan(fitted, w, h, replace(self.params, seed=self.params.seed + k), held),
-                                  fitted, w, h, backend, known)
+                                  fitted, w, h, backend, known, sigma, source, exif_note)
                    for k in range(self.ensemble)]
         if shift is not None:
             members = [_moved(m, -shift, segs) for m in members]
@@ -278,24 +302,32 @@ class ClassicalCalibrator:
                                      f"({min(w, h) / 2:g} px); give the focal in pixels of this image.")
         return f_n
 
-    def calibrate_batch(self, images: list, segments: list | None = None,
-                        errors: str = "raise") -> list[ClassicalCalibration | SofiEdgeError]:
-        """Calibrate several images; ``segments``: one ``[N, 4]`` (or None) each.
+    def calibrate_batch(self, images: list, segments: list | None = None, errors: str = "raise",
+                        exif: list | None = None) -> list[ClassicalCalibration | SofiEdgeError]:
+        """Calibrate several images; ``segments``: one ``[N, 4]`` (or None) each; ``exif``: one
+        ``exif_reading`` each (None: that file has none), for images passed as arrays.
 
         ``errors="return"``: a failed input's slot holds its SofiEdgeError and the others go on.
         """
-        return per_image(images, segments, errors, self.calibrate)
+        if exif is None:
+            return per_image(images, segments, errors, self.calibrate)
+        if not isinstance(exif, (list, tuple)) or len(exif) != len(images):
+            raise InvalidOptionError(f"exif must be a list of one reading per image ({len(images)}), "
+                                     f"got {type(exif).__name__}.")
+        readings = iter(exif)
+        return per_image(images, segments, errors, lambda image, segs: self.calibrate(image, segs, next(readings)))
 
-    def _from_fit(self, fit: ManhattanFit | None, segs: np.ndarray, w: int, h: int,
-                  backend: str | None, known: float | None = None) -> ClassicalCalibration:
+    def _from_fit(self, fit: ManhattanFit | None, segs: np.ndarray, w: int, h: int, backend: str | None,
+                  known: float | None = None, sigma: float | None = None, source: str = "given",
+                  exif_note: str = "") -> ClassicalCalibration:
         if fit is None:
             ok, evidence, why = False, 0.0, f"only {len(segs)} segment(s) longer than {C.MIN_LINE_LENGTH:g} px"
         else:
             ok, evidence, why = _up_evidence(fit)
         hz = None
         if ok:
-            sigma = self.focal_sigma if known is not None else None
-            hz = fit_horizon(fit, segs, w, h, self.params, self.horizon_params, known, sigma)
+            hz = fit_horizon(fit, segs, w, h, self.params, self.horizon_params, known,
+                             sigma if known is not None else None)
             up, focal_n = hz.up, hz.focal_n
             status = "ok" if hz.focal_observed else "ok, focal from the default FoV"
         else:
@@ -307,10 +339,10 @@ class ClassicalCalibrator:
         cls, score = self._line_labels(fit, len(segs))
         values.update(segments=np.asarray(segs, np.float32), line_class=cls, line_score=score, arch=ARCH,
                       model_file=None, protocol=PROTOCOL, lines_backend=backend, raw=base.raw | _raw(fit))
-        quality: dict = {"reliable": ok, "status": status}
+        quality: dict = {"reliable": ok, "status": status, "exif": exif_note}
         if fit is not None:
             frame, f_n = (_turn_frame(fit.directions, hz.up), hz.focal_n) if hz else (fit.directions, fit.focal_n)
-            source = ("prior" if self.focal_sigma is not None else "given") if known is not None else \
+            source = source if known is not None else \
                 "vanishing points" if (ok and hz.focal_observed) else "default"
             quality.update(focal_source=source,
                            vanishing_points=_pixel_vps(frame, f_n * min(w, h) / 2, w, h),
@@ -333,6 +365,24 @@ class ClassicalCalibrator:
         tau = math.sin(math.radians(self.params.threshold_deg))
         score = np.where(fit.label >= 0, np.clip(1 - (fit.sin_residual / tau) ** 2, 0, 1), 0)
         return cls, score.astype(np.float32)
+
+
+def _exif_focal(reading: ExifFocal | ExifError | None, w: int, h: int) -> tuple[float | None, str]:
+    """The normalised focal an EXIF reading gives the ``w`` × ``h`` image (None when it gives none) and the
+    result's ``exif`` note: what was used, or why nothing."""
+    if reading is None:
+        return None, "none"
+    if isinstance(reading, ExifError):
+        return None, f"ignored: {reading}"
+    if not isinstance(reading, ExifFocal):
+        raise InvalidOptionError(f"exif must be an ExifFocal, an ExifError or None, got {type(reading).__name__}.")
+    focal_px, how = reading.focal_px(w, h)
+    if focal_px is None:
+        return None, f"ignored: {how}"
+    f_n = focal_px / (min(w, h) / 2)
+    if not KNOWN_FOCAL_RANGE[0] <= f_n <= KNOWN_FOCAL_RANGE[1]:
+        return None, f"ignored: {how} gives {focal_px:.4g} px, no focal of a {w}x{h} image"
+    return f_n, f"{how}: {focal_px:.1f} px, a prior of σ {EXIF_FOCAL_SIGMA:g}"
 
 
 def _finite_float(value) -> float | None:

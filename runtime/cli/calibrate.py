@@ -78,6 +78,9 @@ def run(args: argparse.Namespace) -> int:
             print(f"{prog}: engine {calibrator.engine} ({calibrator.engine_reason})", file=sys.stderr)
     except SofiEdgeError as exc:
         return error_exit(prog, exc)
+    reads_exif = getattr(calibrator, "exif", False) is True
+    if reads_exif:
+        from runtime.pipeline.exif import exif_reading
     sources, bad = expand_inputs(args.paths)
     for path, why in bad:
         print(f"{prog}: {path}: {why}; skipped", file=sys.stderr)
@@ -106,7 +109,9 @@ def run(args: argparse.Namespace) -> int:
                 name = str(source.path) if frame is None else f"{source.path}#{frame}"
                 try:
                     bgr = load_bgr(image, max_pixels)
-                    cal = calibrator.calibrate(bgr)
+                    # The classical calibrator takes a photo file's EXIF focal as a prior (not a video's frames).
+                    cal = calibrator.calibrate(bgr, exif=exif_reading(image)) if reads_exif and frame is None \
+                        else calibrator.calibrate(bgr)
                     drawer.write(source, frame, bgr, cal)
                 except ModelRunError as exc:
                     # The model, not this input, is broken: every further input would fail alike.

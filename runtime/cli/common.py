@@ -91,7 +91,8 @@ def attach_pair_values(argv: list[str]) -> list[str]:
 
 
 def add_camera_flags(p: argparse.ArgumentParser) -> None:
-    """``--focal-px``, ``--focal-sigma`` and ``--principal-point``: a known camera, for the classical calibrator."""
+    """``--focal-px``, ``--focal-sigma``, ``--no-exif`` and ``--principal-point``: a known camera, for the classical
+    calibrator."""
     p.add_argument("--focal-px", type=float, default=None, metavar="F",
                    help="classical calibrator only: the camera's known focal length in pixels (the FoV is then "
                         "this one, and the horizon follows from the zenith)")
@@ -99,6 +100,9 @@ def add_camera_flags(p: argparse.ArgumentParser) -> None:
                    help="classical calibrator only, with a given focal: its relative 1-sigma (0.1: known to about "
                         "10 %%, e.g. from EXIF); the focal is then a prior, combined with the vanishing points', "
                         "instead of held")
+    p.add_argument("--no-exif", dest="exif", action="store_false",
+                   help="classical calibrator only: do not take a photo's EXIF focal (35 mm equivalent, or focal "
+                        "and sensor density) as a prior of 10 %% (it is read by default)")
     p.add_argument("--principal-point", type=_pixel_pair, default=None, metavar="CX,CY",
                    help="classical calibrator only: the camera's known principal point in pixels (default: the "
                         "image centre); K, the horizon and the vanishing points then refer to it")
@@ -121,16 +125,18 @@ def classical_options(args: argparse.Namespace) -> dict:
         opts["principal_point"] = args.principal_point
     if getattr(args, "focal_sigma", None) is not None:
         opts["focal_sigma"] = args.focal_sigma
+    if getattr(args, "exif", True) is False:
+        opts["exif"] = False
     return opts
 
 
 def check_camera(args: argparse.Namespace) -> str | None:
-    """Why ``--focal-px`` / ``--focal-sigma`` / ``--principal-point`` cannot run as given, or None."""
+    """Why ``--focal-px`` / ``--focal-sigma`` / ``--principal-point`` / ``--no-exif`` cannot run as given, or None."""
     from runtime.classical.calibrator import FOCAL_SIGMA_RANGE
 
     given = [flag for flag, key in (("--focal-px", "focal_px"), ("--focal-sigma", "focal_sigma"),
                                     ("--principal-point", "principal_point"))
-             if getattr(args, key, None) is not None]
+             if getattr(args, key, None) is not None] + (["--no-exif"] if getattr(args, "exif", True) is False else [])
     if given and args.model not in (None, "classical"):
         return (f"{' and '.join(given)} are for the classical calibrator (no --model): the networks were trained "
                 "with the principal point at the image centre and estimate the focal themselves")

@@ -56,7 +56,7 @@ MAX_BLOCKS = 10_000               # input blocks of the path list (a block is ab
 TASK_RETRIES = 2                  # Ray reruns of a batch whose actor died (then our own restart)
 log = logging.getLogger("sofi_edge.collection")
 RESULT_OPTIONS = ("protocol", "selection", "seed", "lines", "on_unreliable", "params", "ensemble", "focal_px",
-                  "principal_point", "focal_sigma")
+                  "principal_point", "focal_sigma", "exif")
 
 
 def require_ray():

@@ -20,6 +20,7 @@ import numpy as np
 
 from runtime.collection.rows import error_row, result_row, rows_to_table
 from runtime.errors import CollectionError, SofiEdgeError
+from runtime.pipeline.exif import HEAD_BYTES, exif_reading
 from runtime.pipeline.image import decode_image, load_bgr
 
 # What the single-process CLI reports per input; anything else is an unexpected error (still one row).
@@ -81,6 +82,12 @@ class CalibratorWorker:
         self.include_lines = include_lines
         self.calibrator = make_calibrator(model, path, threads, options)
 
+    @staticmethod
+    def _exif(source) -> Any:
+        """The EXIF reading of an input's bytes (its head) or of its file."""
+        return exif_reading(bytes(source[:HEAD_BYTES]) if isinstance(source, (bytes, bytearray, memoryview))
+                            else str(source))
+
     def _row(self, key: str, index: int | None, result) -> dict[str, Any]:
         if isinstance(result, BaseException):
             return error_row(key, index, result)
@@ -101,14 +108,21 @@ class CalibratorWorker:
                 images.append(exc)
         good = [j for j, img in enumerate(images) if not isinstance(img, BaseException)]
         results: list = list(images)
+        # The classical calibrator takes a photo's EXIF focal as a prior, as `sofi-edge calibrate` does.
+        readings = [self._exif(blobs[j] if blobs is not None else batch["path"][j]) for j in good] \
+            if getattr(self.calibrator, "exif", False) is True else None
+
+        def hint(at: list[int]) -> dict:
+            return {} if readings is None else {"exif": [readings[i] for i in at]}
         try:
-            for j, res in zip(good, self.calibrator.calibrate_batch([images[j] for j in good], errors="return")):
+            for j, res in zip(good, self.calibrator.calibrate_batch([images[j] for j in good], errors="return",
+                                                                    **hint(list(range(len(good)))))):
                 results[j] = res
         except Exception:
             # Something outside the calibrators' per-input errors: isolate it to the input that raised it.
-            for j in good:
+            for i, j in enumerate(good):
                 try:
-                    results[j] = self.calibrator.calibrate_batch([images[j]], errors="return")[0]
+                    results[j] = self.calibrator.calibrate_batch([images[j]], errors="return", **hint([i]))[0]
                 except Exception as exc:        # noqa: BLE001 — one row per input, whatever went wrong
                     results[j] = exc
         return rows_to_table([self._row(k, i, r) for k, i, r in zip(keys, indices, results)])

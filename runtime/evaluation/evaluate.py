@@ -29,6 +29,7 @@ from runtime.pipeline.calibration import Calibration
 from runtime.evaluation.datasets import Item, read_segments
 from runtime.pipeline.decode import decode_outputs
 from runtime.errors import EvaluationError, SofiEdgeError
+from runtime.pipeline.exif import exif_reading
 from runtime.pipeline.image import load_bgr
 
 LAYERS: dict[str, int | None] = {"final": None, "aux4": 4}
@@ -148,8 +149,10 @@ def evaluate(items: list[Item], predictor, *, official_lines: bool = False,
             image = load_bgr(item.image)
             segments = read_segments(item.lines) if official_lines else None
             use = predictor.with_camera(**dataset_camera(item, image.shape[1], image.shape[0])) if camera else predictor
+            # The classical calibrator takes the photo's EXIF focal as a prior, as on `sofi-edge calibrate`.
+            hint = {"exif": exif_reading(item.image)} if getattr(use, "exif", False) is True else {}
             t0 = time.perf_counter()
-            cal = use.calibrate(image, segments)
+            cal = use.calibrate(image, segments, **hint)
             seconds = time.perf_counter() - t0
             h, w = image.shape[:2]
             row = {"filename": str(Path(item.name).with_suffix("")), **image_errors(cal, item, w, h),

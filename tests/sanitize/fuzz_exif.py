@@ -1,0 +1,69 @@
+"""Fuzz the EXIF reader (atheris): crafted JPEG / PNG / WebP heads around a valid EXIF block.
+
+``read_exif_focal`` must return None or an ``ExifFocal``, or raise a one-line ExifError; the focal it
+gives any image size must be a finite number > 0 or None with a reason. Any other exception is a bug.
+Usage (from the checkout's root): python -m tests.sanitize.fuzz_exif -max_total_time=60
+"""
+from __future__ import annotations
+
+import math
+import struct
+import sys
+import zlib
+
+import atheris
+
+with atheris.instrument_imports():
+    from runtime.pipeline.exif import ExifError, ExifFocal, read_exif_focal
+
+
+def _block() -> bytes:
+    """A little-endian EXIF block: IFD0 → Exif IFD with the lens tags (a RATIONAL out of line)."""
+    entries = [(0xA405, 3, 1, struct.pack("<H", 28)), (0xA002, 4, 1, struct.pack("<I", 4000)),
+               (0xA003, 4, 1, struct.pack("<I", 3000)), (0xA210, 3, 1, struct.pack("<H", 2)),
+               (0x920A, 5, 1, struct.pack("<I", 26 + 2 + 12 * 6 + 4)), (0xA20E, 5, 1, struct.pack("<I", 26 + 2 + 12 * 6 + 12))]
+    ifd0 = struct.pack("<H", 1) + struct.pack("<HHII", 0x8769, 4, 1, 26) + struct.pack("<I", 0)
+    exif = struct.pack("<H", len(entries)) + b"".join(struct.pack("<HHI", t, k, n) + v.ljust(4, b"\0")
+                                                      for t, k, n, v in entries) + struct.pack("<I", 0)
+    return b"II*\x00" + struct.pack("<I", 8) + ifd0 + exif + struct.pack("<IIII", 58, 10, 30000, 10)
+
+
+BLOCK = _block()
+CONTAINERS = (
+    lambda b: b"\xff\xd8\xff\xe1" + struct.pack(">H", len(b) + 8) + b"Exif\x00\x00" + b + b"\xff\xda",
+    lambda b: b"\x89PNG\r\n\x1a\n" + struct.pack(">I", len(b)) + b"eXIf" + b + struct.pack(">I", zlib.crc32(b)),
+    lambda b: b"RIFF\x00\x00\x00\x00WEBP" + b"EXIF" + struct.pack("<I", len(b)) + b,
+)
+
+
+@atheris.instrument_func
+def one_input(data: bytes) -> None:
+    fdp = atheris.FuzzedDataProvider(data)
+    block = bytearray(BLOCK)
+    for _ in range(fdp.ConsumeIntInRange(0, 8)):       # flip bytes of the valid block
+        block[fdp.ConsumeIntInRange(0, len(block) - 1)] = fdp.ConsumeIntInRange(0, 255)
+    if fdp.ConsumeBool():
+        block = block[:fdp.ConsumeIntInRange(0, len(block))]
+    head = CONTAINERS[fdp.ConsumeIntInRange(0, len(CONTAINERS) - 1)](bytes(block))
+    if fdp.ConsumeBool():                              # or the container's own bytes mangled too
+        head = bytearray(head)
+        head[fdp.ConsumeIntInRange(0, len(head) - 1)] = fdp.ConsumeIntInRange(0, 255)
+        head = bytes(head)
+    head += fdp.ConsumeBytes(fdp.ConsumeIntInRange(0, 64))
+    try:
+        exif = read_exif_focal(head)
+    except ExifError as exc:
+        assert "\n" not in str(exc), str(exc)
+        return
+    if exif is None:
+        return
+    assert isinstance(exif, ExifFocal)
+    w, h = fdp.ConsumeIntInRange(1, 100000), fdp.ConsumeIntInRange(1, 100000)
+    focal, why = exif.focal_px(w, h)
+    assert isinstance(why, str) and why
+    assert focal is None or (math.isfinite(focal) and focal > 0), (exif, focal)
+
+
+if __name__ == "__main__":
+    atheris.Setup(sys.argv, one_input)
+    atheris.Fuzz()
