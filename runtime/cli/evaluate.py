@@ -82,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
     spread = _seed_spread(per_seed)
     report = {"seeds": list(per_seed), "ensemble": args.ensemble, "focal_px": args.focal_px,
               "focal_sigma": args.focal_sigma, "principal_point": args.principal_point, "camera": args.camera,
-              "exif": args.exif, "spread": spread,
+              "exif": args.exif if args.model == "classical" else None, "spread": spread,
               "per_seed": {str(s): {"auc": v["auc"], "subsets": v.get("subsets", {})} for s, v in per_seed.items()}}
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -139,7 +139,7 @@ def _run_one(args: argparse.Namespace, out: Path, summary_out: dict | None = Non
             "layer": args.layer, "protocol": protocol if args.model != "classical" else "none",
             "lines": lines, "selection": args.selection, "seed": args.seed, "ensemble": args.ensemble,
             "focal_px": args.focal_px, "focal_sigma": args.focal_sigma, "principal_point": args.principal_point,
-            "camera": args.camera, "exif": args.exif}
+            "camera": args.camera, "exif": args.exif if args.model == "classical" else None}
     summary = summarize(run_, **meta)
     try:
         paths = write_outputs(run_, summary, out)

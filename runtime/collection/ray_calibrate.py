@@ -168,6 +168,10 @@ class _Model:
     def identity(self, options: dict[str, Any], include_lines: bool) -> dict[str, Any]:
         """What decides the rows' values (checked when a run resumes into the same folder)."""
         chosen = {k: _as_json(k, v) for k, v in sorted(options.items()) if k in RESULT_OPTIONS}
+        if self.name is None:
+            # Always recorded for the classical calibrator: a folder written before it read EXIF (no key) or
+            # without it must not be resumed with it, and exif=True is the default spelled out.
+            chosen["exif"] = True if options.get("exif") is None else bool(options["exif"])
         return {"version": 1, "calibrator": "classical" if self.name is None else "model",
                 "model_sha256": self.digest, "options": chosen, "include_lines": bool(include_lines)}
 

@@ -20,7 +20,7 @@ import numpy as np
 
 from runtime.collection.rows import error_row, result_row, rows_to_table
 from runtime.errors import CollectionError, SofiEdgeError
-from runtime.pipeline.exif import HEAD_BYTES, exif_reading
+from runtime.pipeline.exif import ExifError, exif_reading
 from runtime.pipeline.image import decode_image, load_bgr
 
 # What the single-process CLI reports per input; anything else is an unexpected error (still one row).
@@ -84,9 +84,12 @@ class CalibratorWorker:
 
     @staticmethod
     def _exif(source) -> Any:
-        """The EXIF reading of an input's bytes (its head) or of its file."""
-        return exif_reading(bytes(source[:HEAD_BYTES]) if isinstance(source, (bytes, bytearray, memoryview))
-                            else str(source))
+        """The EXIF reading of an input's bytes or of its file; whatever goes wrong in it is that input's
+        metadata's error (a value), not the batch's."""
+        try:
+            return exif_reading(bytes(source) if isinstance(source, (bytes, bytearray, memoryview)) else str(source))
+        except Exception as exc:        # noqa: BLE001 — the photo is calibrated without its EXIF
+            return ExifError(f"its EXIF could not be read ({type(exc).__name__}: {exc})")
 
     def _row(self, key: str, index: int | None, result) -> dict[str, Any]:
         if isinstance(result, BaseException):

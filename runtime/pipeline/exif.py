@@ -1,11 +1,12 @@
-"""The focal length a photo's EXIF records, read from the file's first bytes (numbers only, nothing decoded).
+"""The focal length a photo's EXIF records, read from the file's metadata (numbers only, nothing decoded).
 
 Phones and most cameras write the 35 mm-equivalent focal (``FocalLengthIn35mmFilm``); many compacts write
 the true focal and the sensor's pixel density instead (``FocalLength``, ``FocalPlaneXResolution``). Either
 gives the focal in pixels to about 10 % — a prior for the classical calibrator, not a calibration
-(digital zoom, crops and a body's rounding move it). Read from JPEG (APP1 ``Exif``), PNG (``eXIf``) and
-WebP (``EXIF``) files; the EXIF block is a small TIFF structure of which only IFD0 and its Exif IFD are
-visited (no chains, so no loops), each offset checked against the block.
+(crops and a body's rounding move it). Read from JPEG (APP1 ``Exif``, in the first ``HEAD_BYTES``), PNG
+(``eXIf`` before the image data) and WebP (``EXIF``, which follows the image data: the whole file) files;
+the EXIF block is a small TIFF structure of which only IFD0 and its Exif IFD are visited (no chains, so
+no loops), each offset checked against the block.
 
 A block that is malformed is reported (``ExifError``, naming the cause); the calibrator then ignores it and
 says so in the result: metadata never costs a photo its calibration.
@@ -17,17 +18,21 @@ import struct
 from dataclasses import dataclass
 from pathlib import Path
 
-from runtime.errors import SofiEdgeError
+from runtime.errors import InvalidOptionError, SofiEdgeError
+from runtime.pipeline.image_header import jpeg_segments
 
-HEAD_BYTES = 1 << 18               # where the EXIF block lies in a camera's file (APP1 is at most 64 KiB)
+HEAD_BYTES = 1 << 18               # where the EXIF block lies in a JPEG or PNG (APP1 is at most 64 KiB)
 FRAME_35MM_DIAGONAL = math.hypot(36.0, 24.0)   # mm: the 35 mm-equivalent focal is relative to this diagonal
 MAX_ENTRIES = 1024                 # entries of one IFD; real ones hold tens
-_EXIF_IFD, _ORIENTATION = 0x8769, 0x0112
-_FOCAL_35, _FOCAL, _PLANE_X, _PLANE_UNIT = 0xA405, 0x920A, 0xA20E, 0xA210
-_PIXEL_X, _PIXEL_Y = 0xA002, 0xA003
+MAX_CHUNKS = 4096                  # chunks of a PNG or WebP walked to find the block; real files hold tens
+TURNING_ORIENTATIONS = frozenset({5, 6, 7, 8})   # Orientation values that swap width and height (OpenCV
+                                                 # applies them when it decodes)
+_EXIF_IFD, _ORIENTATION = 0x8769, 0x0112        # IFD0 tags
+_FOCAL_35, _FOCAL, _PLANE_X, _PLANE_UNIT = 0xA405, 0x920A, 0xA20E, 0xA210   # Exif IFD tags
+_PIXEL_X, _PIXEL_Y, _DIGITAL_ZOOM = 0xA002, 0xA003, 0xA404
 _MM_PER_UNIT = {2: 25.4, 3: 10.0, 4: 1.0, 5: 0.001}   # FocalPlaneResolutionUnit: inch, cm, (mm, µm)
-_TYPES = {3: "H", 4: "I", 5: "II", 8: "h", 9: "i", 10: "ii", 11: "f", 12: "d"}   # the numeric TIFF types:
-# SHORT, LONG, RATIONAL, SSHORT, SLONG, SRATIONAL, FLOAT, DOUBLE (strings, bytes and the rest are not read)
+_TYPES = {3: "H", 4: "I", 5: "II", 8: "h", 9: "i", 10: "ii", 11: "f", 12: "d", 13: "I"}   # the numeric TIFF
+# types: SHORT, LONG, RATIONAL, SSHORT, SLONG, SRATIONAL, FLOAT, DOUBLE, IFD (strings, bytes… are not read)
 
 
 class ExifError(SofiEdgeError):
@@ -42,33 +47,69 @@ class ExifFocal:
     focal_mm: float | None = None            # mm, the lens's (FocalLength)
     plane_px_per_mm: float | None = None     # the sensor's pixels per mm at the recorded size (FocalPlaneXResolution)
     pixel_size: tuple[int, int] | None = None   # the recorded image's size (PixelX/YDimension)
+    digital_zoom: float | None = None        # DigitalZoomRatio (None: absent, or 0: none used)
+    orientation: int | None = None           # Orientation (5–8: the decoded image is turned by 90°)
+
+    def __post_init__(self) -> None:
+        # Built by a caller too (calibrate(exif=...)): a value that is no finite number > 0 is refused here, so
+        # that focal_px can neither divide by zero nor overflow.
+        for name in ("focal_35mm", "focal_mm", "plane_px_per_mm", "digital_zoom"):
+            v = getattr(self, name)
+            if v is not None and not (isinstance(v, (int, float)) and _finite_positive(v)):
+                raise InvalidOptionError(f"ExifFocal.{name} must be a finite number > 0 or None, got {v!r}.")
+        size = self.pixel_size
+        if size is not None and not (isinstance(size, tuple) and len(size) == 2
+                                     and all(isinstance(v, int) and 0 < v < 2**32 for v in size)):
+            raise InvalidOptionError(f"ExifFocal.pixel_size must be two integers from 1 to 2^32 − 1, got {size!r}.")
+        if self.orientation is not None and not isinstance(self.orientation, int):
+            raise InvalidOptionError(f"ExifFocal.orientation must be an integer or None, got {self.orientation!r}.")
 
     def focal_px(self, width: int, height: int) -> tuple[float | None, str]:
         """The focal in pixels of the decoded ``width`` × ``height`` image and how it was found — or None and
-        why not. A recorded size whose aspect differs from the image's (either way round: a rotated photo
-        keeps its EXIF size) means a crop, which changes the 35 mm equivalent: then nothing."""
+        why not. A recorded size whose aspect differs from the image's means a crop (or, turned by 90°, an
+        Orientation of 5–8, which the decoder applied), and a crop changes the 35 mm equivalent: then nothing."""
+        if width < 1 or height < 1:
+            return None, f"a {width}x{height} image has no focal"
         scale = 1.0
         if self.pixel_size is not None:
             pw, ph = self.pixel_size
-            turned = (pw > ph) != (width > height) and pw != ph
-            pw, ph = (ph, pw) if turned else (pw, ph)
-            if abs(math.log((width / height) / (pw / ph))) > 0.01:
-                return None, (f"EXIF records a {self.pixel_size[0]}x{self.pixel_size[1]} image and this one is "
-                              f"{width}x{height}: cropped, so its focal is not the recorded one")
+            if not _same_aspect(width, height, pw, ph):
+                if not (self.orientation in TURNING_ORIENTATIONS and _same_aspect(width, height, ph, pw)):
+                    return None, (f"EXIF records a {pw}x{ph} image and this one is {width}x{height}: cropped, so "
+                                  "its focal is not the recorded one")
+                pw, ph = ph, pw
             scale = width / pw
         if self.focal_35mm is not None:
             focal, how = self.focal_35mm * math.hypot(width, height) / FRAME_35MM_DIAGONAL, \
                 f"EXIF FocalLengthIn35mmFilm {self.focal_35mm:g} mm"
         elif self.focal_mm is not None and self.plane_px_per_mm is not None and self.pixel_size is not None:
+            if self.digital_zoom is not None and self.digital_zoom != 1:
+                # Whether a camera's FocalPlaneXResolution counts the zoomed image's pixels or the sensor's is
+                # not settled by the standard: rather no prior than one that may be off by the zoom.
+                return None, (f"EXIF DigitalZoomRatio {self.digital_zoom:g}: the sensor density may or may not "
+                              "include it")
             focal, how = self.focal_mm * self.plane_px_per_mm * scale, \
                 f"EXIF FocalLength {self.focal_mm:g} mm at {self.plane_px_per_mm:g} px/mm"
         else:
             return None, "EXIF holds no focal (FocalLengthIn35mmFilm, or FocalLength with FocalPlaneXResolution)"
-        return (focal, how) if math.isfinite(focal) else (None, f"{how} gives no finite focal")
+        return (focal, how) if _finite_positive(focal) else (None, f"{how} gives no finite focal")
+
+
+def _finite_positive(v: float) -> bool:
+    try:
+        return math.isfinite(float(v)) and float(v) > 0
+    except OverflowError:                             # an int beyond float's range
+        return False
+
+
+def _same_aspect(w: int, h: int, pw: int, ph: int) -> bool:
+    """Do ``w``×``h`` and ``pw``×``ph`` have the same aspect ratio, within 1 % (rounding of a resize)?"""
+    return abs(math.log((w * ph) / (h * pw))) <= 0.01
 
 
 def read_exif_focal(data: bytes) -> ExifFocal | None:
-    """The lens fields of the EXIF block in ``data`` (a file's first bytes), or None when it has none.
+    """The lens fields of the EXIF block in ``data`` (a file's bytes: its first ``HEAD_BYTES`` do for a JPEG
+    or a PNG, a WebP needs all of them), or None when it has none.
 
     Raises ExifError for a block that is there but malformed."""
     block = _exif_block(data)
@@ -76,14 +117,18 @@ def read_exif_focal(data: bytes) -> ExifFocal | None:
 
 
 def exif_focal_of_file(path: str | Path) -> ExifFocal | None:
-    """``read_exif_focal`` of the first ``HEAD_BYTES`` of the file ``path`` (OSError as open() raises it)."""
+    """``read_exif_focal`` of the file ``path``: its first ``HEAD_BYTES``, or the whole of a WebP, whose EXIF
+    chunk follows the image data (OSError as open() raises it)."""
     with open(path, "rb") as fh:
-        return read_exif_focal(fh.read(HEAD_BYTES))
+        data = fh.read(HEAD_BYTES)
+        if data.startswith(b"RIFF") and data[8:12] == b"WEBP" and len(data) == HEAD_BYTES:
+            data += fh.read()
+    return read_exif_focal(data)
 
 
 def exif_reading(image: str | Path | bytes) -> ExifFocal | ExifError | None:
-    """The EXIF lens fields of a file (a path, or its first bytes), the ExifError of a malformed block (a
-    value: the photo is calibrated all the same, and the result says why its EXIF was ignored), or None."""
+    """The EXIF lens fields of a file (a path, or its bytes), the ExifError of a malformed block (a value: the
+    photo is calibrated all the same, and the result says why its EXIF was ignored), or None."""
     try:
         return read_exif_focal(image) if isinstance(image, bytes) else exif_focal_of_file(image)
     except ExifError as exc:
@@ -106,38 +151,26 @@ def _exif_block(d: bytes) -> bytes | None:
 
 
 def _jpeg(d: bytes) -> bytes | None:
-    i = 2
-    while i + 4 <= len(d):
-        if d[i] != 0xFF:
-            return None
-        marker = d[i + 1]
-        if marker == 0xFF:                        # fill byte
-            i += 1
-            continue
-        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:   # markers without a length
-            i += 2
-            continue
+    for marker, i, length in jpeg_segments(d):
         if marker in (0xDA, 0xD9):                # the scan (or the end): no metadata after it
             return None
-        length = struct.unpack(">H", d[i + 2:i + 4])[0]
         body = d[i + 4:i + 2 + length]
         if marker == 0xE1 and body.startswith(b"Exif\x00"):
-            if length < 2 or i + 2 + length > len(d):
+            if i + 2 + length > len(d):
                 raise ExifError(f"the JPEG's EXIF segment declares {length} bytes and is cut short")
             return body[6:]
-        i += 2 + length
     return None
 
 
 def _png(d: bytes) -> bytes | None:
     i = 8
-    while i + 8 <= len(d):
+    for _ in range(MAX_CHUNKS):
+        if i + 8 > len(d):
+            break
         length, kind = struct.unpack(">I4s", d[i:i + 8])
         if kind == b"eXIf":
-            if i + 8 + length > len(d):
-                raise ExifError(f"the PNG's eXIf chunk declares {length} bytes and is cut short")
-            return d[i + 8:i + 8 + length]
-        if kind in (b"IDAT", b"IEND"):            # metadata comes before the image data
+            return _chunk(d, i + 8, length, "PNG's eXIf")
+        if kind in (b"IDAT", b"IEND"):            # the eXIf chunk is written before the image data
             return None
         i += 12 + length
     return None
@@ -145,15 +178,22 @@ def _png(d: bytes) -> bytes | None:
 
 def _webp(d: bytes) -> bytes | None:
     i = 12
-    while i + 8 <= len(d):
+    for _ in range(MAX_CHUNKS):
+        if i + 8 > len(d):
+            break
         kind, length = struct.unpack("<4sI", d[i:i + 8])
         if kind == b"EXIF":
-            if i + 8 + length > len(d):
-                raise ExifError(f"the WebP's EXIF chunk declares {length} bytes and is cut short")
-            body = d[i + 8:i + 8 + length]
-            return body[6:] if body.startswith(b"Exif\x00\x00") else body
+            return _chunk(d, i + 8, length, "WebP's EXIF")
         i += 8 + length + (length & 1)            # chunks are padded to an even size
     return None
+
+
+def _chunk(d: bytes, start: int, length: int, what: str) -> bytes:
+    """A chunk's EXIF block (some writers put JPEG's "Exif\\0\\0" before it), checked to lie in ``d``."""
+    if start + length > len(d):
+        raise ExifError(f"the {what} chunk declares {length} bytes and is cut short")
+    body = d[start:start + length]
+    return body[6:] if body.startswith(b"Exif\x00\x00") else body
 
 
 # --------------------------------------------------------------------------- the TIFF structure
@@ -178,9 +218,13 @@ def _parse_tiff(b: bytes) -> ExifFocal:
     unit = _ints(fields.get(_PLANE_UNIT))
     plane = _positive(fields.get(_PLANE_X))
     mm_per_unit = _MM_PER_UNIT.get(2 if unit is None else unit)
+    density = None if plane is None or mm_per_unit is None else plane / mm_per_unit
+    orientation = _ints(ifd0.get(_ORIENTATION))
     return ExifFocal(focal_35mm=_positive(fields.get(_FOCAL_35)), focal_mm=_positive(fields.get(_FOCAL)),
-                     plane_px_per_mm=None if plane is None or mm_per_unit is None else plane / mm_per_unit,
-                     pixel_size=(px, py) if px and py and px > 0 and py > 0 else None)
+                     plane_px_per_mm=density if density is not None and _finite_positive(density) else None,
+                     pixel_size=(px, py) if px and py and px > 0 and py > 0 else None,
+                     digital_zoom=_positive(fields.get(_DIGITAL_ZOOM)),
+                     orientation=orientation if orientation is not None and 1 <= orientation <= 8 else None)
 
 
 def _ifd(b: bytes, end: str, offset: int, what: str) -> dict[int, tuple]:
@@ -211,7 +255,7 @@ def _ifd(b: bytes, end: str, offset: int, what: str) -> dict[int, tuple]:
 
 
 def _ints(field: tuple | None) -> int | None:
-    if field is None or field[0] not in (3, 4, 8, 9):
+    if field is None or field[0] not in (3, 4, 8, 9, 13):
         return None
     return int(field[1][0])
 

@@ -9,6 +9,7 @@ the file first; for other formats it returns None and OpenCV's own limit
 from __future__ import annotations
 
 import struct
+from typing import Iterator
 
 _JPEG_SOF = frozenset({0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF})
 
@@ -32,13 +33,13 @@ def _png(d: bytes) -> tuple[int, int] | None:
     return struct.unpack(">II", d[16:24])        # IHDR is the first chunk: width, height
 
 
-def _jpeg(d: bytes) -> tuple[int, int] | None:
-    if not d.startswith(b"\xff\xd8"):
-        return None
+def jpeg_segments(d: bytes) -> Iterator[tuple[int, int, int]]:
+    """``(marker, offset, length)`` of each segment with a length in a JPEG's bytes ``d`` (after its SOI), in
+    order, until the bytes end or stop being markers; ``length`` is the declared one, which the caller checks."""
     i = 2
     while i + 4 <= len(d):
         if d[i] != 0xFF:
-            return None
+            return
         marker = d[i + 1]
         if marker == 0xFF:                        # fill byte
             i += 1
@@ -47,12 +48,19 @@ def _jpeg(d: bytes) -> tuple[int, int] | None:
             i += 2
             continue
         length = struct.unpack(">H", d[i + 2:i + 4])[0]
+        yield marker, i, length
+        i += 2 + length
+
+
+def _jpeg(d: bytes) -> tuple[int, int] | None:
+    if not d.startswith(b"\xff\xd8"):
+        return None
+    for marker, i, _ in jpeg_segments(d):
         if marker in _JPEG_SOF:
             height, width = struct.unpack(">HH", d[i + 5:i + 9])
             return width, height
         if marker == 0xDA:                        # scan data before any frame header: malformed
             return None
-        i += 2 + length
     return None
 
 

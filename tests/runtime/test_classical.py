@@ -188,7 +188,9 @@ def test_interface_matches_the_network_calibrator(tmp_path):
     cv2.imwrite(str(path), img)
     cal = ClassicalCalibrator()
     from_path, from_array = cal.calibrate(path), cal.calibrate(img)
-    assert from_path.to_dict() == from_array.to_dict()                       # deterministic, path or array
+    # Deterministic, path or array; only the path's file was looked at for EXIF (it has none).
+    assert (from_path.exif, from_array.exif) == ("none", "")
+    assert from_path.to_dict() == from_array.to_dict() | {"quality": from_array.to_dict()["quality"] | {"exif": "none"}}
     assert from_path.lines_backend is not None and from_path.arch == "classical"
     batch = cal.calibrate_batch([img, BLANK], [segs, None])
     assert batch[0].pitch == pytest.approx(8.0, abs=1e-6) and not batch[1].reliable

@@ -318,15 +318,21 @@ def test_resuming_with_another_camera_is_refused_and_the_same_one_is_recognised(
     model = _Model(ray, None, {}, False)
     identity = model.identity({"focal_px": 500.0, "principal_point": (300.0, 200.0), "focal_sigma": 0.125}, False)
     assert json.loads(json.dumps(identity)) == identity
-    assert identity["options"] == {"focal_px": 500.0, "focal_sigma": 0.125, "principal_point": [300.0, 200.0]}
+    assert identity["options"] == {"focal_px": 500.0, "focal_sigma": 0.125, "principal_point": [300.0, 200.0],
+                                   "exif": True}
     # numpy values, as an API caller may pass them, give the same identity
     assert model.identity({"focal_px": np.float32(500.0), "principal_point": np.array([300, 200]),
                            "focal_sigma": np.float64(0.125)}, False) == identity
     # options given as None (their defaults) are recorded as null, not refused
     assert model.identity({"focal_px": None, "focal_sigma": None}, False)["options"] == {"focal_px": None,
-                                                                                         "focal_sigma": None}
+                                                                                         "focal_sigma": None,
+                                                                                         "exif": True}
     # a focal held and the same focal as a prior are different runs
     assert model.identity({"focal_px": 500.0}, False) != model.identity({"focal_px": 500.0, "focal_sigma": 0.1}, False)
+    # the EXIF prior is always recorded: the default spelled out is the same run, off is another, and a folder
+    # written before it was read (no "exif" key) is not resumed with it
+    assert model.identity({"exif": True}, False) == model.identity({}, False) == model.identity({"exif": None}, False)
+    assert model.identity({"exif": False}, False)["options"] == {"exif": False} != model.identity({}, False)["options"]
 
 
 def test_the_lazy_dataset_of_rows(ray_session, collection, reference):

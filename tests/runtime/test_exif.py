@@ -1,6 +1,7 @@
 """A photo's EXIF focal: the reader (``runtime.pipeline.exif``), the classical calibrator's prior, the CLI and eval."""
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import math
@@ -15,7 +16,7 @@ from runtime.classical.calibrator import EXIF_FOCAL_SIGMA, ClassicalCalibrator
 from runtime.cli.main import main
 from runtime.collection.worker import CalibratorWorker
 from runtime.errors import InvalidOptionError
-from runtime.pipeline.exif import (FRAME_35MM_DIAGONAL, ExifError, ExifFocal, exif_reading, read_exif_focal)
+from runtime.pipeline.exif import FRAME_35MM_DIAGONAL, HEAD_BYTES, ExifError, ExifFocal, exif_reading, read_exif_focal
 
 from tests.support.manhattan import BLANK, manhattan_frame, project_segments
 from tests.support.photos import photo
@@ -26,7 +27,8 @@ FOCAL_35, FOCAL_MM, PLANE_X, PLANE_UNIT, PIXEL_X, PIXEL_Y = 0xA405, 0x920A, 0xA2
 
 def pil_exif(**tags: float) -> Image.Exif:
     """An EXIF block written by Pillow (its own writer, not ours) with these Exif-IFD tags."""
-    names = {"f35": FOCAL_35, "focal": FOCAL_MM, "plane": PLANE_X, "unit": PLANE_UNIT, "px": PIXEL_X, "py": PIXEL_Y}
+    names = {"f35": FOCAL_35, "focal": FOCAL_MM, "plane": PLANE_X, "unit": PLANE_UNIT, "px": PIXEL_X, "py": PIXEL_Y,
+             "zoom": 0xA404}
     exif = Image.Exif()
     exif[0x010F] = "sofi-edge test"                   # Make, so that IFD0 holds more than the pointer
     ifd = exif.get_ifd(0x8769)
@@ -74,9 +76,11 @@ def test_the_35mm_focal_is_read_from_jpeg_png_and_webp_as_pillow_writes_them(fmt
     focal, how = exif.focal_px(320, 240)
     assert focal == pytest.approx(28.0 * 400.0 / FRAME_35MM_DIAGONAL, rel=1e-12)     # the diagonals' ratio
     assert how == "EXIF FocalLengthIn35mmFilm 28 mm"
-    # A resized copy keeps the 35 mm equivalent: the focal scales with the image; a rotated one is the same.
+    # A resized copy keeps the 35 mm equivalent: the focal scales with the image; one turned by its
+    # Orientation tag is the same (without the tag, the inverse aspect is a crop).
     assert exif.focal_px(160, 120)[0] == pytest.approx(focal / 2, rel=1e-12)
-    assert exif.focal_px(240, 320)[0] == pytest.approx(focal, rel=1e-12)
+    assert dataclasses.replace(exif, orientation=8).focal_px(240, 320)[0] == pytest.approx(focal, rel=1e-12)
+    assert exif.focal_px(240, 320)[0] is None
 
 
 def test_the_focal_and_the_sensor_density_give_the_focal_at_the_recorded_size():
@@ -90,6 +94,15 @@ def test_the_focal_and_the_sensor_density_give_the_focal_at_the_recorded_size():
     centimetres = read_exif_focal(encoded(BLANK[:96, :128], "JPEG", pil_exif(focal=5.8, plane=1200.0, unit=3,
                                                                              px=1024, py=768)))
     assert centimetres.focal_px(1024, 768)[0] == pytest.approx(5.8 * 120.0, rel=1e-12)
+    # Turned by its Orientation tag, the decoded image is 768×1024 and its focal the same.
+    turned = ExifFocal(focal_mm=5.8, plane_px_per_mm=3000 / 25.4, pixel_size=(1024, 768), orientation=6)
+    assert turned.focal_px(768, 1024)[0] == pytest.approx(at_recorded, rel=1e-12)
+    # A digital zoom: whether the density counts the zoomed pixels is not settled, so no prior.
+    zoomed = read_exif_focal(encoded(BLANK[:96, :128], "JPEG", pil_exif(focal=5.8, plane=3000.0, unit=2, px=1024,
+                                                                        py=768, zoom=2.0)))
+    assert zoomed.digital_zoom == 2.0
+    assert zoomed.focal_px(1024, 768) == (None, "EXIF DigitalZoomRatio 2: the sensor density may or may not "
+                                                "include it")
     # Without the recorded size the density's scale is unknown: no focal.
     bare = read_exif_focal(encoded(BLANK[:96, :128], "JPEG", pil_exif(focal=5.8, plane=3000.0)))
     assert bare.focal_px(640, 480) == (None, "EXIF holds no focal (FocalLengthIn35mmFilm, or FocalLength with "
@@ -102,6 +115,23 @@ def test_a_cropped_photo_gives_no_focal_and_says_why():
     focal, why = exif.focal_px(3000, 3000)
     assert focal is None and why == ("EXIF records a 4032x3024 image and this one is 3000x3000: cropped, so its "
                                      "focal is not the recorded one")
+    # A portrait crop of a landscape photo (the inverse aspect) is a crop too, unless the Orientation tag
+    # turned it: then it is the photo itself.
+    assert ExifFocal(focal_35mm=26.0, pixel_size=(4000, 3000)).focal_px(2250, 3000)[0] is None
+    turned = ExifFocal(focal_35mm=26.0, pixel_size=(4000, 3000), orientation=6).focal_px(3000, 4000)
+    assert turned == (pytest.approx(26.0 * 5000 / FRAME_35MM_DIAGONAL), "EXIF FocalLengthIn35mmFilm 26 mm")
+    assert ExifFocal(focal_35mm=26.0, pixel_size=(4000, 3000), orientation=3).focal_px(3000, 4000)[0] is None
+
+
+@pytest.mark.parametrize("fields, cause", [({"pixel_size": (0, 10)}, "pixel_size must be two integers"),
+                                           ({"focal_35mm": 10**400}, "focal_35mm must be a finite number > 0"),
+                                           ({"focal_mm": float("inf")}, "focal_mm must be a finite number > 0"),
+                                           ({"plane_px_per_mm": -1.0}, "plane_px_per_mm must be"),
+                                           ({"orientation": 6.0}, "orientation must be an integer")])
+def test_a_caller_built_reading_with_impossible_values_is_refused(fields, cause):
+    with pytest.raises(InvalidOptionError, match=cause):
+        ExifFocal(**fields)
+    assert ExifFocal(focal_35mm=26.0).focal_px(0, 0) == (None, "a 0x0 image has no focal")
 
 
 @pytest.mark.parametrize("end", ["<", ">"])
@@ -111,6 +141,27 @@ def test_both_byte_orders_and_every_numeric_type_are_read(end):
                (PIXEL_Y, 3, 1, struct.pack(end + "H", 3000))]
     exif = read_exif_focal(jpeg_with_app1(tiff_block(end, entries)))
     assert exif == ExifFocal(focal_35mm=35.0, pixel_size=(4000, 3000))
+
+
+def test_an_ifd_pointer_png_chunk_with_the_jpeg_prefix_and_a_large_webp_are_read(tmp_path):
+    # The ExifIFD pointer may be written with TIFF type 13 (IFD) instead of LONG.
+    entries = [(FOCAL_35, 3, 1, struct.pack("<H", 50))]
+    block = bytearray(tiff_block("<", entries))
+    block[12:14] = struct.pack("<H", 13)
+    assert read_exif_focal(jpeg_with_app1(bytes(block))) == ExifFocal(focal_35mm=50.0)
+    # A PNG eXIf chunk that starts with JPEG's "Exif\0\0" (some writers do).
+    ok, png = cv2.imencode(".png", BLANK[:16, :16])
+    body = b"Exif\x00\x00" + tiff_block("<", entries)
+    chunk = struct.pack(">I4s", len(body), b"eXIf") + body + struct.pack(">I", 0)
+    png = png.tobytes()
+    assert read_exif_focal(png[:33] + chunk + png[33:]) == ExifFocal(focal_35mm=50.0)   # after IHDR (8 + 25)
+    # A WebP's EXIF chunk follows the image data: a photo of more than HEAD_BYTES is read whole.
+    noise = np.random.default_rng(0).integers(0, 256, (768, 1024, 3), np.uint8)
+    data = encoded(noise, "WEBP", pil_exif(f35=24, px=1024, py=768))
+    assert len(data) > HEAD_BYTES and data.rindex(b"EXIF") > HEAD_BYTES
+    path = tmp_path / "large.webp"
+    path.write_bytes(data)
+    assert exif_reading(path) == ExifFocal(focal_35mm=24.0, pixel_size=(1024, 768)) == exif_reading(data)
 
 
 def test_no_exif_block_is_none_and_unknown_values_are_absent():
@@ -125,7 +176,8 @@ def test_no_exif_block_is_none_and_unknown_values_are_absent():
 
 @pytest.mark.parametrize("data, cause", [
     (jpeg_with_app1(b"XX*\x00" + bytes(20)), r"starts with b'XX\*\\x00', not a TIFF header"),
-    (jpeg_with_app1(tiff_block("<", [], exif_offset=4000)), "the EXIF block's Exif IFD offset 4000 lies outside its 32 bytes"),
+    (jpeg_with_app1(tiff_block("<", [], exif_offset=4000)),
+     "the EXIF block's Exif IFD offset 4000 lies outside its 32 bytes"),
     (jpeg_with_app1(b"II*\x00" + struct.pack("<IH", 8, 60000) + bytes(30)), "IFD0 declares 60000 entries"),
     (jpeg_with_app1(tiff_block("<", [(FOCAL_MM, 5, 1, struct.pack("<I", 10**6))])),
      r"tag 0x920A points at bytes 1000000–1000008, beyond its 44"),
@@ -231,6 +283,18 @@ def test_the_collection_worker_reads_exif_from_the_bytes_and_from_the_path(tmp_p
     assert json.loads(row["quality"])["exif"] == ""
 
 
+def test_a_photo_turned_by_its_orientation_tag_keeps_its_exif_focal(tmp_path):
+    # OpenCV applies EXIF Orientation 6 (turn 90°): the decoded image is 240×320 while EXIF records 320×240.
+    exif = pil_exif(f35=26, px=320, py=240)
+    exif[0x0112] = 6
+    path = tmp_path / "turned.jpg"
+    path.write_bytes(encoded(cv2.resize(photo("brick"), (320, 240)), "JPEG", exif))
+    cal = ClassicalCalibrator().calibrate(path)
+    assert cal.image_size == (240, 320)
+    focal = 26 * 400 / FRAME_35MM_DIAGONAL
+    assert cal.exif == f"EXIF FocalLengthIn35mmFilm 26 mm: {focal:.1f} px, a prior of σ 0.1"
+
+
 # --------------------------------------------------------------------------- the CLI
 
 def test_calibrate_reports_the_exif_focal_and_no_exif_turns_it_off(tmp_path, capsys):
@@ -270,4 +334,3 @@ def test_eval_takes_each_photos_exif_focal_and_records_the_switch(tmp_path):
     assert main(["eval", "--dataset", "synthetic", "--root", str(root), "--model", "classical", "--no-exif",
                  "--out", str(tmp_path / "out"), "--no-progress"]) == 0
     assert json.loads((tmp_path / "out" / "summary.json").read_text())["exif"] is False
-

@@ -18,14 +18,21 @@ with atheris.instrument_imports():
 
 
 def _block() -> bytes:
-    """A little-endian EXIF block: IFD0 → Exif IFD with the lens tags (a RATIONAL out of line)."""
-    entries = [(0xA405, 3, 1, struct.pack("<H", 28)), (0xA002, 4, 1, struct.pack("<I", 4000)),
-               (0xA003, 4, 1, struct.pack("<I", 3000)), (0xA210, 3, 1, struct.pack("<H", 2)),
-               (0x920A, 5, 1, struct.pack("<I", 26 + 2 + 12 * 6 + 4)), (0xA20E, 5, 1, struct.pack("<I", 26 + 2 + 12 * 6 + 12))]
-    ifd0 = struct.pack("<H", 1) + struct.pack("<HHII", 0x8769, 4, 1, 26) + struct.pack("<I", 0)
-    exif = struct.pack("<H", len(entries)) + b"".join(struct.pack("<HHI", t, k, n) + v.ljust(4, b"\0")
-                                                      for t, k, n, v in entries) + struct.pack("<I", 0)
-    return b"II*\x00" + struct.pack("<I", 8) + ifd0 + exif + struct.pack("<IIII", 58, 10, 30000, 10)
+    """A little-endian EXIF block: IFD0 (Orientation, the Exif IFD pointer) → the Exif IFD with the lens tags,
+    its rationals out of line after it."""
+    rationals = [(0x920A, (58, 10)), (0xA20E, (30000, 10)), (0xA404, (2, 1))]
+    inline = [(0xA405, 3, struct.pack("<H", 28)), (0xA002, 4, struct.pack("<I", 4000)),
+              (0xA003, 4, struct.pack("<I", 3000)), (0xA210, 3, struct.pack("<H", 2))]
+    exif_at = 8 + 2 + 12 * 2 + 4
+    data_at = exif_at + 2 + 12 * (len(inline) + len(rationals)) + 4
+    entries = [(t, k, v) for t, k, v in inline] + [(t, 5, struct.pack("<I", data_at + 8 * i))
+                                                   for i, (t, _) in enumerate(rationals)]
+    ifd0 = struct.pack("<H", 2) + struct.pack("<HHIHH", 0x0112, 3, 1, 6, 0) \
+        + struct.pack("<HHII", 0x8769, 4, 1, exif_at) + struct.pack("<I", 0)
+    exif = struct.pack("<H", len(entries)) + b"".join(struct.pack("<HHI", t, k, 1) + v.ljust(4, b"\0")
+                                                      for t, k, v in entries) + struct.pack("<I", 0)
+    values = b"".join(struct.pack("<II", *r) for _, r in rationals)
+    return b"II*\x00" + struct.pack("<I", 8) + ifd0 + exif + values
 
 
 BLOCK = _block()
