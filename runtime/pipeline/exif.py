@@ -17,6 +17,7 @@ import math
 import struct
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterator
 
 from runtime.errors import InvalidOptionError, SofiEdgeError
 from runtime.pipeline.image_header import jpeg_segments
@@ -163,29 +164,35 @@ def _jpeg(d: bytes) -> bytes | None:
 
 
 def _png(d: bytes) -> bytes | None:
-    i = 8
-    for _ in range(MAX_CHUNKS):
-        if i + 8 > len(d):
-            break
-        length, kind = struct.unpack(">I4s", d[i:i + 8])
+    for kind, at, length in _chunks(d, 8, png=True):
         if kind == b"eXIf":
-            return _chunk(d, i + 8, length, "PNG's eXIf")
+            return _chunk(d, at, length, "PNG's eXIf")
         if kind in (b"IDAT", b"IEND"):            # the eXIf chunk is written before the image data
             return None
-        i += 12 + length
     return None
 
 
 def _webp(d: bytes) -> bytes | None:
-    i = 12
+    for kind, at, length in _chunks(d, 12, png=False):
+        if kind == b"EXIF":
+            return _chunk(d, at, length, "WebP's EXIF")
+    return None
+
+
+def _chunks(d: bytes, i: int, png: bool) -> Iterator[tuple[bytes, int, int]]:
+    """``(kind, data offset, declared length)`` of the chunks of a PNG (from ``i``, after its signature) or a
+    WebP (after the RIFF header), at most ``MAX_CHUNKS``, while a whole chunk header fits in ``d``."""
     for _ in range(MAX_CHUNKS):
         if i + 8 > len(d):
-            break
-        kind, length = struct.unpack("<4sI", d[i:i + 8])
-        if kind == b"EXIF":
-            return _chunk(d, i + 8, length, "WebP's EXIF")
-        i += 8 + length + (length & 1)            # chunks are padded to an even size
-    return None
+            return
+        if png:                                   # length, type … CRC
+            length, kind = struct.unpack(">I4s", d[i:i + 8])
+            yield kind, i + 8, length
+            i += 12 + length
+        else:                                     # fourcc, size, data padded to an even size
+            kind, length = struct.unpack("<4sI", d[i:i + 8])
+            yield kind, i + 8, length
+            i += 8 + length + (length & 1)
 
 
 def _chunk(d: bytes, start: int, length: int, what: str) -> bytes:
