@@ -331,6 +331,7 @@ def test_eval_takes_each_photos_exif_focal_and_records_the_switch(tmp_path):
     for a, b in zip(on, off):
         # The prior pulls the FoV towards the EXIF's (narrower) one; without it the FoV is the blind one.
         assert a["pred-fovy"] < b["pred-fovy"], (a, b)
+        assert a["focal-source"] == "exif" and b["focal-source"] == "vanishing points"
     assert main(["eval", "--dataset", "synthetic", "--root", str(root), "--model", "classical", "--no-exif",
                  "--out", str(tmp_path / "out"), "--no-progress"]) == 0
     assert json.loads((tmp_path / "out" / "summary.json").read_text())["exif"] is False
