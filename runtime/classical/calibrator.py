@@ -239,6 +239,12 @@ class ClassicalCalibrator:
                                    horizon=self._horizon_given, ensemble=self.ensemble, focal_px=focal_px,
                                    principal_point=principal_point, focal_sigma=self.focal_sigma, exif=self.exif)
 
+    @property
+    def reads_exif(self) -> bool:
+        """Does a photo's EXIF focal count here (``exif`` on, no ``focal_px``)? Callers that decode a file
+        themselves read its EXIF for ``calibrate(exif=)`` only then."""
+        return self.exif and self.focal_px is None
+
     def calibrate(self, image: np.ndarray | str | Path, segments: np.ndarray | None = None,
                   exif: ExifFocal | ExifError | None | object = NOT_READ) -> ClassicalCalibration:
         """Calibrate one image (uint8 BGR array or path); ``segments`` ``[N, 4]`` px skip the detector;
@@ -249,11 +255,12 @@ class ClassicalCalibrator:
         where = f" ({image})" if isinstance(image, (str, Path)) else ""
         shift, known = self._shift(w, h, where), self._known_focal(w, h, where)
         sigma, source, exif_note = self.focal_sigma, ("prior" if self.focal_sigma is not None else "given"), ""
-        if exif is NOT_READ and isinstance(image, (str, Path)) and self.exif and known is None:
-            exif = exif_reading(image)
-        if exif is not NOT_READ and self.exif and known is None:
-            known, exif_note = _exif_focal(exif, w, h)
-            sigma, source = EXIF_FOCAL_SIGMA, "exif"
+        if self.reads_exif:
+            if exif is NOT_READ and isinstance(image, (str, Path)):
+                exif = exif_reading(image)
+            if exif is not NOT_READ:
+                known, exif_note = _exif_focal(exif, w, h)
+                sigma, source = EXIF_FOCAL_SIGMA, "exif"
         held = known if sigma is None else None       # a prior leaves the frame's focal free
         if segments is None:
             segs, backend = detect_segments(bgr, self.lines_backend, return_backend=True)

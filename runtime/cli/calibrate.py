@@ -78,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"{prog}: engine {calibrator.engine} ({calibrator.engine_reason})", file=sys.stderr)
     except SofiEdgeError as exc:
         return error_exit(prog, exc)
-    reads_exif = getattr(calibrator, "exif", False) is True
+    reads_exif = getattr(calibrator, "reads_exif", False)
     if reads_exif:
         from runtime.pipeline.exif import exif_reading
     sources, bad = expand_inputs(args.paths)

@@ -113,19 +113,18 @@ class CalibratorWorker:
         results: list = list(images)
         # The classical calibrator takes a photo's EXIF focal as a prior, as `sofi-edge calibrate` does.
         readings = [self._exif(blobs[j] if blobs is not None else batch["path"][j]) for j in good] \
-            if getattr(self.calibrator, "exif", False) is True else None
-
-        def hint(at: list[int]) -> dict:
-            return {} if readings is None else {"exif": [readings[i] for i in at]}
+            if getattr(self.calibrator, "reads_exif", False) else None
         try:
+            together = {} if readings is None else {"exif": readings}
             for j, res in zip(good, self.calibrator.calibrate_batch([images[j] for j in good], errors="return",
-                                                                    **hint(list(range(len(good)))))):
+                                                                    **together)):
                 results[j] = res
         except Exception:
             # Something outside the calibrators' per-input errors: isolate it to the input that raised it.
             for i, j in enumerate(good):
+                one = {} if readings is None else {"exif": [readings[i]]}
                 try:
-                    results[j] = self.calibrator.calibrate_batch([images[j]], errors="return", **hint([i]))[0]
+                    results[j] = self.calibrator.calibrate_batch([images[j]], errors="return", **one)[0]
                 except Exception as exc:        # noqa: BLE001 — one row per input, whatever went wrong
                     results[j] = exc
         return rows_to_table([self._row(k, i, r) for k, i, r in zip(keys, indices, results)])

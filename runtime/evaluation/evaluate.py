@@ -150,7 +150,7 @@ def evaluate(items: list[Item], predictor, *, official_lines: bool = False,
             segments = read_segments(item.lines) if official_lines else None
             use = predictor.with_camera(**dataset_camera(item, image.shape[1], image.shape[0])) if camera else predictor
             # The classical calibrator takes the photo's EXIF focal as a prior, as on `sofi-edge calibrate`.
-            hint = {"exif": exif_reading(item.image)} if getattr(use, "exif", False) is True else {}
+            hint = {"exif": exif_reading(item.image)} if getattr(use, "reads_exif", False) else {}
             t0 = time.perf_counter()
             cal = use.calibrate(image, segments, **hint)
             seconds = time.perf_counter() - t0

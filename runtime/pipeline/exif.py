@@ -272,4 +272,4 @@ def _positive(field: tuple | None) -> float | None:
     if field is None:
         return None
     v = float(field[1][0])
-    return v if math.isfinite(v) and v > 0 else None
+    return v if _finite_positive(v) else None
