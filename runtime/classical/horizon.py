@@ -66,7 +66,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from runtime.classical.vanishing import ManhattanFit, VPParams, log10_binomial_tail, segment_geometry, sin2_to_points
+from runtime.classical.vanishing import ManhattanFit, VPParams, log10_nfa, segment_geometry, sin2_to_points
 
 
 KNOWN_FOCAL_SIGMA = 0.01           # σ(log f) of a focal the caller gives (a lens calibration's, about 1 %)
@@ -236,9 +236,7 @@ def horizontal_vps(geo: dict, zenith: np.ndarray | None, tau2: float, vp: VPPara
     np.maximum(gain, 0, out=gain)
     gain *= length.astype(np.float32)
     alive = np.ones(len(idx), bool)
-    p = 2 * vp.threshold_deg / 180.0
     n_used = len(idx)
-    log10_tests = math.log10(max(n_used * (n_used - 1) / 2, 1.0))
     noise = math.sin(math.radians(hp.noise_floor_deg))
     out_v, out_c, out_nfa = [], [], []
     for k in range(hp.max_vps):
@@ -252,9 +250,12 @@ def horizontal_vps(geo: dict, zenith: np.ndarray | None, tau2: float, vp: VPPara
             if inl.sum() < 2:
                 break
             v, cov = point_from_lines(lines_u[inl], length[inl], noise)
-        inl = alive & (sin2_to_points(v[None], sub)[0] < tau2)
+        sin2_v = sin2_to_points(v[None], sub)[0]
+        inl = alive & (sin2_v < tau2)
         count = int(inl.sum())
-        nfa = log10_tests + float(log10_binomial_tail(n_used, np.array([count]), p)[0])
+        # At τ alone: each point here is refitted to its own inliers from a pair of segments, which
+        # tightens their residuals beyond chance, and finer precisions then let clutter through.
+        nfa = float(log10_nfa(np.where(inl, 0, -1), sin2_v, 1, n_used, vp.threshold_deg)[0])
         if count < vp.min_inliers or nfa >= math.log10(vp.nfa_max):
             break
         v, cov = point_from_lines(lines_u[inl], length[inl], noise)

@@ -26,16 +26,18 @@ direction ``d`` has the vanishing point ``v = (f_n·d_x, f_n·d_y, d_z)``.
    marginal σ of ``log f`` (rotation free) shows that the segments do not fix the
    focal (above ``focal_sigma_max``), the focal is held at ``prior_fov_deg``.
 5. **Significance** (a contrario): a segment of uniformly random direction agrees
-   with a given point with probability ``p = 2τ/π``; a vanishing point with ``k``
+   with a given point within τ with probability ``p = 2τ/π``; a vanishing point with ``k``
    of ``n`` segments is kept when ``NFA = N_tests·P[Binomial(n, p) ≥ k] < nfa_max``,
-   ``N_tests = n(n−1)/2`` (the candidate points). The focal counts as fitted only
-   with two such vanishing points.
+   ``N_tests = n(n−1)/2`` (the candidate points), tested at τ and at the finer precisions
+   ``nfa_precisions·τ`` (each with its own ``p`` and ``k``; the best, times the number of
+   precisions). The focal counts as fitted only with two such vanishing points.
 
 A known focal (``fit_manhattan(..., focal_n=)``) makes every hypothesis three segments and that
 focal, and is held through the refinement.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -61,9 +63,18 @@ class VPParams:
     noise_floor_deg: float = 0.1        # smallest angular noise assumed per segment (of mean length)
     min_inliers: int = 5                # a vanishing point needs at least this many segments
     nfa_max: float = 0.01               # expected number of chance vanishing points this strong
+    # Fractions of τ the frame's significance is also tested at: a few long segments that agree to a
+    # fraction of τ (a door's edges and a room's corner) are as unlikely by chance as many that agree to τ.
+    nfa_precisions: tuple[float, ...] = (0.25, 0.5, 1.0)
     candidates: int = 3                 # distinct best hypotheses refined; the best refined one wins
     rounds: int = 3                     # assignment / refinement rounds
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        fracs = tuple(float(x) for x in self.nfa_precisions)
+        if not fracs or not all(0.0 < x <= 1.0 for x in fracs):
+            raise ValueError(f"nfa_precisions must be fractions of the threshold in (0, 1], not {self.nfa_precisions!r}")
+        object.__setattr__(self, "nfa_precisions", fracs)
 
 
 @dataclass
@@ -277,18 +288,34 @@ def refine(frame: np.ndarray, focal_n: float, label: np.ndarray, geo: dict, weig
 
 # --------------------------------------------------------------------------- significance
 
-def log10_binomial_tail(n: int, k: np.ndarray, p: float) -> np.ndarray:
-    """``log10 P[Binomial(n, p) ≥ k]`` for each ``k`` ``[V]`` (vectorised over the tail terms)."""
-    k = np.asarray(k, np.int64)
+@functools.lru_cache(maxsize=64)
+def _log_binomial_coefficients(n: int) -> np.ndarray:
+    """``log C(n, j)`` for j = 0…n (read-only; one fit asks for the same few n many times)."""
     logfact = np.concatenate([[0.0], np.cumsum(np.log(np.arange(1, n + 1)))])
+    out = logfact[n] - logfact - logfact[::-1]
+    out.setflags(write=False)
+    return out
+
+
+def log10_binomial_tail(n: int, k: np.ndarray, p: float | np.ndarray) -> np.ndarray:
+    """``log10 P[Binomial(n, p) ≥ k]`` for each ``k`` ``[V]``; for probabilities ``p`` ``[P]``, ``[P, V]``
+    (``k`` then ``[V]`` or ``[P, V]``). Vectorised over the tail terms."""
+    k = np.asarray(k, np.int64)
+    ps = np.atleast_1d(np.asarray(p, np.float64))
     j = np.arange(n + 1)
-    logpmf = logfact[n] - logfact[j] - logfact[n - j] + j * math.log(p) + (n - j) * math.log1p(-p)
+    logpmf = (_log_binomial_coefficients(n)[None] + j[None] * np.log(ps)[:, None]
+              + (n - j)[None] * np.log1p(-ps)[:, None])                       # [P, n + 1]
     # tail[k] = log Σ_{j ≥ k} pmf(j), a reversed log-cumulative-sum
-    top = np.maximum.accumulate(logpmf[::-1])[::-1]
+    top = np.maximum.accumulate(logpmf[:, ::-1], axis=1)[:, ::-1]
+    peak = logpmf.max(axis=1, keepdims=True)
     with np.errstate(divide="ignore"):
-        tail = np.log(np.cumsum(np.exp(logpmf - logpmf.max())[::-1])[::-1]) + logpmf.max()
+        tail = np.log(np.cumsum(np.exp(logpmf - peak)[:, ::-1], axis=1)[:, ::-1]) + peak
     tail = np.maximum(tail, top)                      # guard the far tail against underflow to -inf
-    return np.where(k <= 0, 0.0, tail[np.clip(k, 0, n)] / math.log(10))
+    kk = np.broadcast_to(np.atleast_1d(k), (len(ps), k.shape[-1] if k.ndim else 1))
+    out = np.where(kk <= 0, 0.0, np.take_along_axis(tail, np.clip(kk, 0, n), axis=1) / math.log(10))
+    if k.ndim == 0:
+        out = out[:, 0]
+    return out[0] if np.ndim(p) == 0 else out
 
 
 # --------------------------------------------------------------------------- the search
@@ -321,11 +348,24 @@ def _noise_floor(params: VPParams) -> float:
     return math.sin(math.radians(params.noise_floor_deg))
 
 
-def _significance(label: np.ndarray, n_used: int, params: VPParams) -> tuple[np.ndarray, np.ndarray]:
+def log10_nfa(label: np.ndarray, sin2: np.ndarray, k_vps: int, n_used: int, threshold_deg: float,
+              precisions: tuple[float, ...] = (1.0,)) -> np.ndarray:
+    """log10 NFA ``[k_vps]`` of the points that ``label`` ``[M]`` (−1: none) assigns segments to, given their
+    ``sin²θ`` ``[M]`` to it, among ``n_used`` segments: the least over ``τ_j = precisions·threshold_deg`` of
+    ``N_tests·P[Binomial(n, 2τ_j/π) ≥ k_j]``, with ``k_j`` the segments within ``τ_j`` and ``N_tests`` the
+    candidate points times the precisions tried.
+    """
+    taus = threshold_deg * np.asarray(precisions, np.float64)
+    base = math.log10(max(n_used * (n_used - 1) / 2, 1.0) * len(taus))
+    within = np.sin(np.radians(taus)) ** 2
+    counts = np.stack([np.bincount(label[(label >= 0) & (sin2 < t2)], minlength=k_vps)[:k_vps] for t2 in within])
+    return base + log10_binomial_tail(n_used, counts, 2 * taus / 180.0).min(axis=0)
+
+
+def _significance(label: np.ndarray, sin2: np.ndarray, n_used: int, params: VPParams) -> tuple[np.ndarray, np.ndarray]:
     """Inlier counts ``[3]`` and log10 NFA ``[3]`` (inf below ``min_inliers``) of a labelling ``[n_used]``."""
     counts = np.bincount(label[label >= 0], minlength=3)[:3]
-    p = 2 * params.threshold_deg / 180.0
-    nfa = math.log10(max(n_used * (n_used - 1) / 2, 1.0)) + log10_binomial_tail(n_used, counts, p)
+    nfa = log10_nfa(label, sin2, 3, n_used, params.threshold_deg, params.nfa_precisions)
     return counts, np.where(counts >= params.min_inliers, nfa, np.inf)
 
 
@@ -342,6 +382,21 @@ def _distinct(frames: np.ndarray, order: np.ndarray, k: int, min_angle_deg: floa
     return chosen
 
 
+def _free_focal_trial(frame: np.ndarray, f: float, label: np.ndarray, inl: np.ndarray, geo: dict, tau2: float,
+                      params: VPParams) -> tuple[np.ndarray, float] | None:
+    """The frame and focal refined with the focal free, if that makes two vanishing points significant
+    and the focal well fixed and in range; else None."""
+    f_lo, f_hi = (1 / math.tan(math.radians(x) / 2) for x in params.fov_range_deg[::-1])
+    sub = _subset(geo, inl)
+    frame_t, f_t, cov, _ = refine(frame, f, label[inl].astype(np.int64), sub, sub["length"],
+                                  noise_floor=_noise_floor(params))
+    if not (math.sqrt(max(cov[3, 3], 0.0)) <= params.focal_sigma_max and f_lo <= f_t <= f_hi):
+        return None
+    label_t, sin2_t = _assign(frame_t, f_t, geo, tau2)
+    _, nfa = _significance(label_t, sin2_t, len(label_t), params)
+    return (frame_t, f_t) if (nfa < math.log10(params.nfa_max)).sum() >= 2 else None
+
+
 def _refine_candidate(frame: np.ndarray, f: float, geo: dict, tau2: float,
                       params: VPParams, known: bool = False) -> tuple[np.ndarray, float, bool]:
     """Alternate assignment and LM from one hypothesis; returns frame, focal, whether the focal was fitted
@@ -351,16 +406,22 @@ def _refine_candidate(frame: np.ndarray, f: float, geo: dict, tau2: float,
     log10_max = math.log10(params.nfa_max)
     fixed: float | None = f if known else None
     for _ in range(params.rounds):
-        label, _ = _assign(frame, f, geo, tau2)
+        label, sin2 = _assign(frame, f, geo, tau2)
         # A lone segment is no evidence of a VP, yet it can pull an ill-conditioned focal
         # (two far VPs) by 30 %: VPs of one segment do not steer the fit.
-        counts, nfa = _significance(label, len(label), params)
+        counts, nfa = _significance(label, sin2, len(label), params)
         sig = nfa < log10_max
         inl = (label >= 0) & (counts >= 2)[np.maximum(label, 0)]
         if inl.sum() < 3:
             break
         if fixed is None and sig.sum() < 2:
-            fixed = f = f_prior                       # the focal needs two real vanishing points
+            # The focal needs two real vanishing points. With one, the hypothesis's focal (from three or four
+            # segments) can hold the second's segments just off it, so it is tried free before it is held.
+            trial = _free_focal_trial(frame, f, label, inl, geo, tau2, params) if sig.sum() == 1 else None
+            if trial is not None:
+                frame, f = trial
+                continue
+            fixed = f = f_prior
         sub = _subset(geo, inl)
         frame, f, cov, _ = refine(frame, f, label[inl].astype(np.int64), sub, sub["length"], fixed_focal=fixed,
                                   noise_floor=_noise_floor(params))
@@ -404,7 +465,7 @@ def fit_manhattan(segments: np.ndarray, width: int, height: int, params: VPParam
     sin_res = np.ones(n_all)
     label[order] = label_used
     sin_res[order] = np.sqrt(np.minimum(sin2_used, 1.0))
-    counts, nfa = _significance(label_used, len(order), params)
+    counts, nfa = _significance(label_used, sin2_used, len(order), params)
     significant = nfa < math.log10(params.nfa_max)
     # (A known focal was held, so observed is False here and the uncertainty holds it too.)
     up_sigma, f_sigma = _uncertainty(frame, f, label_used, significant, geo, None if observed else f,

@@ -29,7 +29,8 @@ def run(args: argparse.Namespace) -> int:
     show = args.progress if args.progress is not None else sys.stderr.isatty()
     progress = Progress(args.n, show)
     try:
-        stats = write_dataset(args.out, args.n, args.seed, width, height, lines=args.lines, progress=progress.step)
+        stats = write_dataset(args.out, args.n, args.seed, width, height, lines=args.lines, progress=progress.step,
+                              scene=args.scene)
     except (SofiEdgeError, OSError) as exc:
         progress.clear()
         return error_exit(prog, exc)
@@ -40,11 +41,13 @@ def run(args: argparse.Namespace) -> int:
 
 
 def register(subparsers) -> None:
+    from runtime.evaluation.synth import SCENES
     from runtime.pipeline.lines import BACKENDS
 
     p = subparsers.add_parser(
-        "synth", help="render synthetic street scenes with exact camera ground truth",
-        description="Render Manhattan-world street scenes (facades, windows, doors, road markings, sky, noise) "
+        "synth", help="render synthetic street or indoor scenes with exact camera ground truth",
+        description="Render Manhattan-world street scenes (facades, windows, doors, road markings, sky, noise), "
+                    "or rooms and corridors with --scene room, "
                     "under random pitch, roll, FoV, yaw and camera height, written in the Google Street View "
                     "layout: images/, lines/ (LSD segments), synthetic.csv (FoV, pitch, roll, focal, two "
                     "horizontal VPs) and synthetic.json. Evaluate with `sofi-edge eval --dataset synthetic`.")
@@ -52,6 +55,9 @@ def register(subparsers) -> None:
     p.add_argument("--n", type=int, required=True, metavar="N", help="number of images")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (image i depends on S and i only)")
     p.add_argument("--size", type=parse_size, default=(640, 640), metavar="WxH", help="image size (default 640x640)")
+    p.add_argument("--scene", choices=SCENES, default="street",
+                   help="street (facades, road; the default) or room (rooms and corridors seen from inside: "
+                        "floor tiles or planks, ceiling panels or lights, doors, windows, frames)")
     p.add_argument("--lines", choices=("auto",) + BACKENDS, default="auto", help="LSD backend for the line files")
     add_progress_flag(p)
     p.set_defaults(func=run)

@@ -137,6 +137,7 @@ class SynthRanges:
     hfov: tuple[float, float] = (45.0, 100.0)
     yaw: tuple[float, float] = (0.0, 360.0)
     camera_height: tuple[float, float] = (1.2, 3.5)
+    room_camera_height: tuple[float, float] = (1.1, 1.9)    # indoors: hand-held
 
 
 # --------------------------------------------------------------------------- scene
@@ -308,6 +309,125 @@ def build_scene(rng: np.random.Generator, eye: np.ndarray) -> Scene:
     return b.scene([r[1:] for r in boxes])
 
 
+@dataclass(frozen=True)
+class Room:
+    """A closed box room (or corridor) around the camera: ``|x| ≤ half_x``, ``z0 ≤ z ≤ z1``, the floor at
+    y = 0 and the ceiling at y = −height (y down)."""
+
+    half_x: float
+    z0: float
+    z1: float
+    height: float
+
+
+ROOM_MARGIN = 0.6        # m; the camera's least distance from a room's walls and ceiling (NEAR stays unseen)
+
+
+def random_room(rng: np.random.Generator) -> tuple[Room, bool]:
+    """The extents of a room or, one time in three, a corridor (its ceiling is set with the camera)."""
+    corridor = bool(rng.random() < 1 / 3)
+    width = rng.uniform(1.8, 3.2) if corridor else rng.uniform(3.0, 9.0)
+    length = rng.uniform(10.0, 40.0) if corridor else rng.uniform(3.0, 12.0)
+    z0 = -rng.uniform(ROOM_MARGIN, length - ROOM_MARGIN)
+    return Room(width / 2, z0, z0 + length, rng.uniform(2.4, 3.6)), corridor
+
+
+_WALL_COLORS = np.array([[225, 228, 230], [200, 215, 225], [170, 190, 205], [215, 205, 185], [180, 200, 190],
+                         [150, 160, 170], [205, 225, 235], [120, 150, 175]], float)
+
+
+def _room_wall(b: _SceneBuilder, rng: np.random.Generator, corner: np.ndarray, axis: np.ndarray, width: float,
+               height: float, normal: np.ndarray, color: np.ndarray, corridor: bool) -> None:
+    """One inner wall: the face, a skirting board, maybe a rail, then doors, windows and frames side by side."""
+    up = UP_WORLD
+    b.rects(corner, axis * width, up * height, normal, color)
+    b.rects(corner, axis * width, up * rng.uniform(0.06, 0.15), normal, _jitter(rng, color * rng.uniform(0.5, 0.8), 8))
+    if rng.random() < 0.3:                       # a chair rail
+        b.rects(corner + up * rng.uniform(0.8, 1.0), axis * width, up * rng.uniform(0.04, 0.1), normal,
+                _jitter(rng, color * 0.7, 8))
+    u = rng.uniform(0.2, 1.0)
+    while u < width - 0.5:
+        kind = rng.choice(3, p=[0.55, 0.15, 0.3] if corridor else [0.25, 0.35, 0.4])
+        if kind == 0:                            # a door in its frame
+            w, h, y0 = rng.uniform(0.8, 1.0), min(rng.uniform(2.0, 2.2), height - 0.2), 0.0
+        elif kind == 1:                          # a window in its frame
+            y0 = rng.uniform(0.75, 1.0)
+            w, h = rng.uniform(0.8, 2.0), min(rng.uniform(1.0, 1.6), height - y0 - 0.2)
+        else:                                    # a picture, a notice board, a cabinet front
+            w, h = rng.uniform(0.3, 1.2), rng.uniform(0.3, 0.9)
+            y0 = rng.uniform(1.0, max(1.01, min(1.9, height - h - 0.2)))
+        if u + w > width - 0.2:
+            break
+        fw = rng.uniform(0.04, 0.1)
+        origin = corner + axis * u + up * y0
+        below = fw if y0 > 0 else 0.0            # a door's frame stops at the floor
+        b.rects(origin - axis * fw - up * below, axis * (w + 2 * fw), up * (h + fw + below), normal,
+                _jitter(rng, rng.choice([[235, 235, 235], [60, 60, 65], color * 0.6]), 8))
+        fill = ([[60, 80, 110], [40, 60, 90], [150, 170, 185], [90, 70, 50]], [[230, 210, 190], [200, 180, 160]],
+                [[40, 40, 40], [70, 110, 150], [180, 140, 90], [150, 150, 200]])[int(kind)]
+        b.rects(origin, axis * w, up * h, normal, _jitter(rng, fill[rng.integers(len(fill))], 10))
+        u += w + 2 * fw + rng.uniform(0.3, 2.5)
+
+
+def build_room(rng: np.random.Generator, room: Room, corridor: bool) -> Scene:
+    """A closed room seen from inside: floor (tiles, planks or plain), ceiling (panels, lights or plain), four
+    walls with their fittings. From inside a convex box every ray meets one face, so the faces need no
+    order among themselves; each face's decals follow it, larger before smaller."""
+    b = _SceneBuilder()
+    hx, z0, z1, height = room.half_x, room.z0, room.z1, room.height
+    ex, ez = np.array([1.0, 0, 0]), np.array([0, 0, 1.0])
+    floor_c = _jitter(rng, [[90, 110, 130], [60, 90, 140], [150, 150, 150], [110, 120, 120]][rng.integers(4)], 20)
+    b.rects(np.array([-hx, 0, z0]), ex * 2 * hx, ez * (z1 - z0), UP_WORLD, floor_c)
+    style = rng.integers(3)
+    if style == 0:                               # square tiles, every other one darker
+        s = rng.uniform(0.3, 0.8)
+        ox, oz = rng.uniform(0, s, 2)
+        xs, zs = np.arange(-hx - ox, hx, s), np.arange(z0 - oz, z1, s)
+        xx, zz = np.meshgrid(xs, zs)
+        alt = ((np.arange(len(zs))[:, None] + np.arange(len(xs))[None]) % 2 == 1)
+        x_lo, x_hi = np.clip(xx[alt], -hx, hx), np.clip(xx[alt] + s, -hx, hx)
+        z_lo, z_hi = np.clip(zz[alt], z0, z1), np.clip(zz[alt] + s, z0, z1)
+        keep = (x_hi - x_lo > 0.02) & (z_hi - z_lo > 0.02)
+        org = np.stack([x_lo[keep], np.zeros(keep.sum()), z_lo[keep]], 1)
+        b.rects(org, ex * (x_hi - x_lo)[keep, None], ez * (z_hi - z_lo)[keep, None], UP_WORLD,
+                floor_c * rng.uniform(0.7, 0.85))
+    elif style == 1:                             # planks along the room's length, every other one lighter
+        w = rng.uniform(0.12, 0.25)
+        xs = np.arange(-hx, hx - w, 2 * w)
+        b.rects(np.stack([xs, np.zeros_like(xs), np.full_like(xs, z0)], 1), ex * w, ez * (z1 - z0), UP_WORLD,
+                floor_c * rng.uniform(1.1, 1.25))
+    ceil_c = _jitter(rng, [235, 238, 240], 12)
+    ceiling = np.array([-hx, -height, z0])
+    b.rects(ceiling, ex * 2 * hx, ez * (z1 - z0), -UP_WORLD, ceil_c)
+    style = rng.integers(3)
+    if style == 0:                               # a panel grid: strips across, then strips along (two runs)
+        g, t = rng.uniform(0.6, 1.2), rng.uniform(0.025, 0.05)
+        zs, xs = np.arange(z0 + g, z1 - t, g), np.arange(-hx + g, hx - t, g)
+        b.rects(np.stack([np.full_like(zs, -hx), np.full_like(zs, -height), zs], 1), ex * 2 * hx, ez * t,
+                -UP_WORLD, ceil_c * 0.8)
+        b.rects(np.stack([xs, np.full_like(xs, -height), np.full_like(xs, z0)], 1), ex * t, ez * (z1 - z0),
+                -UP_WORLD, ceil_c * 0.8 + 1)
+    elif style == 1:                             # light fittings in rows
+        lw, ll = rng.uniform(0.3, 0.7), rng.uniform(0.6, 1.4)
+        step = ll + rng.uniform(1.0, 3.0)
+        zs = np.arange(z0 + 0.5, z1 - ll - 0.3, step)
+        cols = [0.0] if hx < 2.5 else [-hx / 2, hx / 2]
+        org = np.array([[cx - lw / 2, -height, z] for cx in cols for z in zs]).reshape(-1, 3)
+        b.rects(org, ex * lw, ez * ll, -UP_WORLD, _jitter(rng, [250, 252, 255], 3))
+    light = np.array([math.cos(a := rng.uniform(0, 2 * math.pi)), 0.0, math.sin(a)])
+    base = _jitter(rng, _WALL_COLORS[rng.integers(len(_WALL_COLORS))], 12)
+    walls = (  # corner (at the floor), horizontal axis, width, inward normal
+        (np.array([-hx, 0, z1]), ex, 2 * hx, -ez),
+        (np.array([hx, 0, z0]), -ex, 2 * hx, ez),
+        (np.array([-hx, 0, z0]), ez, z1 - z0, ex),
+        (np.array([hx, 0, z1]), -ez, z1 - z0, -ex),
+    )
+    for corner, axis, width, normal in walls:
+        shade = 0.7 + 0.3 * max(0.0, float(normal @ light))
+        _room_wall(b, rng, corner, axis, width, height, normal, base * shade, corridor)
+    return b.scene([])
+
+
 # --------------------------------------------------------------------------- rasterisation
 
 def clip_near(quads_cam: np.ndarray, near: float = NEAR) -> tuple[np.ndarray, list[np.ndarray]]:
@@ -475,24 +595,38 @@ class SynthSample:
 
 
 def random_camera(rng: np.random.Generator, width: int, height: int, ranges: SynthRanges,
-                  road_half: float) -> SynthCamera:
-    """A camera drawn from ``ranges`` (a range with equal ends is a fixed value) on a road ``road_half`` m wide."""
+                  road_half: float, margin: float = 1.0, indoor: bool = False) -> SynthCamera:
+    """A camera drawn from ``ranges`` (a range with equal ends is a fixed value), at least ``margin`` m inside
+    ``|x| ≤ road_half`` (a road's half-width, or a room's); ``indoor``: its height from ``room_camera_height``."""
     def draw(r: tuple[float, float]) -> float:
         return float(rng.uniform(*r)) if r[1] > r[0] else float(r[0])
 
     pitch, roll, hfov = draw(ranges.pitch), draw(ranges.roll), draw(ranges.hfov)
-    yaw, cam_h = draw(ranges.yaw), draw(ranges.camera_height)
-    x = float(rng.uniform(-road_half + 1.0, road_half - 1.0))
+    yaw, cam_h = draw(ranges.yaw), draw(ranges.room_camera_height if indoor else ranges.camera_height)
+    x = float(rng.uniform(-road_half + margin, road_half - margin))
     return SynthCamera(width, height, pitch, roll, hfov, yaw, (x, -cam_h, 0.0))
 
 
+SCENES = ("street", "room")
+
+
 def sample(seed: int, index: int, width: int = 640, height: int = 640, ranges: SynthRanges = SynthRanges(),
-           noise: bool = True) -> SynthSample:
-    """Image ``index`` of the set drawn from ``seed`` (independent of how many are drawn)."""
+           noise: bool = True, scene: str = "street") -> SynthSample:
+    """Image ``index`` of the ``scene`` set drawn from ``seed`` (independent of how many are drawn):
+    a street, or a room or corridor seen from inside."""
+    if scene not in SCENES:
+        raise ValueError(f"scene {scene!r} is not one of {', '.join(SCENES)}")
     rng = np.random.default_rng([seed, index])
-    camera = random_camera(rng, width, height, ranges, ROAD_HALF_MIN)   # on the road whatever its width
-    scene = build_scene(rng, np.asarray(camera.position))
-    return SynthSample(camera, scene, render(camera, scene, rng, noise))
+    if scene == "street":
+        camera = random_camera(rng, width, height, ranges, ROAD_HALF_MIN)   # on the road whatever its width
+        built = build_scene(rng, np.asarray(camera.position))
+    else:
+        room, corridor = random_room(rng)
+        camera = random_camera(rng, width, height, ranges, room.half_x, ROOM_MARGIN, indoor=True)
+        # The ceiling clears the camera, so that no surface comes nearer than ROOM_MARGIN.
+        room = Room(room.half_x, room.z0, room.z1, max(room.height, -camera.position[1] + ROOM_MARGIN + 0.2))
+        built = build_room(rng, room, corridor)
+    return SynthSample(camera, built, render(camera, built, rng, noise))
 
 
 def csv_row(camera: SynthCamera, image_rel: str, lines_rel: str) -> list[str]:
@@ -509,14 +643,16 @@ def write_lines(path: Path, segments: np.ndarray) -> None:
 
 
 def write_dataset(out: str | Path, n: int, seed: int = 0, width: int = 640, height: int = 640,
-                  ranges: SynthRanges = SynthRanges(), lines: str = "auto", progress=None) -> dict:
+                  ranges: SynthRanges = SynthRanges(), lines: str = "auto", progress=None,
+                  scene: str = "street") -> dict:
     """Write ``n`` images in the Google Street View layout under ``out``; return the run's statistics.
 
     ``out/images/synth_NNNNNN.jpg``, ``out/lines/synth_NNNNNN_line.csv`` (LSD on the
     decoded JPEG, as the datasets ship them), ``out/synthetic.csv`` (no header, GSV
     columns, paths relative to ``out``) and ``out/synthetic.json`` (generator settings
-    and, per image, ``sample_index`` — ``sample(seed, sample_index, W, H, ranges)``
-    rebuilds it — yaw and camera position). ``progress``: called with each image name.
+    and, per image, ``sample_index`` — ``sample(seed, sample_index, W, H, ranges, scene=scene)``
+    rebuilds it — yaw and camera position). ``scene``: ``"street"`` or ``"room"`` (rooms and corridors
+    seen from inside). ``progress``: called with each image name.
     """
     from runtime.pipeline.lines import detect_segments
 
@@ -530,7 +666,7 @@ def write_dataset(out: str | Path, n: int, seed: int = 0, width: int = 640, heig
         t0 = time.perf_counter()
         for attempt in range(20):        # a camera facing a blank wall can leave too few segments
             index = i + attempt * RETRY_STRIDE
-            s = sample(seed, index, width, height, ranges)
+            s = sample(seed, index, width, height, ranges, scene=scene)
             ok, buf = cv2.imencode(".jpg", s.image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
             if not ok:
                 raise OSError("OpenCV could not encode a JPEG; check the opencv-python-headless install.")
@@ -551,7 +687,7 @@ def write_dataset(out: str | Path, n: int, seed: int = 0, width: int = 640, heig
             progress(name)
     (root / CSV_NAME).write_text("\n".join(rows) + ("\n" if rows else ""))
     elapsed = time.perf_counter() - start
-    meta = {"n": n, "seed": seed, "size": [width, height], "ranges": asdict(ranges),
+    meta = {"n": n, "seed": seed, "size": [width, height], "scene": scene, "ranges": asdict(ranges),
             "lines_backend": backend if n else None, "images": extras}
     (root / META_NAME).write_text(json.dumps(meta, indent=1))
     return {"n": n, "seconds": elapsed, "images_per_s": n / elapsed if elapsed > 0 else float("inf"),

@@ -138,6 +138,37 @@ def test_rendered_street_scenes():
     assert metrics.auc(np.array(hl_err), 0.25) > 97.0
 
 
+@pytest.mark.parametrize("bad", [(), (0.0, 1.0), (1.5,), (-0.5, 1.0)])
+def test_nfa_precisions_are_fractions_of_the_threshold(bad):
+    with pytest.raises(ValueError, match="nfa_precisions must be fractions of the threshold"):
+        VPParams(nfa_precisions=bad)
+    assert VPParams(nfa_precisions=[0.5, 1]).nfa_precisions == (0.5, 1.0)
+
+
+def test_rendered_room_scenes():
+    # Rooms and corridors seen from inside (`sofi-edge synth --scene room`), JPEG-compressed, LSD on them.
+    cal = ClassicalCalibrator()
+    up_err, fov_err, hl_err, flagged_blank = [], [], [], []
+    for i in range(12):
+        cam = (s := sample(0, i, 640, 480, scene="room")).camera
+        ok, buf = cv2.imencode(".jpg", s.image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+        c = cal.calibrate(cv2.imdecode(buf, cv2.IMREAD_COLOR))
+        if len(c.segments) < 12:                     # a bare wall or floor filling the view
+            flagged_blank.append(not c.reliable)
+            continue
+        assert c.reliable
+        up_err.append(math.degrees(math.acos(min(1.0, abs(float(c.up @ cam.up))))))
+        fov_err.append(abs(c.vfov - cam.vfov))
+        y = [metrics.horizon_y_pixels(line, 640, 480) for line in (c.horizon, cam.horizon)]
+        hl_err.append(metrics.horizon_error(*y, 480))
+    # Measured: 3 bare views (2–9 segments), all flagged; of the 9 others up 0.05–1.0° (median 0.07°),
+    # FoV median 0.25°, horizon median 0.0024·H — the one miss (15 segments) at 28° FoV and 0.17·H.
+    assert len(flagged_blank) == 3 and all(flagged_blank)
+    assert np.median(up_err) < 0.2 and max(up_err) < 1.5
+    assert np.median(fov_err) < 0.5 and np.median(hl_err) < 0.01
+    assert sum(e < 0.02 for e in hl_err) >= 8
+
+
 @pytest.mark.parametrize("n", [0, 3, 30, 300])
 def test_structureless_segments_give_the_flagged_prior_camera(n):
     cal = ClassicalCalibrator().calibrate(BLANK, random_segments(n, seed=n))
@@ -223,6 +254,37 @@ def test_binomial_tail_matches_the_sum():
         want = sum(math.comb(n, j) * p ** j * (1 - p) ** (n - j) for j in range(k, n + 1))
         assert log10_binomial_tail(n, np.array([k]), p)[0] == pytest.approx(math.log10(want), rel=1e-9, abs=1e-12)
     assert np.isfinite(log10_binomial_tail(2000, np.array([1500]), 0.01)[0])  # far tail, no underflow to −inf
+    # Several probabilities at once: a row each, with the same k or a row of k each.
+    ps, ks = np.array([0.01, 0.03, 0.2]), np.array([[0, 2, 9], [1, 5, 12], [3, 8, 40]])
+    got = log10_binomial_tail(n, ks, ps)
+    assert got.shape == (3, 3)
+    for i, q in enumerate(ps):
+        np.testing.assert_allclose(got[i], log10_binomial_tail(n, ks[i], float(q)), rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(log10_binomial_tail(n, ks[0], ps)[i], log10_binomial_tail(n, ks[0], float(q)),
+                                   rtol=1e-12, atol=1e-12)
+
+
+def test_a_few_long_precise_segments_are_significant():
+    # A camera facing one wall: 60 noisy segments along it, 60 random ones, and only ten vertical edges, exact
+    # (a door, a window, a corner). Counted within τ = 1.5° alone, ten of 130 segments could be chance
+    # (NFA ~0.6), so the zenith was not significant, the focal was held at the prior and the photo flagged.
+    # Within τ/4 ten are far beyond chance, and the zenith with one horizontal VP fixes the focal.
+    w, h = 640, 480
+    pitch, roll_csv, fov = 10.0, -6.0, 50.0
+    focal = (h / 2) / math.tan(math.radians(fov) / 2)
+    frame = manhattan_frame(pitch, roll_csv, 25.0)
+    segs = np.concatenate([project_segments(frame[0:1], focal, w, h, per_direction=10, seed=1),
+                           project_segments(frame[1:2], focal, w, h, per_direction=60, noise_px=0.3, seed=2),
+                           random_segments(60, seed=3)])
+    at_tau = VPParams(nfa_precisions=(1.0,))
+    old = ClassicalCalibrator(params=at_tau).calibrate(BLANK, segs)
+    assert not old.reliable and old.status.startswith(UNRELIABLE) and fit_manhattan(segs, w, h, at_tau).log10_nfa[0] > -2
+    fit = fit_manhattan(segs, w, h)
+    assert fit.significant[:2].all() and fit.log10_nfa[0] < -4 and fit.focal_observed
+    cal = ClassicalCalibrator().calibrate(BLANK, segs)
+    assert cal.reliable and cal.focal_source == "vanishing points"
+    assert up_error_deg(cal, pitch, roll_csv) < 0.2                   # measured 0.085°
+    assert cal.focal_px == pytest.approx(focal, rel=0.03)             # measured 1.4 % short
 
 
 def test_fit_needs_four_segments():
@@ -268,13 +330,15 @@ def test_ensemble_returns_the_member_nearest_the_median_horizon():
 def test_ensemble_skips_unreliable_members_and_raises_only_when_all_are():
     from tests.support.photos import photo
 
-    img = photo("camera")                                              # seed 1 finds no reliable up direction
-    members = [ClassicalCalibrator(params=VPParams(seed=k)).calibrate(img) for k in range(3)]
-    assert [m.reliable for m in members] == [True, False, True]
-    # Two reliable members: both are equally near their median, the first wins.
-    assert ClassicalCalibrator(ensemble=3).calibrate(img).to_dict() == members[0].to_dict()
+    img = photo("camera")                          # weak structure: only some seeds find a reliable up direction
+    members = [ClassicalCalibrator(params=VPParams(seed=k)).calibrate(img) for k in range(5)]
+    assert [m.reliable for m in members] == [False, True, False, False, True]
+    # One reliable member among three: it is the answer.
+    assert ClassicalCalibrator(ensemble=3).calibrate(img).to_dict() == members[1].to_dict()
+    # Two among five: both are equally near their median, the first wins.
+    assert ClassicalCalibrator(ensemble=5).calibrate(img).to_dict() == members[1].to_dict()
     with pytest.raises(NoVanishingPointsError, match="only a horizontal vanishing point|no vanishing point"):
-        ClassicalCalibrator(params=VPParams(seed=1), on_unreliable="raise").calibrate(img)
+        ClassicalCalibrator(params=VPParams(seed=0), on_unreliable="raise").calibrate(img)
     flagged = ClassicalCalibrator(ensemble=4).calibrate(BLANK)
     assert not flagged.reliable and flagged.status.startswith(UNRELIABLE + ": ")
     with pytest.raises(NoVanishingPointsError, match="no reliable vanishing points in the 640x480 image: only 0"):

@@ -360,9 +360,11 @@ def test_cli_classical_with_each_images_own_camera(fixed_camera_set, tmp_path, c
     assert rough_summary["focal_sigma"] == 0.05
     rough_fov = [float(r["fovy-err"]) for r in csv.DictReader((rough / "per_image.csv").open())]
     blind_fov = [r["fovy-err"] for r in evaluate(items, ClassicalCalibrator(), official_lines=True).rows]
-    # between the held focal's 0 and the blind one's (here 6.1° and 0.94°: 0.15° and 0.75°)
-    assert len(rough_fov) == len(blind_fov) == len(rows)
-    assert all(0.0 < r < b for r, b in zip(rough_fov, blind_fov)), (rough_fov, blind_fov)
+    assert len(rough_fov) == len(blind_fov) == len(rows) == 2
+    # Image 1: the segments do not fix the focal (blind: the default FoV, 6.1° off); the prior brings it to 0.15°.
+    assert 0.0 < rough_fov[0] < 0.1 * blind_fov[0], (rough_fov, blind_fov)
+    # Image 2: they fix it (σ 0.5 %, 0.06° off); beside a prior the frame counts at σ ≥ 10 % (round 8): 0.75°.
+    assert 0.0 < rough_fov[1] < 1.0 and blind_fov[1] < 0.2, (rough_fov, blind_fov)
     seeds = tmp_path / "own-seeds"                     # --seeds records the camera beside the spread
     assert cli.main(["eval", "--dataset", "synthetic", "--root", str(fixed_camera_set), "--model", "classical",
                      "--official-lines", "--camera", "dataset", "--focal-sigma", "0.05", "--seeds", "0,1", "--out",

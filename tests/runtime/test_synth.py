@@ -176,3 +176,53 @@ def test_samples_are_deterministic():
     c = synth.sample(6, 2, 160, 120).image
     np.testing.assert_array_equal(a, b)
     assert np.abs(a.astype(int) - c.astype(int)).mean() > 5
+
+
+# --------------------------------------------------------------------------- rooms and corridors
+
+def test_room_edges_meet_the_vanishing_points_and_the_room_is_closed():
+    """Rooms seen from inside: every 3-D edge projects through the VP of its direction (from the CSV row),
+    the camera keeps ROOM_MARGIN from every surface, and no pixel shows the sky/ground background."""
+    corridors = 0
+    for index in range(6):
+        s = synth.sample(SEED, index, 400, 300, noise=False, scene="room")
+        eye = np.asarray(s.camera.position)
+        gap = np.abs(np.einsum("nk,nk->n", s.scene.normals, eye[None] - s.scene.quads[:, 0]))
+        assert gap.min() >= synth.ROOM_MARGIN - 1e-9
+        assert -s.camera.position[1] >= synth.SynthRanges().room_camera_height[0]
+        row = [float(v) for v in synth.csv_row(s.camera, "", "")[2:]]
+        gt = GroundTruth(pitch=row[1], roll=row[2], focal_px=row[3], hvps=np.array(row[4:]).reshape(2, 2))
+        vps = _csv_vps(gt, 400, 300)
+        edges, axis = s.scene.edges()
+        front = np.all(s.camera.to_camera(edges)[..., 2] > 0.5, axis=1)
+        pix = s.camera.project(edges[front])
+        for k in range(3):
+            sel = axis[front] == k
+            if sel.any():
+                assert _angle_to_vp(pix[sel, 0], pix[sel, 1], vps[k]).max() < 1e-7
+        polys, colors = synth.project_scene(s.camera, s.scene)
+        cover = synth.rasterise(polys, colors, 400, 300)[..., 3]
+        # Closed: the seams between faces leave slivers of a few of a pixel's 4×4 sub-pixels open (the erosion
+        # that keeps each face's own area exact), never a pixel more background than room, nor a hole.
+        assert cover.min() > 128 and cover.mean() > 254.9, (cover.min(), cover.mean())
+        depth = np.ptp(s.scene.quads[..., 2])
+        corridors += depth >= 10.0
+    assert 0 < corridors < 6                           # both kinds drawn
+
+
+def test_room_dataset_records_its_scene(tmp_path):
+    stats = synth.write_dataset(tmp_path, 2, seed=SEED, width=320, height=240, scene="room")
+    meta = json.loads((tmp_path / synth.META_NAME).read_text())
+    items, _ = read_dataset("synthetic", tmp_path)
+    assert stats["n"] == 2 and meta["scene"] == "room" and len(items) == 2
+    for item, extra in zip(items, meta["images"]):
+        cam = synth.sample(SEED, extra["sample_index"], 320, 240, scene=meta["scene"]).camera
+        assert (item.gt.pitch, item.gt.roll, item.gt.focal_px) == (cam.pitch, cam.roll, cam.focal_px)
+        assert len(read_segments(item.lines)) >= synth.MIN_SEGMENTS
+    # A street set from the same seed is another set: the scene is part of the recipe.
+    assert synth.sample(SEED, 0, 320, 240).camera != synth.sample(SEED, 0, 320, 240, scene="room").camera
+
+
+def test_unknown_scene_is_refused():
+    with pytest.raises(ValueError, match="scene 'forest' is not one of street, room"):
+        synth.sample(0, 0, 64, 48, scene="forest")
