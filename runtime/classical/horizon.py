@@ -253,8 +253,8 @@ def horizontal_vps(geo: dict, zenith: np.ndarray | None, tau2: float, vp: VPPara
         sin2_v = sin2_to_points(v[None], sub)[0]
         inl = alive & (sin2_v < tau2)
         count = int(inl.sum())
-        # At τ alone: each point here is refitted to its own inliers from a pair of segments, which
-        # tightens their residuals beyond chance, and finer precisions then let clutter through.
+        # At τ alone: each point here starts at the crossing of two segments and is refitted to its own
+        # inliers, which pulls their residuals below chance's; tested finer too, clutter got through.
         nfa = float(log10_nfa(np.where(inl, 0, -1), sin2_v, 1, n_used, vp.threshold_deg)[0])
         if count < vp.min_inliers or nfa >= math.log10(vp.nfa_max):
             break

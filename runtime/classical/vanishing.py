@@ -71,6 +71,8 @@ class VPParams:
     seed: int = 0
 
     def __post_init__(self) -> None:
+        if not 0.0 < self.threshold_deg < 90.0:
+            raise ValueError(f"threshold_deg must be an angle in (0, 90) degrees, not {self.threshold_deg!r}")
         fracs = tuple(float(x) for x in self.nfa_precisions)
         if not fracs or not all(0.0 < x <= 1.0 for x in fracs):
             raise ValueError(f"nfa_precisions must be fractions of the threshold in (0, 1], not {self.nfa_precisions!r}")
@@ -143,6 +145,12 @@ def vps_of(directions: np.ndarray, focal_n: np.ndarray | float) -> np.ndarray:
     return np.concatenate([directions[..., :2] * f[..., None], directions[..., 2:3]], axis=-1)
 
 
+def _focal_range(params: VPParams) -> tuple[float, float]:
+    """The least and greatest normalised focal: those of ``fov_range_deg``'s widest and narrowest FoV."""
+    narrow, wide = params.fov_range_deg
+    return 1 / math.tan(math.radians(wide) / 2), 1 / math.tan(math.radians(narrow) / 2)
+
+
 def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-300)
 
@@ -176,7 +184,7 @@ def hypotheses(geo: dict[str, np.ndarray], params: VPParams, rng: np.random.Gene
     prob = geo["length"] / geo["length"].sum()
     idx = rng.choice(n, size=(m_half + m_three, 4), p=prob)
     lines = geo["lines"]
-    f_lo, f_hi = (1 / math.tan(math.radians(x) / 2) for x in params.fov_range_deg[::-1])
+    f_lo, f_hi = _focal_range(params)
 
     # Four segments: two VPs and the focal from their orthogonality.
     a = idx[:m_half]
@@ -298,8 +306,9 @@ def _log_binomial_coefficients(n: int) -> np.ndarray:
 
 
 def log10_binomial_tail(n: int, k: np.ndarray, p: float | np.ndarray) -> np.ndarray:
-    """``log10 P[Binomial(n, p) ≥ k]`` for each ``k`` ``[V]``; for probabilities ``p`` ``[P]``, ``[P, V]``
-    (``k`` then ``[V]`` or ``[P, V]``). Vectorised over the tail terms."""
+    """``log10 P[Binomial(n, p) ≥ k]`` for each ``k`` ``[V]`` (a scalar ``k``: a scalar); for probabilities
+    ``p`` ``[P]`` (in (0, 1)), ``[P, V]`` with ``k`` ``[V]`` or ``[P, V]`` (a scalar ``k``: ``[P]``).
+    Vectorised over the tail terms. ``k > n`` is clipped to ``n`` (conservative: ``P[X = n]``, not −∞)."""
     k = np.asarray(k, np.int64)
     ps = np.atleast_1d(np.asarray(p, np.float64))
     j = np.arange(n + 1)
@@ -386,7 +395,7 @@ def _free_focal_trial(frame: np.ndarray, f: float, label: np.ndarray, inl: np.nd
                       params: VPParams) -> tuple[np.ndarray, float] | None:
     """The frame and focal refined with the focal free, if that makes two vanishing points significant
     and the focal well fixed and in range; else None."""
-    f_lo, f_hi = (1 / math.tan(math.radians(x) / 2) for x in params.fov_range_deg[::-1])
+    f_lo, f_hi = _focal_range(params)
     sub = _subset(geo, inl)
     frame_t, f_t, cov, _ = refine(frame, f, label[inl].astype(np.int64), sub, sub["length"],
                                   noise_floor=_noise_floor(params))
@@ -402,7 +411,7 @@ def _refine_candidate(frame: np.ndarray, f: float, geo: dict, tau2: float,
     """Alternate assignment and LM from one hypothesis; returns frame, focal, whether the focal was fitted
     (``known``: ``f`` is the camera's, held throughout)."""
     f_prior = 1 / math.tan(math.radians(params.prior_fov_deg) / 2)
-    f_lo, f_hi = (1 / math.tan(math.radians(x) / 2) for x in params.fov_range_deg[::-1])
+    f_lo, f_hi = _focal_range(params)
     log10_max = math.log10(params.nfa_max)
     fixed: float | None = f if known else None
     for _ in range(params.rounds):

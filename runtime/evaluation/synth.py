@@ -1,10 +1,11 @@
-"""Synthetic Manhattan-world street scenes with exact camera ground truth.
+"""Synthetic Manhattan-world scenes — streets, or rooms and corridors seen from inside — with exact camera
+ground truth.
 
 A scene is built in 3-D and projected with a pinhole camera; nothing about the
 ground truth is estimated from the image.
 
-World frame: x across the street, y **down**, z along the street; the ground is
-the plane y = 0 and the camera stands at ``(x, −height, z)``. The Manhattan
+World frame: x across the street (or room), y **down**, z along it; the ground (floor) is
+the plane y = 0 and the camera stands at ``(x, −height, 0)``. The Manhattan
 directions are the world axes. Camera frame and pixels follow ``runtime.pipeline.calibration``
 (x right, y down, z forward; the image spans [0, W] × [0, H], pixel centres at +0.5).
 
@@ -16,8 +17,9 @@ the zenith VP is ``K·up``, the horizontal VPs are ``K·R·e_x`` and ``K·R·e_z
 horizon is ``K⁻ᵀ·up``: exact by construction (``tests/test_synth.py`` checks them
 against the projected scene edges and the rendered pixels).
 
-Rendering: painter's order (far to near; a valid order for this street layout, see
-``build_scene``), polygons clipped against the near plane, rasterised with
+Rendering: painter's order (streets: far to near, a valid order for that layout, see
+``build_scene``; rooms: each face, then its decals, see ``build_room``), polygons clipped against the
+scene's near plane, rasterised with
 ``cv2.fillPoly`` at ``SUPERSAMPLE``× resolution and area-averaged (anti-aliasing with
 sub-pixel-exact edges), composited over an analytic sky/ground background, then
 texture and noise. ``write_dataset`` writes the Google Street View layout.
@@ -33,12 +35,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from runtime.errors import InvalidOptionError
 from runtime.geometry import focal_from_fov, fov_from_focal
 
 SUPERSAMPLE = 4          # rasterisation resolution factor
 FILL_SHIFT = 4           # fractional bits of the fillPoly coordinates
 ERODE_PX = 0.45          # hi-res px: cv2's plain fill grows a polygon by about ½ px; 0.45 measured unbiased
-NEAR = 0.25              # m; no visible geometry is this close (the camera is ≥ 1 m from every surface)
+NEAR = 0.25              # m; streets: no visible geometry is this close (the camera is ≥ 1 m from every surface)
+ROOM_NEAR = 0.02         # m; rooms: surfaces 0.6 m away are seen up to 88° off the axis (tall, wide frames)
 MIN_AREA_PX = 0.02       # projected polygons smaller than this (low-res px²) are not drawn
 MIN_SEGMENTS = 12        # the official loaders assert more than 10 segments per image
 JPEG_QUALITY = 92
@@ -150,6 +154,7 @@ class Scene:
     colors: np.ndarray       # [N, 3] uint8 BGR
     normals: np.ndarray      # [N, 3] outward unit normal (the side that can be seen)
     boxes: list[tuple[float, float, float, float, float]] = field(default_factory=list)  # x0, x1, z0, z1, height
+    near: float = NEAR       # m; the clipping plane (no visible geometry nearer)
 
     def edges(self) -> tuple[np.ndarray, np.ndarray]:
         """Every quad edge ``[4N, 2, 3]`` and its world axis ``[4N]`` (0 x, 1 y, 2 z)."""
@@ -174,9 +179,9 @@ class _SceneBuilder:
         self.colors.append(np.broadcast_to(np.asarray(colors, float).reshape(-1, 3), o.shape))
         self.normals.append(np.broadcast_to(np.asarray(normal, float), o.shape))
 
-    def scene(self, boxes) -> Scene:
+    def scene(self, boxes, near: float = NEAR) -> Scene:
         return Scene(np.concatenate(self.quads), np.clip(np.concatenate(self.colors), 0, 255).astype(np.uint8),
-                     np.concatenate(self.normals), boxes)
+                     np.concatenate(self.normals), boxes, near)
 
 
 _FACADE_COLORS = np.array([[60, 70, 150], [80, 100, 170], [150, 170, 190], [190, 200, 210], [120, 130, 140],
@@ -320,7 +325,7 @@ class Room:
     height: float
 
 
-ROOM_MARGIN = 0.6        # m; the camera's least distance from a room's walls and ceiling (NEAR stays unseen)
+ROOM_MARGIN = 0.6        # m; the camera's least distance from a room's walls and ceiling
 
 
 def random_room(rng: np.random.Generator) -> tuple[Room, bool]:
@@ -400,11 +405,13 @@ def build_room(rng: np.random.Generator, room: Room, corridor: bool) -> Scene:
     ceiling = np.array([-hx, -height, z0])
     b.rects(ceiling, ex * 2 * hx, ez * (z1 - z0), -UP_WORLD, ceil_c)
     style = rng.integers(3)
-    if style == 0:                               # a panel grid: strips across, then strips along (two runs)
+    if style == 0:                               # a panel grid: strips across, then strips along
         g, t = rng.uniform(0.6, 1.2), rng.uniform(0.025, 0.05)
         zs, xs = np.arange(z0 + g, z1 - t, g), np.arange(-hx + g, hx - t, g)
         b.rects(np.stack([np.full_like(zs, -hx), np.full_like(zs, -height), zs], 1), ex * 2 * hx, ez * t,
                 -UP_WORLD, ceil_c * 0.8)
+        # One grey level apart: rasterise fills a run of one colour in one fillPoly call, which leaves
+        # the crossings of overlapping polygons open; two colours are two runs, and the second covers them.
         b.rects(np.stack([xs, np.full_like(xs, -height), np.full_like(xs, z0)], 1), ex * t, ez * (z1 - z0),
                 -UP_WORLD, ceil_c * 0.8 + 1)
     elif style == 1:                             # light fittings in rows
@@ -425,7 +432,7 @@ def build_room(rng: np.random.Generator, room: Room, corridor: bool) -> Scene:
     for corner, axis, width, normal in walls:
         shade = 0.7 + 0.3 * max(0.0, float(normal @ light))
         _room_wall(b, rng, corner, axis, width, height, normal, base * shade, corridor)
-    return b.scene([])
+    return b.scene([], ROOM_NEAR)
 
 
 # --------------------------------------------------------------------------- rasterisation
@@ -535,7 +542,7 @@ def project_scene(camera: SynthCamera, scene: Scene) -> tuple[list[np.ndarray], 
     facing = np.einsum("nk,nk->n", scene.normals, eye[None] - scene.quads[:, 0]) > 0
     idx = np.nonzero(facing)[0]
     cam = camera.to_camera(scene.quads[idx])                       # [N, 4, 3]
-    inside = cam[..., 2] >= NEAR
+    inside = cam[..., 2] >= scene.near
     full = inside.all(axis=1)
     f, c = camera.focal_px, np.array([camera.width / 2, camera.height / 2])
     depth = np.where(inside, cam[..., 2], 1.0)[..., None]
@@ -543,7 +550,7 @@ def project_scene(camera: SynthCamera, scene: Scene) -> tuple[list[np.ndarray], 
     polys: list[np.ndarray | None] = list(pix)
     lo, hi, area = pix.min(axis=1), pix.max(axis=1), _area(pix)
     part = np.nonzero(inside.any(axis=1) & ~full)[0]
-    _, clipped = clip_near(cam[part])
+    _, clipped = clip_near(cam[part], scene.near)
     for k, poly in zip(part, clipped):           # the few polygons crossing the near plane
         q = f * poly[:, :2] / poly[:, 2:] + c
         polys[k], lo[k], hi[k], area[k] = q, q.min(axis=0), q.max(axis=0), _area(q[None])[0]
@@ -610,12 +617,16 @@ def random_camera(rng: np.random.Generator, width: int, height: int, ranges: Syn
 SCENES = ("street", "room")
 
 
+def _check_scene(scene: str) -> None:
+    if scene not in SCENES:
+        raise InvalidOptionError(f"scene {scene!r} is not one of {', '.join(SCENES)}")
+
+
 def sample(seed: int, index: int, width: int = 640, height: int = 640, ranges: SynthRanges = SynthRanges(),
            noise: bool = True, scene: str = "street") -> SynthSample:
     """Image ``index`` of the ``scene`` set drawn from ``seed`` (independent of how many are drawn):
     a street, or a room or corridor seen from inside."""
-    if scene not in SCENES:
-        raise ValueError(f"scene {scene!r} is not one of {', '.join(SCENES)}")
+    _check_scene(scene)
     rng = np.random.default_rng([seed, index])
     if scene == "street":
         camera = random_camera(rng, width, height, ranges, ROAD_HALF_MIN)   # on the road whatever its width
@@ -624,7 +635,7 @@ def sample(seed: int, index: int, width: int = 640, height: int = 640, ranges: S
         room, corridor = random_room(rng)
         camera = random_camera(rng, width, height, ranges, room.half_x, ROOM_MARGIN, indoor=True)
         # The ceiling clears the camera, so that no surface comes nearer than ROOM_MARGIN.
-        room = Room(room.half_x, room.z0, room.z1, max(room.height, -camera.position[1] + ROOM_MARGIN + 0.2))
+        room = Room(room.half_x, room.z0, room.z1, max(room.height, -camera.position[1] + ROOM_MARGIN))
         built = build_room(rng, room, corridor)
     return SynthSample(camera, built, render(camera, built, rng, noise))
 
@@ -656,6 +667,7 @@ def write_dataset(out: str | Path, n: int, seed: int = 0, width: int = 640, heig
     """
     from runtime.pipeline.lines import detect_segments
 
+    _check_scene(scene)
     root = Path(out)
     (root / "images").mkdir(parents=True, exist_ok=True)
     (root / "lines").mkdir(exist_ok=True)

@@ -143,6 +143,9 @@ def test_nfa_precisions_are_fractions_of_the_threshold(bad):
     with pytest.raises(ValueError, match="nfa_precisions must be fractions of the threshold"):
         VPParams(nfa_precisions=bad)
     assert VPParams(nfa_precisions=[0.5, 1]).nfa_precisions == (0.5, 1.0)
+    for angle in (0.0, 90.0, -1.5):
+        with pytest.raises(ValueError, match="threshold_deg must be an angle in"):
+            VPParams(threshold_deg=angle)
 
 
 def test_rendered_room_scenes():

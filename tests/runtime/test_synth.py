@@ -205,8 +205,7 @@ def test_room_edges_meet_the_vanishing_points_and_the_room_is_closed():
         # Closed: the seams between faces leave slivers of a few of a pixel's 4×4 sub-pixels open (the erosion
         # that keeps each face's own area exact), never a pixel more background than room, nor a hole.
         assert cover.min() > 128 and cover.mean() > 254.9, (cover.min(), cover.mean())
-        depth = np.ptp(s.scene.quads[..., 2])
-        corridors += depth >= 10.0
+        corridors += synth.random_room(np.random.default_rng([SEED, index]))[1]   # the draw sample() made first
     assert 0 < corridors < 6                           # both kinds drawn
 
 
@@ -223,6 +222,21 @@ def test_room_dataset_records_its_scene(tmp_path):
     assert synth.sample(SEED, 0, 320, 240).camera != synth.sample(SEED, 0, 320, 240, scene="room").camera
 
 
-def test_unknown_scene_is_refused():
-    with pytest.raises(ValueError, match="scene 'forest' is not one of street, room"):
+def test_unknown_scene_is_refused(tmp_path):
+    from runtime.errors import InvalidOptionError
+
+    with pytest.raises(InvalidOptionError, match="scene 'forest' is not one of street, room"):
         synth.sample(0, 0, 64, 48, scene="forest")
+    with pytest.raises(InvalidOptionError, match="scene 'forest'"):
+        synth.write_dataset(tmp_path / "set", 1, scene="forest")
+    assert not (tmp_path / "set").exists()                 # refused before anything is written
+
+
+def test_tall_wide_room_views_are_closed():
+    """A surface 0.6 m away seen far off the axis (a 1:3 portrait frame at 100° across): still drawn."""
+    ranges = synth.SynthRanges(hfov=(100.0, 100.0))
+    for index in range(8):
+        s = synth.sample(3, index, 160, 480, ranges, noise=False, scene="room")
+        polys, colors = synth.project_scene(s.camera, s.scene)
+        cover = synth.rasterise(polys, colors, 160, 480)[..., 3]
+        assert cover.min() > 128 and cover.mean() > 254.5, (index, cover.min(), cover.mean())
