@@ -151,6 +151,13 @@ def _focal_range(params: VPParams) -> tuple[float, float]:
     return 1 / math.tan(math.radians(wide) / 2), 1 / math.tan(math.radians(narrow) / 2)
 
 
+def _focal_fixed(f: float, cov: np.ndarray, params: VPParams) -> bool:
+    """Do the segments fix a refined focal ``f`` (the marginal σ of log f in ``cov[3, 3]`` at most
+    ``focal_sigma_max``), and is it within ``fov_range_deg``?"""
+    f_lo, f_hi = _focal_range(params)
+    return math.sqrt(max(cov[3, 3], 0.0)) <= params.focal_sigma_max and f_lo <= f <= f_hi
+
+
 def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-300)
 
@@ -306,9 +313,9 @@ def _log_binomial_coefficients(n: int) -> np.ndarray:
 
 
 def log10_binomial_tail(n: int, k: np.ndarray, p: float | np.ndarray) -> np.ndarray:
-    """``log10 P[Binomial(n, p) ≥ k]`` for each ``k`` ``[V]`` (a scalar ``k``: a scalar); for probabilities
-    ``p`` ``[P]`` (in (0, 1)), ``[P, V]`` with ``k`` ``[V]`` or ``[P, V]`` (a scalar ``k``: ``[P]``).
-    Vectorised over the tail terms. ``k > n`` is clipped to ``n`` (conservative: ``P[X = n]``, not −∞)."""
+    """``log10 P[Binomial(n, p) ≥ k]`` for each ``k`` ``[V]``; for probabilities ``p`` ``[P]`` (in (0, 1)),
+    ``[P, V]`` with ``k`` ``[V]`` or ``[P, V]``. Vectorised over the tail terms. ``k > n`` is clipped to ``n``
+    (conservative: ``P[X = n]``, not −∞)."""
     k = np.asarray(k, np.int64)
     ps = np.atleast_1d(np.asarray(p, np.float64))
     j = np.arange(n + 1)
@@ -320,10 +327,8 @@ def log10_binomial_tail(n: int, k: np.ndarray, p: float | np.ndarray) -> np.ndar
     with np.errstate(divide="ignore"):
         tail = np.log(np.cumsum(np.exp(logpmf - peak)[:, ::-1], axis=1)[:, ::-1]) + peak
     tail = np.maximum(tail, top)                      # guard the far tail against underflow to -inf
-    kk = np.broadcast_to(np.atleast_1d(k), (len(ps), k.shape[-1] if k.ndim else 1))
+    kk = np.broadcast_to(k, (len(ps), k.shape[-1]))
     out = np.where(kk <= 0, 0.0, np.take_along_axis(tail, np.clip(kk, 0, n), axis=1) / math.log(10))
-    if k.ndim == 0:
-        out = out[:, 0]
     return out[0] if np.ndim(p) == 0 else out
 
 
@@ -395,11 +400,10 @@ def _free_focal_trial(frame: np.ndarray, f: float, label: np.ndarray, inl: np.nd
                       params: VPParams) -> tuple[np.ndarray, float] | None:
     """The frame and focal refined with the focal free, if that makes two vanishing points significant
     and the focal well fixed and in range; else None."""
-    f_lo, f_hi = _focal_range(params)
     sub = _subset(geo, inl)
     frame_t, f_t, cov, _ = refine(frame, f, label[inl].astype(np.int64), sub, sub["length"],
                                   noise_floor=_noise_floor(params))
-    if not (math.sqrt(max(cov[3, 3], 0.0)) <= params.focal_sigma_max and f_lo <= f_t <= f_hi):
+    if not _focal_fixed(f_t, cov, params):
         return None
     label_t, sin2_t = _assign(frame_t, f_t, geo, tau2)
     _, nfa = _significance(label_t, sin2_t, len(label_t), params)
@@ -411,7 +415,6 @@ def _refine_candidate(frame: np.ndarray, f: float, geo: dict, tau2: float,
     """Alternate assignment and LM from one hypothesis; returns frame, focal, whether the focal was fitted
     (``known``: ``f`` is the camera's, held throughout)."""
     f_prior = 1 / math.tan(math.radians(params.prior_fov_deg) / 2)
-    f_lo, f_hi = _focal_range(params)
     log10_max = math.log10(params.nfa_max)
     fixed: float | None = f if known else None
     for _ in range(params.rounds):
@@ -434,10 +437,8 @@ def _refine_candidate(frame: np.ndarray, f: float, geo: dict, tau2: float,
         sub = _subset(geo, inl)
         frame, f, cov, _ = refine(frame, f, label[inl].astype(np.int64), sub, sub["length"], fixed_focal=fixed,
                                   noise_floor=_noise_floor(params))
-        if fixed is None:
-            sigma_logf = math.sqrt(max(cov[3, 3], 0.0))
-            if not (sigma_logf <= params.focal_sigma_max and f_lo <= f <= f_hi):
-                fixed = f = f_prior                   # the segments do not fix f: hold it at the prior
+        if fixed is None and not _focal_fixed(f, cov, params):
+            fixed = f = f_prior                       # the segments do not fix f: hold it at the prior
     return frame, f, fixed is None
 
 

@@ -29,7 +29,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -635,7 +635,7 @@ def sample(seed: int, index: int, width: int = 640, height: int = 640, ranges: S
         room, corridor = random_room(rng)
         camera = random_camera(rng, width, height, ranges, room.half_x, ROOM_MARGIN, indoor=True)
         # The ceiling clears the camera, so that no surface comes nearer than ROOM_MARGIN.
-        room = Room(room.half_x, room.z0, room.z1, max(room.height, -camera.position[1] + ROOM_MARGIN))
+        room = replace(room, height=max(room.height, -camera.position[1] + ROOM_MARGIN))
         built = build_room(rng, room, corridor)
     return SynthSample(camera, built, render(camera, built, rng, noise))
 

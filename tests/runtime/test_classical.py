@@ -118,19 +118,27 @@ def test_zenith_and_one_horizontal_vp_fix_the_focal():
     assert cal.pitch == pytest.approx(pitch, abs=1e-7)
 
 
+def _calibrate_render(cal: ClassicalCalibrator, index: int, scene: str):
+    """Render ``index`` of seed 0 at 640×480, JPEG-compress it as `sofi-edge synth` writes it, calibrate it
+    (LSD on it); return the calibration and its up (°), vertical-FoV (°) and horizon (/H) errors."""
+    cam = (s := sample(0, index, 640, 480, scene=scene)).camera
+    ok, buf = cv2.imencode(".jpg", s.image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+    c = cal.calibrate(cv2.imdecode(buf, cv2.IMREAD_COLOR))
+    y = [metrics.horizon_y_pixels(line, 640, 480) for line in (c.horizon, cam.horizon)]
+    return (c, math.degrees(math.acos(min(1.0, abs(float(c.up @ cam.up))))), abs(c.vfov - cam.vfov),
+            metrics.horizon_error(*y, 480))
+
+
 def test_rendered_street_scenes():
     # runtime.evaluation.synth's exact ground truth; images JPEG-compressed as `sofi-edge synth` writes them, LSD on them.
     cal = ClassicalCalibrator()
     up_err, fov_err, hl_err = [], [], []
     for i in range(8):
-        cam = (s := sample(0, i, 640, 480)).camera
-        ok, buf = cv2.imencode(".jpg", s.image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
-        c = cal.calibrate(cv2.imdecode(buf, cv2.IMREAD_COLOR))
+        c, up, fov, hl = _calibrate_render(cal, i, "street")
         assert c.reliable and c.lines_backend is not None
-        up_err.append(math.degrees(math.acos(min(1.0, abs(float(c.up @ cam.up))))))
-        fov_err.append(abs(c.vfov - cam.vfov))
-        y = [metrics.horizon_y_pixels(line, 640, 480) for line in (c.horizon, cam.horizon)]
-        hl_err.append(metrics.horizon_error(*y, 480))
+        up_err.append(up)
+        fov_err.append(fov)
+        hl_err.append(hl)
     # The issue's goals (1°, 3°, AUC 85) are over ≥ 200 images (README); each of these meets them.
     # Measured here: up 0.05–0.30° (median 0.12°), FoV 0.02–1.4° (median 0.19°), AUC@0.25 99.4.
     assert np.median(up_err) < 0.3 and max(up_err) < 1.0
@@ -153,17 +161,14 @@ def test_rendered_room_scenes():
     cal = ClassicalCalibrator()
     up_err, fov_err, hl_err, flagged_blank = [], [], [], []
     for i in range(12):
-        cam = (s := sample(0, i, 640, 480, scene="room")).camera
-        ok, buf = cv2.imencode(".jpg", s.image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
-        c = cal.calibrate(cv2.imdecode(buf, cv2.IMREAD_COLOR))
+        c, up, fov, hl = _calibrate_render(cal, i, "room")
         if len(c.segments) < 12:                     # a bare wall or floor filling the view
             flagged_blank.append(not c.reliable)
             continue
         assert c.reliable
-        up_err.append(math.degrees(math.acos(min(1.0, abs(float(c.up @ cam.up))))))
-        fov_err.append(abs(c.vfov - cam.vfov))
-        y = [metrics.horizon_y_pixels(line, 640, 480) for line in (c.horizon, cam.horizon)]
-        hl_err.append(metrics.horizon_error(*y, 480))
+        up_err.append(up)
+        fov_err.append(fov)
+        hl_err.append(hl)
     # Measured: 3 bare views (2–9 segments), all flagged; of the 9 others up 0.05–1.0° (median 0.07°),
     # FoV median 0.25°, horizon median 0.0024·H — the one miss (15 segments) at 28° FoV and 0.17·H.
     assert len(flagged_blank) == 3 and all(flagged_blank)
