@@ -57,6 +57,7 @@ from runtime.pipeline.decode import decode_outputs, horizon_border_points
 from runtime.errors import InvalidOptionError, NoVanishingPointsError, SofiEdgeError
 from runtime.pipeline.exif import ExifError, ExifFocal, exif_reading
 from runtime.pipeline.image import load_bgr
+from runtime.pipeline.limits import finite_float
 from runtime.pipeline.lines import detect_segments, filter_segments, resolve_backend
 from runtime.classical.horizon import KNOWN_FOCAL_SIGMA, KNOWN_PP_SIGMA, HorizonParams, fit_horizon
 from runtime.classical.vanishing import ManhattanFit, VPParams, fit_manhattan, vps_of
@@ -392,20 +393,9 @@ def _exif_focal(reading: ExifFocal | ExifError | None, w: int, h: int) -> tuple[
     return f_n, f"{how}: {focal_px:.1f} px, a prior of σ {EXIF_FOCAL_SIGMA:g}"
 
 
-def _finite_float(value) -> float | None:
-    """``value`` (a real number, not a bool) as a finite float, or None (also for ints beyond float's range)."""
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        return None
-    try:
-        v = float(value)
-    except OverflowError:
-        return None
-    return v if math.isfinite(v) else None
-
-
 def _positive_number(value, name: str) -> float:
     """``value`` as a finite float > 0, or InvalidOptionError naming ``name``."""
-    v = _finite_float(value)
+    v = finite_float(value)
     if v is None or v <= 0:
         raise InvalidOptionError(f"{name} must be a finite number of pixels > 0, got {value!r}.")
     return v
@@ -413,7 +403,7 @@ def _positive_number(value, name: str) -> float:
 
 def _focal_sigma(value) -> float:
     """``value`` as a float within ``FOCAL_SIGMA_RANGE``, or InvalidOptionError."""
-    v = _finite_float(value)
+    v = finite_float(value)
     lo, hi = FOCAL_SIGMA_RANGE
     if v is None or not lo <= v <= hi:
         raise InvalidOptionError(f"focal_sigma must be a number from {lo:g} to {hi:g} (the focal's relative 1-σ: "
@@ -428,7 +418,7 @@ def _point(value) -> tuple[float, float]:
         cx, cy = value
     except (TypeError, ValueError):
         raise InvalidOptionError(f"principal_point must be two numbers (cx, cy) in pixels, got {value!r}.") from None
-    x, y = _finite_float(cx), _finite_float(cy)
+    x, y = finite_float(cx), finite_float(cy)
     if x is None or y is None:
         raise InvalidOptionError(f"principal_point must be two finite numbers (cx, cy) in pixels, got {value!r}.")
     return x, y

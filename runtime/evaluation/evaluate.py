@@ -37,7 +37,7 @@ DEFAULT_PROTOCOL: dict[str, str] = {"gsv": "resize", "holicity": "resize", "hlw"
                                     "ecd": "resize", "yud": "resize"}
 VALUE_COLUMNS: tuple[str, ...] = ("pred-pitch", "pred-roll", "pred-fovy", "gt-pitch", "gt-roll", "gt-fovy")
 CSV_COLUMNS: tuple[str, ...] = ("filename", *M.ERROR_COLUMNS, *VALUE_COLUMNS, "num-segs", "seconds",
-                                 "subset", "confidence", "reliable", "focal-source")
+                                 "subset", "confidence", "reliable", "focal-source", "exif")
 CONFIDENT_FRACTION = 0.8     # the summary's AUC of the most confident 80 % (predictors with a confidence)
 ANGLE_XMAX = 10.0        # degrees shown in the angle panel of the plot
 CSV_NAME, SUMMARY_NAME, PLOT_NAME = "per_image.csv", "summary.json", "cumulative_errors.png"
@@ -159,7 +159,8 @@ def evaluate(items: list[Item], predictor, *, official_lines: bool = False,
                    "num-segs": int(len(cal.segments)), "seconds": seconds, "subset": item.subset}
             if hasattr(cal, "confidence"):              # the classical calibrator's quality fields
                 row.update({"confidence": float(cal.confidence), "reliable": int(bool(cal.reliable)),
-                            "focal-source": cal.focal_source})      # "exif" where the photo's EXIF focal was used
+                            "focal-source": cal.focal_source,       # "exif" where the photo's EXIF focal was used
+                            "exif": cal.exif})                      # what its EXIF said, used or ignored and why
             run.rows.append(row)
         except (SofiEdgeError, cv2.error, OSError, ValueError) as exc:
             run.failures.append((item.name, str(exc)))

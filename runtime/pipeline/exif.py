@@ -4,9 +4,12 @@ Phones and most cameras write the 35 mm-equivalent focal (``FocalLengthIn35mmFil
 the true focal and the sensor's pixel density instead (``FocalLength``, ``FocalPlaneXResolution``). Either
 gives the focal in pixels to about 10 % — a prior for the classical calibrator, not a calibration
 (crops and a body's rounding move it). Read from JPEG (APP1 ``Exif``, in the first ``HEAD_BYTES``), PNG
-(``eXIf`` before the image data) and WebP (``EXIF``, which follows the image data: the whole file) files;
-the EXIF block is a small TIFF structure of which only IFD0 and its Exif IFD are visited (no chains, so
-no loops), each offset checked against the block.
+(``eXIf``, before or after the image data: the PNG specifications have said both), WebP (``EXIF``, which
+follows the image data) and TIFF files (the file is itself the structure, its IFDs often after the image
+data). A file is read only where it is looked at (``_Bytes``): the chunk headers walked and the IFDs, never
+the image. The EXIF block is a small TIFF structure of which only IFD0 and its Exif IFD are visited (no
+chains, so no loops), each offset checked against the block; the lens tags are taken from the Exif IFD, or
+from IFD0 where TIFF/EP puts them.
 
 A block that is malformed is reported (``ExifError``, naming the cause); the calibrator then ignores it and
 says so in the result: metadata never costs a photo its calibration.
@@ -14,18 +17,21 @@ says so in the result: metadata never costs a photo its calibration.
 from __future__ import annotations
 
 import math
+import os
 import struct
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
+from typing import BinaryIO, Iterator
 
 from runtime.errors import InvalidOptionError, SofiEdgeError
 from runtime.pipeline.image_header import jpeg_segments
+from runtime.pipeline.limits import finite_float
 
 HEAD_BYTES = 1 << 18               # where the EXIF block lies in a JPEG or PNG (APP1 is at most 64 KiB)
 FRAME_35MM_DIAGONAL = math.hypot(36.0, 24.0)   # mm: the 35 mm-equivalent focal is relative to this diagonal
 MAX_ENTRIES = 1024                 # entries of one IFD; real ones hold tens
-MAX_CHUNKS = 4096                  # chunks of a PNG or WebP walked to find the block; real files hold tens
+MAX_CHUNKS = 1 << 16               # chunks of a PNG or WebP walked to find the block (a PNG written in 8 KiB
+                                   # IDAT chunks holds thousands; each costs one 8-byte read)
 TURNING_ORIENTATIONS = frozenset({5, 6, 7, 8})   # Orientation values that swap width and height (OpenCV
                                                  # applies them when it decodes)
 _EXIF_IFD, _ORIENTATION = 0x8769, 0x0112        # IFD0 tags
@@ -56,7 +62,7 @@ class ExifFocal:
         # that focal_px can neither divide by zero nor overflow.
         for name in ("focal_35mm", "focal_mm", "plane_px_per_mm", "digital_zoom"):
             v = getattr(self, name)
-            if v is not None and not (isinstance(v, (int, float)) and _finite_positive(v)):
+            if v is not None and _positive_float(v) is None:
                 raise InvalidOptionError(f"ExifFocal.{name} must be a finite number > 0 or None, got {v!r}.")
         size = self.pixel_size
         if size is not None and not (isinstance(size, tuple) and len(size) == 2
@@ -93,14 +99,13 @@ class ExifFocal:
                 f"EXIF FocalLength {self.focal_mm:g} mm at {self.plane_px_per_mm:g} px/mm"
         else:
             return None, "EXIF holds no focal (FocalLengthIn35mmFilm, or FocalLength with FocalPlaneXResolution)"
-        return (focal, how) if _finite_positive(focal) else (None, f"{how} gives no finite focal")
+        return (focal, how) if _positive_float(focal) is not None else (None, f"{how} gives no finite focal")
 
 
-def _finite_positive(v: float) -> bool:
-    try:
-        return math.isfinite(float(v)) and float(v) > 0
-    except OverflowError:                             # an int beyond float's range
-        return False
+def _positive_float(v) -> float | None:
+    """``v`` as a float when it is a finite number > 0 (not a bool), else None."""
+    x = finite_float(v)
+    return x if x is not None and x > 0 else None
 
 
 def _same_aspect(w: int, h: int, pw: int, ph: int) -> bool:
@@ -109,22 +114,20 @@ def _same_aspect(w: int, h: int, pw: int, ph: int) -> bool:
 
 
 def read_exif_focal(data: bytes) -> ExifFocal | None:
-    """The lens fields of the EXIF block in ``data`` (a file's bytes: its first ``HEAD_BYTES`` do for a JPEG
-    or a PNG, a WebP needs all of them), or None when it has none.
+    """The lens fields of the EXIF block in ``data`` (a file's bytes: its first ``HEAD_BYTES`` do for a JPEG;
+    a PNG, WebP or TIFF may need all of them), or None when it has none.
 
     Raises ExifError for a block that is there but malformed."""
-    block = _exif_block(data)
+    block = _exif_block(_Bytes(data))
     return None if block is None else _parse_tiff(block)
 
 
 def exif_focal_of_file(path: str | Path) -> ExifFocal | None:
-    """``read_exif_focal`` of the file ``path``: its first ``HEAD_BYTES``, or the whole of a WebP, whose EXIF
-    chunk follows the image data (OSError as open() raises it)."""
+    """``read_exif_focal`` of the file ``path``, read where the block may lie, not whole (OSError as open()
+    and reading raise it)."""
     with open(path, "rb") as fh:
-        data = fh.read(HEAD_BYTES)
-        if data.startswith(b"RIFF") and data[8:12] == b"WEBP" and len(data) == HEAD_BYTES:
-            data += fh.read()
-    return read_exif_focal(data)
+        block = _exif_block(_Bytes(fh))
+        return None if block is None else _parse_tiff(block)
 
 
 def exif_reading(image: str | Path | bytes) -> ExifFocal | ExifError | None:
@@ -140,14 +143,50 @@ def exif_reading(image: str | Path | bytes) -> ExifFocal | ExifError | None:
 
 # --------------------------------------------------------------------------- containers
 
-def _exif_block(d: bytes) -> bytes | None:
-    """The TIFF-structured EXIF block of a JPEG, PNG or WebP file's head, or None."""
-    if d.startswith(b"\xff\xd8"):
-        return _jpeg(d)
-    if d.startswith(b"\x89PNG\r\n\x1a\n"):
+class _Bytes:
+    """Bytes ``[start, start + size)`` of a bytes object or of an open file, which is read only where it is
+    sliced: ``len()`` and ``[a:b]`` (as bytes, clipped to the span, as a bytes object's are) and ``part()``."""
+
+    def __init__(self, source: bytes | bytearray | memoryview | BinaryIO, start: int = 0, size: int | None = None) -> None:
+        if isinstance(source, (bytearray, memoryview)):
+            source = bytes(source)
+        self._source, self._start = source, start
+        if size is None:
+            size = len(source) if isinstance(source, bytes) else os.fstat(source.fileno()).st_size
+        self._size = size
+
+    def __len__(self) -> int:
+        return self._size
+
+    def __getitem__(self, where: slice) -> bytes:
+        a, b, _ = where.indices(self._size)
+        if b <= a:
+            return b""
+        if isinstance(self._source, bytes):
+            return self._source[self._start + a:self._start + b]
+        self._source.seek(self._start + a)
+        out = self._source.read(b - a)
+        if len(out) != b - a:                     # the file shrank after its size was taken
+            raise ExifError(f"the file ended at byte {self._start + a + len(out)} while its EXIF was read")
+        return out
+
+    def part(self, start: int, size: int) -> _Bytes:
+        """The ``size`` bytes from ``start`` (which the caller has checked to lie in this span)."""
+        return _Bytes(self._source, self._start + start, size)
+
+
+def _exif_block(d: _Bytes) -> _Bytes | None:
+    """The TIFF-structured EXIF block of a JPEG, PNG, WebP or TIFF file, or None."""
+    head = d[:12]
+    if head.startswith(b"\xff\xd8"):
+        block = _jpeg(d[:HEAD_BYTES])
+        return None if block is None else _Bytes(block)
+    if head.startswith(b"\x89PNG\r\n\x1a\n"):
         return _png(d)
-    if d.startswith(b"RIFF") and d[8:12] == b"WEBP":
+    if head.startswith(b"RIFF") and head[8:12] == b"WEBP":
         return _webp(d)
+    if head[:4] in (b"II*\x00", b"MM\x00*"):
+        return d                                  # a TIFF file: IFD0 is the photo's own
     return None
 
 
@@ -163,23 +202,23 @@ def _jpeg(d: bytes) -> bytes | None:
     return None
 
 
-def _png(d: bytes) -> bytes | None:
+def _png(d: _Bytes) -> _Bytes | None:
     for kind, at, length in _chunks(d, 8, png=True):
         if kind == b"eXIf":
             return _chunk(d, at, length, "PNG's eXIf")
-        if kind in (b"IDAT", b"IEND"):            # the eXIf chunk is written before the image data
+        if kind == b"IEND":
             return None
     return None
 
 
-def _webp(d: bytes) -> bytes | None:
+def _webp(d: _Bytes) -> _Bytes | None:
     for kind, at, length in _chunks(d, 12, png=False):
         if kind == b"EXIF":
             return _chunk(d, at, length, "WebP's EXIF")
     return None
 
 
-def _chunks(d: bytes, i: int, png: bool) -> Iterator[tuple[bytes, int, int]]:
+def _chunks(d: _Bytes, i: int, png: bool) -> Iterator[tuple[bytes, int, int]]:
     """``(kind, data offset, declared length)`` of the chunks of a PNG (from ``i``, after its signature) or a
     WebP (after the RIFF header), at most ``MAX_CHUNKS``, while a whole chunk header fits in ``d``."""
     for _ in range(MAX_CHUNKS):
@@ -195,17 +234,18 @@ def _chunks(d: bytes, i: int, png: bool) -> Iterator[tuple[bytes, int, int]]:
             i += 8 + length + (length & 1)
 
 
-def _chunk(d: bytes, start: int, length: int, what: str) -> bytes:
+def _chunk(d: _Bytes, start: int, length: int, what: str) -> _Bytes:
     """A chunk's EXIF block (some writers put JPEG's "Exif\\0\\0" before it), checked to lie in ``d``."""
     if start + length > len(d):
         raise ExifError(f"the {what} chunk declares {length} bytes and is cut short")
-    body = d[start:start + length]
-    return body[6:] if body.startswith(b"Exif\x00\x00") else body
+    if length >= 6 and d[start:start + 6] == b"Exif\x00\x00":
+        return d.part(start + 6, length - 6)
+    return d.part(start, length)
 
 
 # --------------------------------------------------------------------------- the TIFF structure
 
-def _parse_tiff(b: bytes) -> ExifFocal:
+def _parse_tiff(b: _Bytes) -> ExifFocal:
     if b[:4] == b"II*\x00":
         end = "<"
     elif b[:4] == b"MM\x00*":
@@ -215,12 +255,12 @@ def _parse_tiff(b: bytes) -> ExifFocal:
     if len(b) < 8:
         raise ExifError(f"the EXIF block is {len(b)} bytes, shorter than its TIFF header")
     ifd0 = _ifd(b, end, struct.unpack(end + "I", b[4:8])[0], "IFD0")
-    fields: dict[int, tuple] = {}
+    fields = dict(ifd0)                           # TIFF/EP writes the lens tags in IFD0 itself
     if _EXIF_IFD in ifd0:
         pointer = _ints(ifd0[_EXIF_IFD])
         if pointer is None:
             raise ExifError("the EXIF block's ExifIFD pointer is not an offset")
-        fields = _ifd(b, end, pointer, "Exif IFD")
+        fields.update(_ifd(b, end, pointer, "Exif IFD"))
     px, py = _ints(fields.get(_PIXEL_X)), _ints(fields.get(_PIXEL_Y))
     unit = _ints(fields.get(_PLANE_UNIT))
     plane = _positive(fields.get(_PLANE_X))
@@ -228,32 +268,34 @@ def _parse_tiff(b: bytes) -> ExifFocal:
     density = None if plane is None or mm_per_unit is None else plane / mm_per_unit
     orientation = _ints(ifd0.get(_ORIENTATION))
     return ExifFocal(focal_35mm=_positive(fields.get(_FOCAL_35)), focal_mm=_positive(fields.get(_FOCAL)),
-                     plane_px_per_mm=density if density is not None and _finite_positive(density) else None,
+                     plane_px_per_mm=None if density is None else _positive_float(density),
                      pixel_size=(px, py) if px and py and px > 0 and py > 0 else None,
                      digital_zoom=_positive(fields.get(_DIGITAL_ZOOM)),
                      orientation=orientation if orientation is not None and 1 <= orientation <= 8 else None)
 
 
-def _ifd(b: bytes, end: str, offset: int, what: str) -> dict[int, tuple]:
+def _ifd(b: _Bytes, end: str, offset: int, what: str) -> dict[int, tuple]:
     """``{tag: (type, values)}`` of the IFD at ``offset`` (values of the numeric types only)."""
     if offset < 8 or offset + 2 > len(b):
         raise ExifError(f"the EXIF block's {what} offset {offset} lies outside its {len(b)} bytes")
     count = struct.unpack(end + "H", b[offset:offset + 2])[0]
     if count > MAX_ENTRIES or offset + 2 + 12 * count > len(b):
         raise ExifError(f"the EXIF block's {what} declares {count} entries, more than its {len(b)} bytes hold")
+    table = b[offset + 2:offset + 2 + 12 * count]     # one read of the whole entry table
     out: dict[int, tuple] = {}
     for k in range(count):
-        at = offset + 2 + 12 * k
-        tag, kind, n = struct.unpack(end + "HHI", b[at:at + 8])
+        at = 12 * k
+        tag, kind, n = struct.unpack(end + "HHI", table[at:at + 8])
         code = _TYPES.get(kind)
         if code is None or n == 0 or n > 4:
             continue                              # not a number this module reads (strings, arrays, maker notes)
         size = struct.calcsize("<" + code)
-        start = at + 8 if size * n <= 4 else struct.unpack(end + "I", b[at + 8:at + 12])[0]
+        inline = size * n <= 4
+        start = offset + 2 + at + 8 if inline else struct.unpack(end + "I", table[at + 8:at + 12])[0]
         if start + size * n > len(b):
             raise ExifError(f"the EXIF block's {what} tag 0x{tag:04X} points at bytes {start}–{start + size * n}, "
                             f"beyond its {len(b)}")
-        raw = b[start:start + size * n]
+        raw = table[at + 8:at + 8 + size * n] if inline else b[start:start + size * n]
         vals = struct.unpack(end + code * n, raw)
         if kind in (5, 10):                       # rationals: numerator / denominator (0: unknown)
             vals = tuple(a / c if c != 0 else math.nan for a, c in zip(vals[::2], vals[1::2]))
@@ -271,5 +313,4 @@ def _positive(field: tuple | None) -> float | None:
     """The field's first value when it is a finite number > 0 (EXIF writes 0 for "unknown")."""
     if field is None:
         return None
-    v = float(field[1][0])
-    return v if _finite_positive(v) else None
+    return _positive_float(field[1][0])

@@ -1,10 +1,12 @@
-"""Range checks of the resource options a caller sets: onnxruntime threads, the pixel limit.
+"""Range checks of the options a caller sets: onnxruntime threads, the pixel limit, and the finite
+number that every numeric option (a focal, a principal point, an EXIF reading built by hand) must be.
 
-Each returns the value to use or raises InvalidOptionError naming the option, so that a
+Each check returns the value to use or raises InvalidOptionError naming the option, so that a
 typo such as ``--threads 100000`` fails at once instead of starting that many threads.
 """
 from __future__ import annotations
 
+import math
 import numbers
 import os
 
@@ -45,3 +47,14 @@ def check_max_pixels(max_pixels: int | float | None) -> int | None:
         raise InvalidOptionError(f"max_pixels must be a pixel count between {MIN_PIXELS} and 2^62 (0 or None: no "
                             f"limit), got {max_pixels!r}")
     return int(max_pixels)
+
+
+def finite_float(value) -> float | None:
+    """``value`` (a real number, not a bool) as a finite float, or None (also for ints beyond float's range)."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        return None
+    try:
+        v = float(value)
+    except OverflowError:
+        return None
+    return v if math.isfinite(v) else None

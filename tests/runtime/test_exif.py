@@ -1,11 +1,13 @@
 """A photo's EXIF focal: the reader (``runtime.pipeline.exif``), the classical calibrator's prior, the CLI and eval."""
 from __future__ import annotations
 
+import csv
 import dataclasses
 import io
 import json
 import math
 import struct
+import zlib
 
 import cv2
 import numpy as np
@@ -68,9 +70,9 @@ def jpeg_with_app1(block: bytes) -> bytes:
 
 # --------------------------------------------------------------------------- the reader
 
-@pytest.mark.parametrize("fmt", ["JPEG", "PNG", "WEBP"])
-def test_the_35mm_focal_is_read_from_jpeg_png_and_webp_as_pillow_writes_them(fmt):
-    data = encoded(photo("brick")[:240, :320], fmt, pil_exif(f35=28, px=320, py=240))
+@pytest.mark.parametrize("fmt", ["JPEG", "PNG", "WEBP", "TIFF"])
+def test_the_35mm_focal_is_read_from_jpeg_png_webp_and_tiff_as_pillow_writes_them(fmt):
+    data = encoded(photo("brick")[:240, :320], fmt, pil_exif(f35=28, px=320, py=240).tobytes())
     exif = read_exif_focal(data)
     assert exif == ExifFocal(focal_35mm=28.0, pixel_size=(320, 240))
     focal, how = exif.focal_px(320, 240)
@@ -155,13 +157,63 @@ def test_an_ifd_pointer_png_chunk_with_the_jpeg_prefix_and_a_large_webp_are_read
     chunk = struct.pack(">I4s", len(body), b"eXIf") + body + struct.pack(">I", 0)
     png = png.tobytes()
     assert read_exif_focal(png[:33] + chunk + png[33:]) == ExifFocal(focal_35mm=50.0)   # after IHDR (8 + 25)
-    # A WebP's EXIF chunk follows the image data: a photo of more than HEAD_BYTES is read whole.
+    # A WebP's EXIF chunk follows the image data, beyond HEAD_BYTES: it is found by walking the chunks.
     noise = np.random.default_rng(0).integers(0, 256, (768, 1024, 3), np.uint8)
     data = encoded(noise, "WEBP", pil_exif(f35=24, px=1024, py=768))
     assert len(data) > HEAD_BYTES and data.rindex(b"EXIF") > HEAD_BYTES
     path = tmp_path / "large.webp"
     path.write_bytes(data)
     assert exif_reading(path) == ExifFocal(focal_35mm=24.0, pixel_size=(1024, 768)) == exif_reading(data)
+
+
+def tiff_file(bgr: np.ndarray, lens: list[tuple[int, int, int, bytes]], exif_ifd: bool = True) -> bytes:
+    """An uncompressed RGB TIFF laid out as libtiff writes it: the image data first, then IFD0 and the Exif
+    IFD after it (so beyond a head of the file), the ``lens`` entries in the Exif IFD or, as TIFF/EP has
+    them, in IFD0 itself."""
+    h, w = bgr.shape[:2]
+    pixels = np.ascontiguousarray(bgr[:, :, ::-1]).tobytes()
+    ifd0_at = 8 + len(pixels)
+    ifd0_at += ifd0_at & 1                            # IFDs start on a word boundary
+
+    def ifd(entries: list[tuple[int, int, int, bytes]]) -> bytes:
+        return struct.pack("<H", len(entries)) + b"".join(
+            struct.pack("<HHI", tag, kind, count) + value.ljust(4, b"\x00") for tag, kind, count, value in
+            sorted(entries)) + struct.pack("<I", 0)
+
+    base = [(256, 4, 1, struct.pack("<I", w)), (257, 4, 1, struct.pack("<I", h)),
+            (258, 3, 1, struct.pack("<H", 8)), (259, 3, 1, struct.pack("<H", 1)), (262, 3, 1, struct.pack("<H", 2)),
+            (273, 4, 1, struct.pack("<I", 8)), (277, 3, 1, struct.pack("<H", 3)), (278, 4, 1, struct.pack("<I", h)),
+            (279, 4, 1, struct.pack("<I", len(pixels)))]
+    n0 = len(base) + (1 if exif_ifd else len(lens))
+    exif_at = ifd0_at + 2 + 12 * n0 + 4
+    first = ifd(base + [(0x8769, 4, 1, struct.pack("<I", exif_at))] if exif_ifd else base + lens)
+    tail = ifd(lens) if exif_ifd else b""
+    return b"II*\x00" + struct.pack("<I", ifd0_at) + pixels + bytes(ifd0_at - 8 - len(pixels)) + first + tail
+
+
+def test_a_tiff_whose_ifds_follow_the_image_data_and_a_png_exif_after_it_are_read(tmp_path):
+    bgr = cv2.resize(photo("coffee"), (400, 300))
+    f35 = [(FOCAL_35, 3, 1, struct.pack("<H", 35))]
+    data = tiff_file(bgr, f35)
+    assert data.index(struct.pack("<HHI", FOCAL_35, 3, 1)) > HEAD_BYTES
+    path = tmp_path / "libtiff.tif"
+    path.write_bytes(data)
+    np.testing.assert_array_equal(cv2.imread(str(path)), bgr)        # a TIFF that OpenCV reads as it is
+    assert exif_reading(path) == ExifFocal(focal_35mm=35.0) == read_exif_focal(data)
+    cal = ClassicalCalibrator().calibrate(path)
+    focal = 35 * 500 / FRAME_35MM_DIAGONAL
+    assert cal.focal_source == "exif" and cal.exif == f"EXIF FocalLengthIn35mmFilm 35 mm: {focal:.1f} px, a prior of σ 0.1"
+    # TIFF/EP writes the lens tags in IFD0 itself.
+    assert read_exif_focal(tiff_file(bgr, f35, exif_ifd=False)) == ExifFocal(focal_35mm=35.0)
+    # A PNG's eXIf chunk after the image data (the PNG specifications have put it before, and after).
+    ok, png = cv2.imencode(".png", bgr)
+    png = png.tobytes()
+    body = tiff_block("<", f35)
+    chunk = struct.pack(">I4s", len(body), b"eXIf") + body + struct.pack(">I", zlib.crc32(b"eXIf" + body))
+    late = png[:-12] + chunk + png[-12:]                                 # before IEND (12 bytes)
+    (tmp_path / "late.png").write_bytes(late)
+    assert exif_reading(tmp_path / "late.png") == ExifFocal(focal_35mm=35.0) == read_exif_focal(late)
+    np.testing.assert_array_equal(cv2.imread(str(tmp_path / "late.png")), bgr)
 
 
 def test_no_exif_block_is_none_and_unknown_values_are_absent():
@@ -332,6 +384,12 @@ def test_eval_takes_each_photos_exif_focal_and_records_the_switch(tmp_path):
         # The prior pulls the FoV towards the EXIF's (narrower) one; without it the FoV is the blind one.
         assert a["pred-fovy"] < b["pred-fovy"], (a, b)
         assert a["focal-source"] == "exif" and b["focal-source"] == "vanishing points"
-    assert main(["eval", "--dataset", "synthetic", "--root", str(root), "--model", "classical", "--no-exif",
-                 "--out", str(tmp_path / "out"), "--no-progress"]) == 0
-    assert json.loads((tmp_path / "out" / "summary.json").read_text())["exif"] is False
+        assert a["exif"].startswith("EXIF FocalLengthIn35mmFilm ") and b["exif"] == ""
+    for flags, out in (([], "on"), (["--no-exif"], "off")):
+        assert main(["eval", "--dataset", "synthetic", "--root", str(root), "--model", "classical", *flags,
+                     "--out", str(tmp_path / out), "--no-progress"]) == 0
+    assert json.loads((tmp_path / "off" / "summary.json").read_text())["exif"] is False
+    # per_image.csv says what each photo's EXIF gave, as the result's quality does.
+    written = {r["filename"]: r["exif"] for r in csv.DictReader((tmp_path / "on" / "per_image.csv").open())}
+    assert sorted(written.values()) == sorted(a["exif"] for a in on) and all(written.values())
+    assert {r["exif"] for r in csv.DictReader((tmp_path / "off" / "per_image.csv").open())} == {""}

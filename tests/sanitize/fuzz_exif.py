@@ -1,4 +1,4 @@
-"""Fuzz the EXIF reader (atheris): crafted JPEG / PNG / WebP heads around a valid EXIF block.
+"""Fuzz the EXIF reader (atheris): crafted JPEG / PNG / WebP / TIFF files around a valid EXIF block.
 
 ``read_exif_focal`` must return None or an ``ExifFocal``, or raise a one-line ExifError; the focal it
 gives any image size must be a finite number > 0 or None with a reason. Any other exception is a bug.
@@ -40,6 +40,9 @@ CONTAINERS = (
     lambda b: b"\xff\xd8\xff\xe1" + struct.pack(">H", len(b) + 8) + b"Exif\x00\x00" + b + b"\xff\xda",
     lambda b: b"\x89PNG\r\n\x1a\n" + struct.pack(">I", len(b)) + b"eXIf" + b + struct.pack(">I", zlib.crc32(b)),
     lambda b: b"RIFF\x00\x00\x00\x00WEBP" + b"EXIF" + struct.pack("<I", len(b)) + b,
+    lambda b: b"\x89PNG\r\n\x1a\n" + struct.pack(">I", 3) + b"IDAT" + b"\x78\x9c\x03" + bytes(4)  # after IDAT
+    + struct.pack(">I", len(b)) + b"eXIf" + b + struct.pack(">I", zlib.crc32(b)),
+    lambda b: b,                                       # a TIFF file: the block is the file
 )
 
 
@@ -52,7 +55,7 @@ def one_input(data: bytes) -> None:
     if fdp.ConsumeBool():
         block = block[:fdp.ConsumeIntInRange(0, len(block))]
     head = CONTAINERS[fdp.ConsumeIntInRange(0, len(CONTAINERS) - 1)](bytes(block))
-    if fdp.ConsumeBool():                              # or the container's own bytes mangled too
+    if head and fdp.ConsumeBool():                     # or the container's own bytes mangled too
         head = bytearray(head)
         head[fdp.ConsumeIntInRange(0, len(head) - 1)] = fdp.ConsumeIntInRange(0, 255)
         head = bytes(head)
