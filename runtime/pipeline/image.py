@@ -29,11 +29,12 @@ import numpy as np
 
 from runtime import constants as C
 from runtime.errors import ImageReadError, InputTooLargeError, InvalidOptionError
-from runtime.pipeline.image_header import declared_size
+from runtime.pipeline.image_header import declared_size, tiff_size
 
 PROTOCOLS: tuple[str, ...] = ("crop", "resize")
 MAX_PIXELS: int = C.MAX_IMAGE_PIXELS
 OPENCV_PIXELS_ENV: str = "OPENCV_IO_MAX_IMAGE_PIXELS"
+HEADER_BYTES: int = 65536        # where every probed format's size lies (but a TIFF's, read where its IFD is)
 # OpenCV reads the variable once, at its first decode, which this import precedes in the runtime.
 os.environ.setdefault(OPENCV_PIXELS_ENV, str(MAX_PIXELS))
 
@@ -52,7 +53,9 @@ def decode_image(data: np.ndarray, what: str, max_pixels: int | None = MAX_PIXEL
 
     The size the header declares is checked against ``max_pixels`` before anything is decoded.
     """
-    size = declared_size(data[:65536].tobytes()) if data.size else None
+    size = declared_size(data[:HEADER_BYTES].tobytes()) if data.size else None
+    if size is None and data.size:
+        size = tiff_size(data)                    # a TIFF whose first IFD follows its image data
     if size is not None:
         check_pixels(size[0], size[1], max_pixels, f"{what}: the image")
     try:

@@ -3,7 +3,8 @@
 A few hundred bytes of a crafted file can declare 20000×20000 pixels; decoding it
 would allocate gigabytes. ``declared_size`` reads the header of the formats OpenCV
 decodes most often (PNG, JPEG, BMP, GIF, WebP, PNM, TIFF) so the caller can refuse
-the file first; for other formats it returns None and OpenCV's own limit
+the file first (``tiff_size`` also reads a TIFF's IFD after the head, where libtiff
+writes it); for other formats it returns None and OpenCV's own limit
 (``OPENCV_IO_MAX_IMAGE_PIXELS``, set by ``runtime.pipeline.image``) applies.
 """
 from __future__ import annotations
@@ -11,13 +12,15 @@ from __future__ import annotations
 import struct
 from typing import Iterator
 
+import numpy as np
+
 _JPEG_SOF = frozenset({0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF})
 
 
 def declared_size(data: bytes) -> tuple[int, int] | None:
     """``(width, height)`` from the header of ``data``, or None when the format is not probed here
     or the header is too short to say (the decoder then rejects the file itself)."""
-    for probe in (_png, _jpeg, _bmp, _gif, _webp, _pnm, _tiff):
+    for probe in (_png, _jpeg, _bmp, _gif, _webp, _pnm, tiff_size):
         try:
             size = probe(data)
         except (struct.error, IndexError, ValueError):
@@ -107,21 +110,29 @@ def _pnm(d: bytes) -> tuple[int, int] | None:
     return None
 
 
-def _tiff(d: bytes) -> tuple[int, int] | None:
-    if d[:4] == b"II*\x00":
+def tiff_size(d: bytes | np.ndarray) -> tuple[int, int] | None:
+    """``(width, height)`` from a TIFF's first IFD, or None. ``d`` is the head or the whole file (bytes, or
+    a uint8 array, of which only the IFD is read): libtiff writes the IFD after the image data, beyond any
+    head."""
+    head = bytes(d[:8])
+    if head[:4] == b"II*\x00":
         end = "<"
-    elif d[:4] == b"MM\x00*":
+    elif head[:4] == b"MM\x00*":
         end = ">"
     else:
         return None
-    offset = struct.unpack(end + "I", d[4:8])[0]
-    count = struct.unpack(end + "H", d[offset:offset + 2])[0]
-    found: dict[int, int] = {}
-    for k in range(count):                        # first IFD: ImageWidth (256), ImageLength (257)
-        entry = d[offset + 2 + 12 * k:offset + 14 + 12 * k]
-        tag, kind = struct.unpack(end + "HH", entry[:4])
-        if tag in (256, 257):
-            found[tag] = struct.unpack(end + ("H" if kind == 3 else "I"), entry[8:10 if kind == 3 else 12])[0]
+    try:
+        offset = struct.unpack(end + "I", head[4:8])[0]
+        count = struct.unpack(end + "H", bytes(d[offset:offset + 2]))[0]
+        table = bytes(d[offset + 2:offset + 2 + 12 * count])      # one read of the entries
+        found: dict[int, int] = {}
+        for k in range(count):                    # first IFD: ImageWidth (256), ImageLength (257)
+            entry = table[12 * k:12 * k + 12]
+            tag, kind = struct.unpack(end + "HH", entry[:4])
+            if tag in (256, 257):
+                found[tag] = struct.unpack(end + ("H" if kind == 3 else "I"), entry[8:10 if kind == 3 else 12])[0]
+    except struct.error:                          # the file ends inside its IFD
+        return None
     if 256 in found and 257 in found:
         return found[256], found[257]
     return None

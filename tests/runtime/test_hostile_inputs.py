@@ -302,6 +302,32 @@ def test_crafted_headers_declaring_huge_sizes_are_refused(data, tmp_path):
         load_bgr(path)
 
 
+def test_a_tiff_whose_ifd_follows_its_image_data_is_held_to_the_pixel_limit(tmp_path):
+    # libtiff writes the first IFD after the strips: beyond any head of the file, so the probe reads it
+    # where it lies — else --max-pixels would not hold for such files.
+    image = np.zeros((300, 400, 3), np.uint8)
+    pixels = image.tobytes()
+    entries = [(256, 4, struct.pack("<I", 400)), (257, 4, struct.pack("<I", 300)), (258, 3, struct.pack("<H", 8)),
+               (259, 3, struct.pack("<H", 1)), (262, 3, struct.pack("<H", 2)), (273, 4, struct.pack("<I", 8)),
+               (277, 3, struct.pack("<H", 3)), (278, 4, struct.pack("<I", 300)),
+               (279, 4, struct.pack("<I", len(pixels)))]
+    ifd = struct.pack("<H", len(entries)) + b"".join(struct.pack("<HHI", t, k, 1) + v.ljust(4, b"\x00")
+                                                      for t, k, v in entries) + struct.pack("<I", 0)
+    late = b"II*\x00" + struct.pack("<I", 8 + len(pixels)) + pixels + ifd
+    path = tmp_path / "late.tif"
+    path.write_bytes(late)
+    assert declared_size(late[:65536]) is None and declared_size(late) == (400, 300)
+    np.testing.assert_array_equal(load_bgr(path), image)                       # a TIFF OpenCV decodes
+    with pytest.raises(InputTooLargeError, match="400x300 = 0.1 MP, over the limit of 0.05 MP; refused before"):
+        load_bgr(path, max_pixels=50_000)
+    # One that declares 90000×90000 there, with 70 KB in front of it.
+    huge = b"II*\x00" + struct.pack("<I", 70008) + bytes(70000) + struct.pack("<H", 2) \
+        + struct.pack("<HHII", 256, 4, 1, 90000) + struct.pack("<HHII", 257, 4, 1, 90000) + struct.pack("<I", 0)
+    (tmp_path / "huge.tif").write_bytes(huge)
+    with pytest.raises(InputTooLargeError, match="90000x90000 = 8100.0 MP, over the limit of 100 MP"):
+        load_bgr(tmp_path / "huge.tif")
+
+
 @pytest.mark.parametrize("data", [b"", b"\x89PNG\r\n\x1a\n", b"\xff\xd8\xff", b"BM", b"P6\n", b"II*\x00\xff\xff\xff\xff",
                                   b"RIFF\x00\x00\x00\x00WEBPVP8 ", bytes(100)])
 def test_truncated_headers_say_nothing_and_fail_as_unreadable(data, tmp_path):
