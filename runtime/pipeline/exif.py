@@ -6,10 +6,10 @@ gives the focal in pixels to about 10 % — a prior for the classical calibrator
 (crops and a body's rounding move it). Read from JPEG (APP1 ``Exif``, in the first ``HEAD_BYTES``), PNG
 (``eXIf``, before or after the image data: the PNG specifications have said both), WebP (``EXIF``, which
 follows the image data) and TIFF files (the file is itself the structure, its IFDs often after the image
-data). A file is read only where it is looked at (``_Bytes``): the chunk headers walked and the IFDs, never
-the image. The EXIF block is a small TIFF structure of which only IFD0 and its Exif IFD are visited (no
-chains, so no loops), each offset checked against the block; the lens tags are taken from the Exif IFD, or
-from IFD0 where TIFF/EP puts them.
+data). A file is read only where it is looked at (``_Bytes``, unbuffered): the chunk headers walked and the
+IFDs, never the image data. The EXIF block is a small TIFF structure of which only IFD0 and its Exif IFD are
+visited (no chains, so no loops), each offset checked against the block; a TIFF file's own IFD0 also gives
+the image's size and TIFF/EP's lens tags.
 
 A block that is malformed is reported (``ExifError``, naming the cause); the calibrator then ignores it and
 says so in the result: metadata never costs a photo its calibration.
@@ -37,6 +37,9 @@ TURNING_ORIENTATIONS = frozenset({5, 6, 7, 8})   # Orientation values that swap 
 _EXIF_IFD, _ORIENTATION = 0x8769, 0x0112        # IFD0 tags
 _FOCAL_35, _FOCAL, _PLANE_X, _PLANE_UNIT = 0xA405, 0x920A, 0xA20E, 0xA210   # Exif IFD tags
 _PIXEL_X, _PIXEL_Y, _DIGITAL_ZOOM = 0xA002, 0xA003, 0xA404
+# A TIFF file's own IFD0 describes the image (ImageWidth, ImageLength) and, in TIFF/EP, the lens: FocalLength as
+# in Exif, the sensor density under other numbers. Read as the Exif tags they stand for.
+_TIFF_EP = {0x0100: _PIXEL_X, 0x0101: _PIXEL_Y, _FOCAL: _FOCAL, 0x920E: _PLANE_X, 0x9210: _PLANE_UNIT}
 _MM_PER_UNIT = {2: 25.4, 3: 10.0, 4: 1.0, 5: 0.001}   # FocalPlaneResolutionUnit: inch, cm, (mm, µm)
 _TYPES = {3: "H", 4: "I", 5: "II", 8: "h", 9: "i", 10: "ii", 11: "f", 12: "d", 13: "I"}   # the numeric TIFF
 # types: SHORT, LONG, RATIONAL, SSHORT, SLONG, SRATIONAL, FLOAT, DOUBLE, IFD (strings, bytes… are not read)
@@ -65,10 +68,10 @@ class ExifFocal:
             if v is not None and _positive_float(v) is None:
                 raise InvalidOptionError(f"ExifFocal.{name} must be a finite number > 0 or None, got {v!r}.")
         size = self.pixel_size
-        if size is not None and not (isinstance(size, tuple) and len(size) == 2
-                                     and all(isinstance(v, int) and 0 < v < 2**32 for v in size)):
+        if size is not None and not (isinstance(size, tuple) and len(size) == 2 and all(
+                isinstance(v, int) and not isinstance(v, bool) and 0 < v < 2**32 for v in size)):
             raise InvalidOptionError(f"ExifFocal.pixel_size must be two integers from 1 to 2^32 − 1, got {size!r}.")
-        if self.orientation is not None and not isinstance(self.orientation, int):
+        if self.orientation is not None and (isinstance(self.orientation, bool) or not isinstance(self.orientation, int)):
             raise InvalidOptionError(f"ExifFocal.orientation must be an integer or None, got {self.orientation!r}.")
 
     def focal_px(self, width: int, height: int) -> tuple[float | None, str]:
@@ -118,16 +121,19 @@ def read_exif_focal(data: bytes) -> ExifFocal | None:
     a PNG, WebP or TIFF may need all of them), or None when it has none.
 
     Raises ExifError for a block that is there but malformed."""
-    block = _exif_block(_Bytes(data))
-    return None if block is None else _parse_tiff(block)
+    return _read(_Bytes(data))
 
 
 def exif_focal_of_file(path: str | Path) -> ExifFocal | None:
     """``read_exif_focal`` of the file ``path``, read where the block may lie, not whole (OSError as open()
     and reading raise it)."""
-    with open(path, "rb") as fh:
-        block = _exif_block(_Bytes(fh))
-        return None if block is None else _parse_tiff(block)
+    with open(path, "rb", buffering=0) as fh:     # unbuffered: a seek and an 8-byte read cost 8 bytes, not 8 KiB
+        return _read(_Bytes(fh))
+
+
+def _read(d: _Bytes) -> ExifFocal | None:
+    found = _exif_block(d)
+    return None if found is None else _parse_tiff(*found)
 
 
 def exif_reading(image: str | Path | bytes) -> ExifFocal | ExifError | None:
@@ -144,8 +150,9 @@ def exif_reading(image: str | Path | bytes) -> ExifFocal | ExifError | None:
 # --------------------------------------------------------------------------- containers
 
 class _Bytes:
-    """Bytes ``[start, start + size)`` of a bytes object or of an open file, which is read only where it is
-    sliced: ``len()`` and ``[a:b]`` (as bytes, clipped to the span, as a bytes object's are) and ``part()``."""
+    """Bytes ``[start, start + size)`` of a bytes object or of a file opened for reading (a real one: its size
+    is ``fstat``'s), which is read only where it is sliced: ``len()``, ``[a:b]`` (as bytes, clipped to the
+    span, as a bytes object's are) and ``part()``."""
 
     def __init__(self, source: bytes | bytearray | memoryview | BinaryIO, start: int = 0, size: int | None = None) -> None:
         if isinstance(source, (bytearray, memoryview)):
@@ -167,7 +174,8 @@ class _Bytes:
         self._source.seek(self._start + a)
         out = self._source.read(b - a)
         if len(out) != b - a:                     # the file shrank after its size was taken
-            raise ExifError(f"the file ended at byte {self._start + a + len(out)} while its EXIF was read")
+            raise ExifError(f"the file ended before byte {self._start + b} while its EXIF was read (it changed "
+                            "meanwhile)")
         return out
 
     def part(self, start: int, size: int) -> _Bytes:
@@ -175,19 +183,21 @@ class _Bytes:
         return _Bytes(self._source, self._start + start, size)
 
 
-def _exif_block(d: _Bytes) -> _Bytes | None:
-    """The TIFF-structured EXIF block of a JPEG, PNG, WebP or TIFF file, or None."""
+def _exif_block(d: _Bytes) -> tuple[_Bytes, bool] | None:
+    """The TIFF-structured EXIF block of a JPEG, PNG, WebP or TIFF file and whether it is the TIFF file
+    itself, or None."""
     head = d[:12]
+    block = None
     if head.startswith(b"\xff\xd8"):
-        block = _jpeg(d[:HEAD_BYTES])
-        return None if block is None else _Bytes(block)
-    if head.startswith(b"\x89PNG\r\n\x1a\n"):
-        return _png(d)
-    if head.startswith(b"RIFF") and head[8:12] == b"WEBP":
-        return _webp(d)
-    if head[:4] in (b"II*\x00", b"MM\x00*"):
-        return d                                  # a TIFF file: IFD0 is the photo's own
-    return None
+        found = _jpeg(d[:HEAD_BYTES])
+        block = None if found is None else _Bytes(found)
+    elif head.startswith(b"\x89PNG\r\n\x1a\n"):
+        block = _png(d)
+    elif head.startswith(b"RIFF") and head[8:12] == b"WEBP":
+        block = _webp(d)
+    elif head[:4] in (b"II*\x00", b"MM\x00*"):
+        return d, True                            # a TIFF file: IFD0 is the photo's own
+    return None if block is None else (block, False)
 
 
 def _jpeg(d: bytes) -> bytes | None:
@@ -220,7 +230,7 @@ def _webp(d: _Bytes) -> _Bytes | None:
 
 def _chunks(d: _Bytes, i: int, png: bool) -> Iterator[tuple[bytes, int, int]]:
     """``(kind, data offset, declared length)`` of the chunks of a PNG (from ``i``, after its signature) or a
-    WebP (after the RIFF header), at most ``MAX_CHUNKS``, while a whole chunk header fits in ``d``."""
+    WebP (after the RIFF header) while a whole chunk header fits in ``d``; ExifError after ``MAX_CHUNKS``."""
     for _ in range(MAX_CHUNKS):
         if i + 8 > len(d):
             return
@@ -232,6 +242,7 @@ def _chunks(d: _Bytes, i: int, png: bool) -> Iterator[tuple[bytes, int, int]]:
             kind, length = struct.unpack("<4sI", d[i:i + 8])
             yield kind, i + 8, length
             i += 8 + length + (length & 1)
+    raise ExifError(f"the file holds more than {MAX_CHUNKS} chunks before its EXIF or its end; not searched further")
 
 
 def _chunk(d: _Bytes, start: int, length: int, what: str) -> _Bytes:
@@ -245,7 +256,9 @@ def _chunk(d: _Bytes, start: int, length: int, what: str) -> _Bytes:
 
 # --------------------------------------------------------------------------- the TIFF structure
 
-def _parse_tiff(b: _Bytes) -> ExifFocal:
+def _parse_tiff(b: _Bytes, tiff_file: bool = False) -> ExifFocal | None:
+    """The lens fields of the TIFF structure ``b``: an EXIF block, or (``tiff_file``) a TIFF file, which has
+    no EXIF (None) when its IFD0 holds neither an Exif IFD nor TIFF/EP's lens tags."""
     if b[:4] == b"II*\x00":
         end = "<"
     elif b[:4] == b"MM\x00*":
@@ -255,12 +268,14 @@ def _parse_tiff(b: _Bytes) -> ExifFocal:
     if len(b) < 8:
         raise ExifError(f"the EXIF block is {len(b)} bytes, shorter than its TIFF header")
     ifd0 = _ifd(b, end, struct.unpack(end + "I", b[4:8])[0], "IFD0")
-    fields = dict(ifd0)                           # TIFF/EP writes the lens tags in IFD0 itself
+    fields = {_TIFF_EP[tag]: v for tag, v in ifd0.items() if tag in _TIFF_EP} if tiff_file else {}
     if _EXIF_IFD in ifd0:
         pointer = _ints(ifd0[_EXIF_IFD])
         if pointer is None:
             raise ExifError("the EXIF block's ExifIFD pointer is not an offset")
         fields.update(_ifd(b, end, pointer, "Exif IFD"))
+    elif tiff_file and _FOCAL not in fields and _PLANE_X not in fields:
+        return None                               # a plain TIFF: its size, but nothing of a lens
     px, py = _ints(fields.get(_PIXEL_X)), _ints(fields.get(_PIXEL_Y))
     unit = _ints(fields.get(_PLANE_UNIT))
     plane = _positive(fields.get(_PLANE_X))

@@ -34,7 +34,8 @@ from runtime.pipeline.image_header import declared_size, tiff_size
 PROTOCOLS: tuple[str, ...] = ("crop", "resize")
 MAX_PIXELS: int = C.MAX_IMAGE_PIXELS
 OPENCV_PIXELS_ENV: str = "OPENCV_IO_MAX_IMAGE_PIXELS"
-HEADER_BYTES: int = 65536        # where every probed format's size lies (but a TIFF's, read where its IFD is)
+HEADER_BYTES: int = 65536        # the head the size probes read (a TIFF's IFD is also read where it lies); a
+                                 # size they do not find there is left to OpenCV's own limit
 # OpenCV reads the variable once, at its first decode, which this import precedes in the runtime.
 os.environ.setdefault(OPENCV_PIXELS_ENV, str(MAX_PIXELS))
 

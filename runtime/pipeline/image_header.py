@@ -125,14 +125,16 @@ def tiff_size(d: bytes | np.ndarray) -> tuple[int, int] | None:
         offset = struct.unpack(end + "I", head[4:8])[0]
         count = struct.unpack(end + "H", bytes(d[offset:offset + 2]))[0]
         table = bytes(d[offset + 2:offset + 2 + 12 * count])      # one read of the entries
-        found: dict[int, int] = {}
-        for k in range(count):                    # first IFD: ImageWidth (256), ImageLength (257)
-            entry = table[12 * k:12 * k + 12]
-            tag, kind = struct.unpack(end + "HH", entry[:4])
-            if tag in (256, 257):
-                found[tag] = struct.unpack(end + ("H" if kind == 3 else "I"), entry[8:10 if kind == 3 else 12])[0]
-    except struct.error:                          # the file ends inside its IFD
+    except struct.error:                          # the file ends before its IFD
         return None
+    found: dict[int, int] = {}
+    for k in range(min(count, len(table) // 12)):  # first IFD: ImageWidth (256), ImageLength (257)
+        entry = table[12 * k:12 * k + 12]
+        tag, kind = struct.unpack(end + "HH", entry[:4])
+        if tag in (256, 257):
+            found[tag] = struct.unpack(end + ("H" if kind == 3 else "I"), entry[8:10 if kind == 3 else 12])[0]
+            if len(found) == 2:
+                break
     if 256 in found and 257 in found:
         return found[256], found[257]
     return None

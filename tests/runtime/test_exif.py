@@ -18,7 +18,8 @@ from runtime.classical.calibrator import EXIF_FOCAL_SIGMA, ClassicalCalibrator
 from runtime.cli.main import main
 from runtime.collection.worker import CalibratorWorker
 from runtime.errors import InvalidOptionError
-from runtime.pipeline.exif import FRAME_35MM_DIAGONAL, HEAD_BYTES, ExifError, ExifFocal, exif_reading, read_exif_focal
+from runtime.pipeline.exif import (FRAME_35MM_DIAGONAL, HEAD_BYTES, MAX_CHUNKS, ExifError, ExifFocal, exif_reading,
+                                   read_exif_focal)
 
 from tests.support.manhattan import BLANK, manhattan_frame, project_segments
 from tests.support.photos import photo
@@ -129,7 +130,10 @@ def test_a_cropped_photo_gives_no_focal_and_says_why():
                                            ({"focal_35mm": 10**400}, "focal_35mm must be a finite number > 0"),
                                            ({"focal_mm": float("inf")}, "focal_mm must be a finite number > 0"),
                                            ({"plane_px_per_mm": -1.0}, "plane_px_per_mm must be"),
-                                           ({"orientation": 6.0}, "orientation must be an integer")])
+                                           ({"orientation": 6.0}, "orientation must be an integer"),
+                                           ({"focal_35mm": True}, "focal_35mm must be a finite number > 0"),
+                                           ({"orientation": True}, "orientation must be an integer"),
+                                           ({"pixel_size": (True, True)}, "pixel_size must be two integers")])
 def test_a_caller_built_reading_with_impossible_values_is_refused(fields, cause):
     with pytest.raises(InvalidOptionError, match=cause):
         ExifFocal(**fields)
@@ -199,12 +203,22 @@ def test_a_tiff_whose_ifds_follow_the_image_data_and_a_png_exif_after_it_are_rea
     path = tmp_path / "libtiff.tif"
     path.write_bytes(data)
     np.testing.assert_array_equal(cv2.imread(str(path)), bgr)        # a TIFF that OpenCV reads as it is
-    assert exif_reading(path) == ExifFocal(focal_35mm=35.0) == read_exif_focal(data)
+    assert exif_reading(path) == ExifFocal(focal_35mm=35.0, pixel_size=(400, 300)) == read_exif_focal(data)
     cal = ClassicalCalibrator().calibrate(path)
     focal = 35 * 500 / FRAME_35MM_DIAGONAL
     assert cal.focal_source == "exif" and cal.exif == f"EXIF FocalLengthIn35mmFilm 35 mm: {focal:.1f} px, a prior of σ 0.1"
-    # TIFF/EP writes the lens tags in IFD0 itself.
-    assert read_exif_focal(tiff_file(bgr, f35, exif_ifd=False)) == ExifFocal(focal_35mm=35.0)
+    # TIFF/EP writes the lens tags in IFD0 itself, the sensor density under its own numbers (0x920E, 0x9210);
+    # the recorded size is then the file's ImageWidth × ImageLength.
+    tiff_ep = [(FOCAL_MM, 11, 1, struct.pack("<f", 5.8)), (0x920E, 11, 1, struct.pack("<f", 3000.0)),
+               (0x9210, 3, 1, struct.pack("<H", 2))]
+    ep = read_exif_focal(tiff_file(bgr, tiff_ep, exif_ifd=False))
+    assert ep.pixel_size == (400, 300) and ep.plane_px_per_mm == pytest.approx(3000 / 25.4)
+    assert ep.focal_px(400, 300) == (pytest.approx(5.8 * 3000 / 25.4, rel=1e-6),
+                                     "EXIF FocalLength 5.8 mm at 118.11 px/mm")
+    # A TIFF without either (as OpenCV writes one) has no EXIF, as a JPEG without APP1 has none.
+    assert cv2.imwrite(str(tmp_path / "plain.tif"), bgr)
+    assert exif_reading(tmp_path / "plain.tif") is None
+    assert ClassicalCalibrator().calibrate(tmp_path / "plain.tif").exif == "none"
     # A PNG's eXIf chunk after the image data (the PNG specifications have put it before, and after).
     ok, png = cv2.imencode(".png", bgr)
     png = png.tobytes()
@@ -216,11 +230,53 @@ def test_a_tiff_whose_ifds_follow_the_image_data_and_a_png_exif_after_it_are_rea
     np.testing.assert_array_equal(cv2.imread(str(tmp_path / "late.png")), bgr)
 
 
+def test_a_file_is_read_where_its_exif_lies_and_one_that_shrinks_meanwhile_is_an_exif_error(tmp_path):
+    from runtime.pipeline.exif import _Bytes, _read
+
+    class Counting(io.FileIO):
+        """A file that counts the bytes read from it."""
+        read_bytes = 0
+
+        def read(self, n=-1):
+            out = super().read(n)
+            Counting.read_bytes += len(out)
+            return out
+
+    noise = np.random.default_rng(1).integers(0, 256, (600, 800, 3), np.uint8)
+    f35 = [(FOCAL_35, 3, 1, struct.pack("<H", 35))]
+    ok, png = cv2.imencode(".png", noise)
+    body = tiff_block("<", f35)
+    late = png.tobytes()[:-12] + struct.pack(">I4s", len(body), b"eXIf") + body + struct.pack(">I", 0) \
+        + png.tobytes()[-12:]
+    for name, data in (("webp", encoded(noise, "WEBP", pil_exif(f35=35).tobytes())), ("tif", tiff_file(noise, f35)),
+                       ("png", late)):
+        path = tmp_path / f"big.{name}"
+        path.write_bytes(data)
+        Counting.read_bytes = 0
+        with Counting(path) as fh:
+            assert _read(_Bytes(fh)).focal_35mm == 35.0
+        # The chunk headers and the IFDs only: a PNG's headers are 8 bytes per chunk (OpenCV writes
+        # 8 KiB chunks), a WebP's and a TIFF's a few dozen bytes in all.
+        assert Counting.read_bytes < (12 * len(data) // 8192 + 400), (name, Counting.read_bytes, len(data))
+    # A file cut after its size was taken: the read that comes short says so.
+    path = tmp_path / "big.tif"
+    with open(path, "rb", buffering=0) as fh:
+        view = _Bytes(fh)
+        with open(path, "r+b") as cut:
+            cut.truncate(1000)
+        with pytest.raises(ExifError, match=r"the file ended before byte \d+ while its EXIF was read \(it changed meanwhile\)"):
+            _read(view)
+
+
 def test_no_exif_block_is_none_and_unknown_values_are_absent():
     ok, jpg = cv2.imencode(".jpg", BLANK[:32, :32])
     assert read_exif_focal(jpg.tobytes()) is None
     ok, png = cv2.imencode(".png", BLANK[:32, :32])
     assert read_exif_focal(png.tobytes()) is None and read_exif_focal(b"GIF89a") is None
+    # A PNG of more chunks than are walked says so, not "none".
+    many = png.tobytes()[:33] + (struct.pack(">I4s", 0, b"tEXt") + bytes(4)) * MAX_CHUNKS + png.tobytes()[33:]
+    with pytest.raises(ExifError, match=f"more than {MAX_CHUNKS} chunks before its EXIF or its end"):
+        read_exif_focal(many)
     # EXIF writes 0 (or 0/0) for an unknown focal: absent, not an error.
     zero = [(FOCAL_35, 3, 1, struct.pack("<H", 0))]
     assert read_exif_focal(jpeg_with_app1(tiff_block("<", zero))) == ExifFocal()

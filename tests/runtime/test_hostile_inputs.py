@@ -326,6 +326,12 @@ def test_a_tiff_whose_ifd_follows_its_image_data_is_held_to_the_pixel_limit(tmp_
     (tmp_path / "huge.tif").write_bytes(huge)
     with pytest.raises(InputTooLargeError, match="90000x90000 = 8100.0 MP, over the limit of 100 MP"):
         load_bgr(tmp_path / "huge.tif")
+    # Its IFD declaring more entries than the file holds: the size in the entries it does hold still counts.
+    cut = huge[:70008] + struct.pack("<H", 900) + huge[70010:-4]
+    assert declared_size(cut) == (90000, 90000)
+    (tmp_path / "cut.tif").write_bytes(cut)
+    with pytest.raises(InputTooLargeError, match="90000x90000"):
+        load_bgr(tmp_path / "cut.tif")
 
 
 @pytest.mark.parametrize("data", [b"", b"\x89PNG\r\n\x1a\n", b"\xff\xd8\xff", b"BM", b"P6\n", b"II*\x00\xff\xff\xff\xff",

@@ -1,7 +1,8 @@
 """Fuzz the EXIF reader (atheris): crafted JPEG / PNG / WebP / TIFF files around a valid EXIF block.
 
-``read_exif_focal`` must return None or an ``ExifFocal``, or raise a one-line ExifError; the focal it
-gives any image size must be a finite number > 0 or None with a reason. Any other exception is a bug.
+``read_exif_focal`` must return None or an ``ExifFocal``, or raise a one-line ExifError, and the same bytes
+read as a file (``exif_focal_of_file``) must give the same; the focal it gives any image size must be a
+finite number > 0 or None with a reason. Any other exception is a bug.
 Usage (from the checkout's root): python -m tests.sanitize.fuzz_exif -max_total_time=60
 """
 from __future__ import annotations
@@ -9,12 +10,13 @@ from __future__ import annotations
 import math
 import struct
 import sys
+import tempfile
 import zlib
 
 import atheris
 
 with atheris.instrument_imports():
-    from runtime.pipeline.exif import ExifError, ExifFocal, read_exif_focal
+    from runtime.pipeline.exif import ExifError, ExifFocal, exif_focal_of_file, read_exif_focal
 
 
 def _block() -> bytes:
@@ -35,7 +37,16 @@ def _block() -> bytes:
     return b"II*\x00" + struct.pack("<I", 8) + ifd0 + exif + values
 
 
+def _reading(read) -> ExifFocal | str | None:
+    """``read()``'s result, or the message of the ExifError it raised (comparable across paths)."""
+    try:
+        return read()
+    except ExifError as exc:
+        return str(exc)
+
+
 BLOCK = _block()
+FILE = tempfile.NamedTemporaryFile(prefix="fuzz_exif_", suffix=".img")   # rewritten for each input
 CONTAINERS = (
     lambda b: b"\xff\xd8\xff\xe1" + struct.pack(">H", len(b) + 8) + b"Exif\x00\x00" + b + b"\xff\xda",
     lambda b: b"\x89PNG\r\n\x1a\n" + struct.pack(">I", len(b)) + b"eXIf" + b + struct.pack(">I", zlib.crc32(b)),
@@ -60,10 +71,15 @@ def one_input(data: bytes) -> None:
         head[fdp.ConsumeIntInRange(0, len(head) - 1)] = fdp.ConsumeIntInRange(0, 255)
         head = bytes(head)
     head += fdp.ConsumeBytes(fdp.ConsumeIntInRange(0, 64))
-    try:
-        exif = read_exif_focal(head)
-    except ExifError as exc:
-        assert "\n" not in str(exc), str(exc)
+    exif = _reading(lambda: read_exif_focal(head))
+    FILE.seek(0)
+    FILE.truncate()
+    FILE.write(head)
+    FILE.flush()
+    # The same bytes as a file (read where they are looked at, not whole) give the same answer.
+    assert _reading(lambda: exif_focal_of_file(FILE.name)) == exif, head
+    if isinstance(exif, str):
+        assert "\n" not in exif, exif
         return
     if exif is None:
         return
