@@ -34,6 +34,7 @@ from runtime.pipeline.metadata_schema import SCHEMA
 from runtime.pipeline.session import open_model
 
 from tests.support import REPO
+from tests.support.heap import HEAP_MEASURED, heap_growth
 from tests.support.photos import photo, write_clip
 from tests.support.runtime_models import toy_model
 
@@ -332,6 +333,30 @@ def test_a_tiff_whose_ifd_follows_its_image_data_is_held_to_the_pixel_limit(tmp_
     (tmp_path / "cut.tif").write_bytes(cut)
     with pytest.raises(InputTooLargeError, match="90000x90000"):
         load_bgr(tmp_path / "cut.tif")
+
+
+@pytest.mark.skipif(not HEAP_MEASURED, reason="the heap is measured with glibc's mallinfo2 (glibc 2.33+)")
+def test_a_batch_of_crafted_files_leaves_the_heap_as_it_found_it(tmp_path):
+    from runtime.classical.calibrator import ClassicalCalibrator
+
+    ok, jpg = cv2.imencode(".jpg", cv2.resize(photo("brick"), (320, 240)))
+    exif = b"Exif\x00\x00II*\x00\x08\x00\x00\x00\x01\x00" + struct.pack("<HHII", 0x8769, 4, 1, 10**6)
+    files = {"photo.jpg": jpg.tobytes(), "cut.jpg": jpg.tobytes()[:3000],
+             "header.png": b"\x89PNG\r\n\x1a\n" + bytes(30),
+             "bad-exif.jpg": jpg.tobytes()[:2] + b"\xff\xe1" + struct.pack(">H", len(exif) + 2) + exif + jpg.tobytes()[2:],
+             "huge.gif": b"GIF89a" + struct.pack("<HH", 65535, 65535) + bytes(64)}
+    paths = []
+    for name, data in files.items():
+        (tmp_path / name).write_bytes(data)
+        paths.append(tmp_path / name)
+    cal = ClassicalCalibrator()
+    results = cal.calibrate_batch(paths, errors="return")
+    assert [type(r).__name__ for r in results] == ["ClassicalCalibration", "ImageReadError", "ImageReadError",
+                                                   "ClassicalCalibration", "InputTooLargeError"]
+    assert results[3].exif.startswith("ignored: ") and "Exif IFD offset 1000000" in results[3].exif
+    # Crafted files and a photo decoded, read for EXIF and calibrated, 5 × 30 times: the heap comes back
+    # (a leak of 100 bytes per file would show in every window).
+    assert heap_growth(lambda: cal.calibrate_batch(paths, errors="return"), 30, warmup=10) <= 16 * 1024
 
 
 @pytest.mark.parametrize("data", [b"", b"\x89PNG\r\n\x1a\n", b"\xff\xd8\xff", b"BM", b"P6\n", b"II*\x00\xff\xff\xff\xff",
