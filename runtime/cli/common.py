@@ -73,7 +73,7 @@ def _pixel_pair(text: str) -> tuple[float, float]:
     return cx, cy
 
 
-PAIR_FLAGS = ("--principal-point",)      # flags whose value is "X,Y" and may start with a minus sign
+PAIR_FLAGS = ("--principal-point", "--pitch", "--roll", "--hfov")   # values "X,Y" that may start with a minus
 _PAIR = re.compile(r"^-[0-9.]")
 
 

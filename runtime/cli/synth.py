@@ -19,18 +19,35 @@ def parse_size(text: str) -> tuple[int, int]:
     return w, h
 
 
+def parse_range(text: str) -> tuple[float, float]:
+    """``"A,B"`` (degrees, a uniform range) or ``"A"`` (that value for every image) → ``(A, B)``."""
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        values = []
+    if len(values) not in (1, 2):
+        raise argparse.ArgumentTypeError(f"{text!r} is not A,B (a range in degrees) or A (a fixed value)")
+    return values[0], values[-1]
+
+
 def run(args: argparse.Namespace) -> int:
-    from runtime.evaluation.synth import write_dataset
+    from runtime.evaluation.synth import SynthRanges, write_dataset
 
     prog = "sofi-edge synth"
     if args.n < 1:
         return error_exit(prog, "--n must be >= 1")
     width, height = args.size
+    try:
+        # The camera's ranges, where given (the rest keep their defaults); checked before anything is written.
+        given = {name: getattr(args, name) for name in ("pitch", "roll", "hfov") if getattr(args, name) is not None}
+        ranges = SynthRanges(**given)
+    except SofiEdgeError as exc:
+        return error_exit(prog, str(exc).replace("SynthRanges.", "--"))
     show = args.progress if args.progress is not None else sys.stderr.isatty()
     progress = Progress(args.n, show)
     try:
-        stats = write_dataset(args.out, args.n, args.seed, width, height, lines=args.lines, progress=progress.step,
-                              scene=args.scene)
+        stats = write_dataset(args.out, args.n, args.seed, width, height, ranges=ranges, lines=args.lines,
+                              progress=progress.step, scene=args.scene)
     except (SofiEdgeError, OSError) as exc:
         progress.clear()
         return error_exit(prog, exc)
@@ -58,6 +75,11 @@ def register(subparsers) -> None:
     p.add_argument("--scene", choices=SCENES, default="street",
                    help="street (facades, road; the default) or room (rooms and corridors seen from inside: "
                         "floor tiles or planks, ceiling panels or lights, doors, windows, frames)")
+    for name, what, default in (("pitch", "camera pitch", "-25,25"), ("roll", "camera roll", "-15,15"),
+                                ("hfov", "horizontal field of view", "45,100")):
+        p.add_argument(f"--{name}", type=parse_range, default=None, metavar="A,B",
+                       help=f"{what} in degrees, drawn uniformly from A to B, or A for every image (default "
+                            f"{default}); e.g. --hfov 50.7 --pitch -10,10 for a York-Urban-like camera")
     p.add_argument("--lines", choices=("auto",) + BACKENDS, default="auto", help="LSD backend for the line files")
     add_progress_flag(p)
     p.set_defaults(func=run)

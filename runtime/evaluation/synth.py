@@ -134,7 +134,8 @@ class SynthCamera:
 
 @dataclass(frozen=True)
 class SynthRanges:
-    """Uniform sampling ranges (degrees, metres) of the random cameras."""
+    """Uniform sampling ranges (degrees, metres) of the random cameras; a range with equal ends is a fixed
+    value. Checked against ``RANGE_LIMITS`` (InvalidOptionError)."""
 
     pitch: tuple[float, float] = (-25.0, 25.0)
     roll: tuple[float, float] = (-15.0, 15.0)
@@ -142,6 +143,26 @@ class SynthRanges:
     yaw: tuple[float, float] = (0.0, 360.0)
     camera_height: tuple[float, float] = (1.2, 3.5)
     room_camera_height: tuple[float, float] = (1.1, 1.9)    # indoors: hand-held
+
+    def __post_init__(self) -> None:
+        for name, (lo_limit, hi_limit) in RANGE_LIMITS.items():
+            value = getattr(self, name)
+            try:
+                lo, hi = (float(v) for v in value)
+            except (TypeError, ValueError):
+                raise InvalidOptionError(f"SynthRanges.{name} must be two numbers (low, high), got {value!r}") from None
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo_limit <= lo <= hi <= hi_limit):
+                raise InvalidOptionError(f"SynthRanges.{name} must be a range low <= high within [{lo_limit:g}, "
+                                         f"{hi_limit:g}], got {value!r}")
+            object.__setattr__(self, name, (lo, hi))
+
+
+# What the renders were built and tested for: the calibrators' |pitch|, |roll| < 45°, the FoVs whose rooms
+# clip cleanly (up to a 1:3 portrait frame at 100°), a camera above the ground (a room's ceiling is raised
+# to clear it by ROOM_MARGIN).
+RANGE_LIMITS: dict[str, tuple[float, float]] = {
+    "pitch": (-45.0, 45.0), "roll": (-45.0, 45.0), "hfov": (10.0, 100.0), "yaw": (-360.0, 720.0),
+    "camera_height": (0.5, 20.0), "room_camera_height": (0.5, 3.0)}
 
 
 # --------------------------------------------------------------------------- scene

@@ -240,3 +240,41 @@ def test_tall_wide_room_views_are_closed():
         polys, colors = synth.project_scene(s.camera, s.scene)
         cover = synth.rasterise(polys, colors, 160, 480)[..., 3]
         assert cover.min() > 128 and cover.mean() > 254.5, (index, cover.min(), cover.mean())
+
+
+def test_synth_draws_the_camera_from_the_ranges_given_and_refuses_others(tmp_path, capsys):
+    from runtime.cli.main import main
+    from runtime.errors import InvalidOptionError
+
+    # A York-Urban-like camera: one FoV, a level-ish pitch, no roll (negative ranges need no "=").
+    out = tmp_path / "yud"
+    assert main(["synth", "--out", str(out), "--n", "4", "--size", "320x240", "--hfov", "50.7", "--pitch", "-5,5",
+                 "--roll", "0", "--no-progress"]) == 0
+    items, _ = read_dataset("synthetic", out)
+    assert len(items) == 4
+    for item in items:
+        assert item.gt.focal_px == pytest.approx(160 / math.tan(math.radians(50.7) / 2), rel=1e-12)
+        assert -5 <= item.gt.pitch <= 5 and item.gt.roll == 0.0
+    assert len({item.gt.pitch for item in items}) == 4
+    meta = json.loads((out / synth.META_NAME).read_text())
+    assert meta["ranges"]["hfov"] == [50.7, 50.7] and meta["ranges"]["pitch"] == [-5.0, 5.0]
+    assert meta["ranges"]["yaw"] == [0.0, 360.0]                    # the others keep their defaults
+    extra = meta["images"][0]                                       # and the recipe rebuilds each image
+    cam = synth.sample(meta["seed"], extra["sample_index"], 320, 240, synth.SynthRanges(
+        **{k: tuple(v) for k, v in meta["ranges"].items()})).camera
+    assert (cam.pitch, cam.roll, cam.hfov) == (items[0].gt.pitch, 0.0, 50.7)
+    # Ranges outside what the renders were built for, reversed, or not numbers: refused, nothing written.
+    capsys.readouterr()
+    for flags, message in ((["--pitch", "10,-5"], "--pitch must be a range low <= high within [-45, 45]"),
+                           (["--hfov", "120"], "--hfov must be a range low <= high within [10, 100]"),
+                           (["--roll", "-50,0"], "--roll must be a range low <= high within [-45, 45]")):
+        assert main(["synth", "--out", str(tmp_path / "bad"), "--n", "1", *flags]) == 2
+        assert message in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["synth", "--out", str(tmp_path / "bad"), "--n", "1", "--hfov", "wide"])
+    assert "'wide' is not A,B" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
+    with pytest.raises(InvalidOptionError, match=r"SynthRanges.hfov must be two numbers"):
+        synth.SynthRanges(hfov=50.0)
+    with pytest.raises(InvalidOptionError, match=r"SynthRanges.pitch must be a range"):
+        synth.SynthRanges(pitch=(float("nan"), 1.0))
