@@ -75,11 +75,13 @@ def register(subparsers) -> None:
     p.add_argument("--scene", choices=SCENES, default="street",
                    help="street (facades, road; the default) or room (rooms and corridors seen from inside: "
                         "floor tiles or planks, ceiling panels or lights, doors, windows, frames)")
-    for name, what, default in (("pitch", "camera pitch", "-25,25"), ("roll", "camera roll", "-15,15"),
-                                ("hfov", "horizontal field of view", "45,100")):
+    for name, what, default, example in (
+            ("pitch", "camera pitch", "-25,25", ""), ("roll", "camera roll", "-15,15", ""),
+            ("hfov", "horizontal field of view", "45,100", "; e.g. --hfov 50.7 --pitch -10,10 --roll -5,5 --size "
+                                                          "640x480 for a York-Urban-like camera")):
         p.add_argument(f"--{name}", type=parse_range, default=None, metavar="A,B",
                        help=f"{what} in degrees, drawn uniformly from A to B, or A for every image (default "
-                            f"{default}); e.g. --hfov 50.7 --pitch -10,10 for a York-Urban-like camera")
+                            f"{default}){example}")
     p.add_argument("--lines", choices=("auto",) + BACKENDS, default="auto", help="LSD backend for the line files")
     add_progress_flag(p)
     p.set_defaults(func=run)

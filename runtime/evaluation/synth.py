@@ -148,18 +148,22 @@ class SynthRanges:
         for name, (lo_limit, hi_limit) in RANGE_LIMITS.items():
             value = getattr(self, name)
             try:
+                if isinstance(value, (str, bytes)):       # "19" would split into (1, 9)
+                    raise TypeError
                 lo, hi = (float(v) for v in value)
             except (TypeError, ValueError):
                 raise InvalidOptionError(f"SynthRanges.{name} must be two numbers (low, high), got {value!r}") from None
             if not (math.isfinite(lo) and math.isfinite(hi) and lo_limit <= lo <= hi <= hi_limit):
-                raise InvalidOptionError(f"SynthRanges.{name} must be a range low <= high within [{lo_limit:g}, "
-                                         f"{hi_limit:g}], got {value!r}")
+                shown = f"{lo:g}" if lo == hi else f"{lo:g} to {hi:g}"
+                raise InvalidOptionError(f"SynthRanges.{name} must lie within [{lo_limit:g}, {hi_limit:g}], low "
+                                         f"<= high; got {shown}")
             object.__setattr__(self, name, (lo, hi))
 
 
 # What the renders were built and tested for: the calibrators' |pitch|, |roll| < 45°, the FoVs whose rooms
-# clip cleanly (up to a 1:3 portrait frame at 100°), a camera above the ground (a room's ceiling is raised
-# to clear it by ROOM_MARGIN).
+# clip cleanly (up to a 1:3 portrait frame at 100°). The rest only bound nonsense: a yaw is any angle
+# (one or two turns), a camera stands above the ground and below the street's 20 m façades (a room's
+# ceiling is raised to clear it by ROOM_MARGIN).
 RANGE_LIMITS: dict[str, tuple[float, float]] = {
     "pitch": (-45.0, 45.0), "roll": (-45.0, 45.0), "hfov": (10.0, 100.0), "yaw": (-360.0, 720.0),
     "camera_height": (0.5, 20.0), "room_camera_height": (0.5, 3.0)}

@@ -1,11 +1,13 @@
 """Valid and crafted inputs leave the heap as they found them: no native code path leaks.
 
 glibc's ``mallinfo2`` counts the bytes in use on the heap (every arena), which is where the native LSD,
-the MSDeformAttn op (onnxruntime and OpenVINO) and their callers allocate. Each path is run in five
-windows of hundreds or thousands of calls after a warm-up (``tests.support.heap.heap_growth``): a leak
-grows the heap in every window, so the least growth must stay below about one byte per call where only
-our C code runs (LSD, a valid op run) and about 10 bytes per call where every call raises (a refused input;
-onnxruntime's error path through Python churns the allocator by up to ±1 MB in a window, down as often as up).
+the MSDeformAttn op (onnxruntime and OpenVINO) and their callers allocate. Each path runs in six windows
+of hundreds or thousands of calls after a warm-up (``tests.support.heap.heap_growth``); a leak raises the
+floor of every window (its lowest reading), the allocator's churn only single readings. The least rise of
+the floor must stay below about one byte per call where only our C code runs (LSD, a valid op run) and
+about ten where every call raises (a refused input: onnxruntime's error path through Python lifts single
+readings by up to ±1 MB). A planted leak of 40 bytes per call, and one of 64 bytes per refusal, show.
+(OpenVINO's own allocations through TBB's allocator are not glibc's and not seen; the extension's are.)
 """
 from __future__ import annotations
 
@@ -45,7 +47,8 @@ def test_native_lsd_frees_what_it_allocates_on_every_path():
     assert heap_growth(lambda: lsd.detect(np.zeros((64, 64))), 1000) <= 256      # none found
     with pytest.raises(LineDetectorError, match="ang_th"):
         lsd.detect(gray, ang_th=0.0)
-    # The C entry point's own refusals: an argument the binding would not pass, and a size too large.
+    # The C entry point's own refusals (an argument the binding would not pass, a size too large) return
+    # before allocating; checked for their codes, and that they stay so.
     lib, params = lsd._library(), lsd._Params(0.8, 0.6, 2.0, 22.5, 0.0, 0.7, 1024, 255.0)
     bad_params = lsd._Params(0.8, 0.6, 2.0, 0.0, 0.0, 0.7, 1024, 255.0)
 
@@ -86,7 +89,16 @@ def test_msda_op_runs_and_refusals_leave_nothing_behind(msda_library):
          "must equal sampling_locations"),
     ]
     for session, bad, message in crafted:
-        assert heap_growth(refused(lambda: session.run(None, bad), message), 6000) <= 64 * 1024, message
+        assert heap_growth(refused(lambda: session.run(None, bad), message), 3000) <= 32 * 1024, message
+    # Through that path's churn the measure still sees a leak of 64 bytes per refusal (an OrtStatus and its
+    # message are about that size).
+    libc = ctypes.CDLL(None)
+    libc.malloc.restype = ctypes.c_void_p
+    kept: list[int] = []
+    refuse = refused(lambda: symbolic.run(None, crafted[2][1]), crafted[2][2])
+    assert heap_growth(lambda: (refuse(), kept.append(libc.malloc(64))), 3000) > 32 * 1024
+    for p in kept:
+        libc.free(ctypes.c_void_p(p))
 
 
 @pytest.mark.skipif(not openvino_installed(), reason="openvino is not installed (pip install 'sofi-edge[openvino]')")
@@ -111,4 +123,4 @@ def test_openvino_extension_refusals_leave_nothing_behind(openvino_extension, tm
         return call
     assert heap_growth(infer(inputs), 500) <= 1024
     bad = {**inputs, "level_start_index": np.array([0, 17], np.int64)}
-    assert heap_growth(refused(infer(bad), "does not fit in value's S = 20"), 2000) <= 16 * 1024
+    assert heap_growth(refused(infer(bad), "does not fit in value's S = 20"), 2000) <= 8 * 1024

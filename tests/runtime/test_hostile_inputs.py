@@ -354,9 +354,9 @@ def test_a_batch_of_crafted_files_leaves_the_heap_as_it_found_it(tmp_path):
     assert [type(r).__name__ for r in results] == ["ClassicalCalibration", "ImageReadError", "ImageReadError",
                                                    "ClassicalCalibration", "InputTooLargeError"]
     assert results[3].exif.startswith("ignored: ") and "Exif IFD offset 1000000" in results[3].exif
-    # Crafted files and a photo decoded, read for EXIF and calibrated, 5 × 30 times: the heap comes back
-    # (a leak of 100 bytes per file would show in every window).
-    assert heap_growth(lambda: cal.calibrate_batch(paths, errors="return"), 30, warmup=10) <= 16 * 1024
+    # Crafted files and a photo decoded, read for EXIF and calibrated, 6 × 30 times: the heap's floor stays
+    # (a leak of 50 bytes per file would raise it by 7.5 KB a window).
+    assert heap_growth(lambda: cal.calibrate_batch(paths, errors="return"), 30, warmup=10) <= 4 * 1024
 
 
 @pytest.mark.parametrize("data", [b"", b"\x89PNG\r\n\x1a\n", b"\xff\xd8\xff", b"BM", b"P6\n", b"II*\x00\xff\xff\xff\xff",

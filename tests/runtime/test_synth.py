@@ -265,9 +265,9 @@ def test_synth_draws_the_camera_from_the_ranges_given_and_refuses_others(tmp_pat
     assert (cam.pitch, cam.roll, cam.hfov) == (items[0].gt.pitch, 0.0, 50.7)
     # Ranges outside what the renders were built for, reversed, or not numbers: refused, nothing written.
     capsys.readouterr()
-    for flags, message in ((["--pitch", "10,-5"], "--pitch must be a range low <= high within [-45, 45]"),
-                           (["--hfov", "120"], "--hfov must be a range low <= high within [10, 100]"),
-                           (["--roll", "-50,0"], "--roll must be a range low <= high within [-45, 45]")):
+    for flags, message in ((["--pitch", "10,-5"], "--pitch must lie within [-45, 45], low <= high; got 10 to -5"),
+                           (["--hfov", "120"], "--hfov must lie within [10, 100], low <= high; got 120"),
+                           (["--roll", "-50,0"], "--roll must lie within [-45, 45], low <= high; got -50 to 0")):
         assert main(["synth", "--out", str(tmp_path / "bad"), "--n", "1", *flags]) == 2
         assert message in capsys.readouterr().err
     with pytest.raises(SystemExit):
@@ -276,5 +276,7 @@ def test_synth_draws_the_camera_from_the_ranges_given_and_refuses_others(tmp_pat
     assert not (tmp_path / "bad").exists()
     with pytest.raises(InvalidOptionError, match=r"SynthRanges.hfov must be two numbers"):
         synth.SynthRanges(hfov=50.0)
-    with pytest.raises(InvalidOptionError, match=r"SynthRanges.pitch must be a range"):
+    with pytest.raises(InvalidOptionError, match=r"SynthRanges.pitch must lie within \[-45, 45\]"):
         synth.SynthRanges(pitch=(float("nan"), 1.0))
+    with pytest.raises(InvalidOptionError, match=r"SynthRanges.pitch must be two numbers .* got '19'"):
+        synth.SynthRanges(pitch="19")

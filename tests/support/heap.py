@@ -21,22 +21,27 @@ def heap_in_use() -> int:
     return int(info.uordblks + info.hblkhd)
 
 
-def heap_growth(call: Callable[[], None], calls: int, windows: int = 5, warmup: int = 300) -> int:
-    """The least growth of the heap in use over ``windows`` runs of ``calls`` calls each, after ``warmup``
-    calls (caches and pools filled). A leak grows the heap in every window; the allocator's own churn
-    (per-thread caches of freed chunks, which count as in use) moves it up or down by a bounded amount, so
-    the least of a few windows shows a leak and not the churn."""
+def heap_growth(call: Callable[[], None], calls: int, windows: int = 5, warmup: int = 300,
+                samples: int = 50) -> int:
+    """How much a leak would have grown the heap in use per ``calls`` calls: the least rise, between
+    consecutive windows of ``calls`` calls, of the window's floor (its lowest of ``samples`` readings), after
+    ``warmup`` calls fill caches and pools. A leak raises every floor by its bytes × ``calls``. The
+    allocator's churn (per-thread caches of freed chunks count as in use, and an exception's objects are
+    freed in bursts) lifts single readings, not the floor; a one-off step (a pool grown once under load)
+    lifts one rise, not the least."""
     for _ in range(warmup):
         call()
-    growth = []
-    for _ in range(windows):
+    every = max(calls // samples, 1)
+    floors = []
+    for _ in range(windows + 1):
         gc.collect()
-        before = heap_in_use()
-        for _ in range(calls):
+        floor = heap_in_use()
+        for i in range(calls):
             call()
-        gc.collect()
-        growth.append(heap_in_use() - before)
-    return min(growth)
+            if (i + 1) % every == 0:
+                floor = min(floor, heap_in_use())
+        floors.append(floor)
+    return min(b - a for a, b in zip(floors, floors[1:]))
 
 
 def refused(run: Callable[[], object], match: str) -> Callable[[], None]:
