@@ -27,7 +27,7 @@ from runtime.errors import InvalidOptionError, SofiEdgeError
 from runtime.pipeline.image_header import jpeg_segments
 from runtime.pipeline.limits import finite_float
 
-HEAD_BYTES = 1 << 18               # where the EXIF block lies in a JPEG or PNG (APP1 is at most 64 KiB)
+HEAD_BYTES = 1 << 18               # where a JPEG's EXIF block lies (APP1 is at most 64 KiB, after APP0/APP2s)
 FRAME_35MM_DIAGONAL = math.hypot(36.0, 24.0)   # mm: the 35 mm-equivalent focal is relative to this diagonal
 MAX_ENTRIES = 1024                 # entries of one IFD; real ones hold tens
 MAX_CHUNKS = 1 << 16               # chunks of a PNG or WebP walked to find the block (a PNG written in 8 KiB
