@@ -74,7 +74,7 @@ def _pixel_pair(text: str) -> tuple[float, float]:
 
 
 PAIR_FLAGS = ("--principal-point", "--pitch", "--roll", "--hfov")   # values "X,Y" that may start with a minus
-_PAIR = re.compile(r"^-[0-9.]")
+_PAIR = re.compile(r"^-(?:[0-9.]|inf|nan)", re.IGNORECASE)          # "-inf,0" too: the range check names it
 
 
 def attach_pair_values(argv: list[str]) -> list[str]:
@@ -83,7 +83,7 @@ def attach_pair_values(argv: list[str]) -> list[str]:
     argument" instead of the calibrator's own message (a point outside the image is that image's error)."""
     out: list[str] = []
     for token in argv:
-        if out and out[-1] in PAIR_FLAGS and _PAIR.match(token) and "," in token:
+        if out and out[-1] in PAIR_FLAGS and _PAIR.match(token):
             out[-1] = f"{out[-1]}={token}"
         else:
             out.append(token)

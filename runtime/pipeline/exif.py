@@ -259,21 +259,22 @@ def _chunk(d: _Bytes, start: int, length: int, what: str) -> _Bytes:
 def _parse_tiff(b: _Bytes, tiff_file: bool = False) -> ExifFocal | None:
     """The lens fields of the TIFF structure ``b``: an EXIF block, or (``tiff_file``) a TIFF file, which has
     no EXIF (None) when its IFD0 holds neither an Exif IFD nor TIFF/EP's lens tags."""
+    owner = "the TIFF file" if tiff_file else "the EXIF block"     # what an error names
     if b[:4] == b"II*\x00":
         end = "<"
     elif b[:4] == b"MM\x00*":
         end = ">"
     else:
-        raise ExifError(f"the EXIF block starts with {b[:4]!r}, not a TIFF header (II*\\0 or MM\\0*)")
+        raise ExifError(f"{owner} starts with {b[:4]!r}, not a TIFF header (II*\\0 or MM\\0*)")
     if len(b) < 8:
-        raise ExifError(f"the EXIF block is {len(b)} bytes, shorter than its TIFF header")
-    ifd0 = _ifd(b, end, struct.unpack(end + "I", b[4:8])[0], "IFD0")
+        raise ExifError(f"{owner} is {len(b)} bytes, shorter than its TIFF header")
+    ifd0 = _ifd(b, end, struct.unpack(end + "I", b[4:8])[0], "IFD0", owner)
     fields = {_TIFF_EP[tag]: v for tag, v in ifd0.items() if tag in _TIFF_EP} if tiff_file else {}
     if _EXIF_IFD in ifd0:
         pointer = _ints(ifd0[_EXIF_IFD])
         if pointer is None:
-            raise ExifError("the EXIF block's ExifIFD pointer is not an offset")
-        fields.update(_ifd(b, end, pointer, "Exif IFD"))
+            raise ExifError(f"{owner}'s ExifIFD pointer is not an offset")
+        fields.update(_ifd(b, end, pointer, "Exif IFD", owner))
     elif tiff_file and _FOCAL not in fields and _PLANE_X not in fields:
         return None                               # a plain TIFF: its size, but nothing of a lens
     px, py = _ints(fields.get(_PIXEL_X)), _ints(fields.get(_PIXEL_Y))
@@ -289,13 +290,14 @@ def _parse_tiff(b: _Bytes, tiff_file: bool = False) -> ExifFocal | None:
                      orientation=orientation if orientation is not None and 1 <= orientation <= 8 else None)
 
 
-def _ifd(b: _Bytes, end: str, offset: int, what: str) -> dict[int, tuple]:
-    """``{tag: (type, values)}`` of the IFD at ``offset`` (values of the numeric types only)."""
+def _ifd(b: _Bytes, end: str, offset: int, what: str, owner: str) -> dict[int, tuple]:
+    """``{tag: (type, values)}`` of the IFD ``what`` at ``offset`` (values of the numeric types only); an error
+    names ``owner``, the EXIF block or the TIFF file."""
     if offset < 8 or offset + 2 > len(b):
-        raise ExifError(f"the EXIF block's {what} offset {offset} lies outside its {len(b)} bytes")
+        raise ExifError(f"{owner}'s {what} offset {offset} lies outside its {len(b)} bytes")
     count = struct.unpack(end + "H", b[offset:offset + 2])[0]
     if count > MAX_ENTRIES or offset + 2 + 12 * count > len(b):
-        raise ExifError(f"the EXIF block's {what} declares {count} entries, more than its {len(b)} bytes hold")
+        raise ExifError(f"{owner}'s {what} declares {count} entries, more than its {len(b)} bytes hold")
     table = b[offset + 2:offset + 2 + 12 * count]     # one read of the whole entry table
     out: dict[int, tuple] = {}
     for k in range(count):
@@ -308,7 +310,7 @@ def _ifd(b: _Bytes, end: str, offset: int, what: str) -> dict[int, tuple]:
         inline = size * n <= 4
         start = offset + 2 + at + 8 if inline else struct.unpack(end + "I", table[at + 8:at + 12])[0]
         if start + size * n > len(b):
-            raise ExifError(f"the EXIF block's {what} tag 0x{tag:04X} points at bytes {start}–{start + size * n}, "
+            raise ExifError(f"{owner}'s {what} tag 0x{tag:04X} points at bytes {start}–{start + size * n}, "
                             f"beyond its {len(b)}")
         raw = table[at + 8:at + 8 + size * n] if inline else b[start:start + size * n]
         vals = struct.unpack(end + code * n, raw)

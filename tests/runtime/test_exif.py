@@ -219,6 +219,12 @@ def test_a_tiff_whose_ifds_follow_the_image_data_and_a_png_exif_after_it_are_rea
     assert cv2.imwrite(str(tmp_path / "plain.tif"), bgr)
     assert exif_reading(tmp_path / "plain.tif") is None
     assert ClassicalCalibrator().calibrate(tmp_path / "plain.tif").exif == "none"
+    # A TIFF file's own IFD that is malformed is named as the file's, not as an EXIF block's.
+    cut = tiff_file(bgr, f35)
+    ifd0 = struct.unpack("<I", cut[4:8])[0]
+    reading = exif_reading(cut[:ifd0 + 2] + bytes(4))         # cut after IFD0's entry count
+    assert isinstance(reading, ExifError)
+    assert str(reading).startswith("the TIFF file's IFD0 declares") and "more than its" in str(reading)
     # A PNG's eXIf chunk after the image data (the PNG specifications have put it before, and after).
     ok, png = cv2.imencode(".png", bgr)
     png = png.tobytes()

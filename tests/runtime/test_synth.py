@@ -267,7 +267,9 @@ def test_synth_draws_the_camera_from_the_ranges_given_and_refuses_others(tmp_pat
     capsys.readouterr()
     for flags, message in ((["--pitch", "10,-5"], "--pitch must lie within [-45, 45], low <= high; got 10 to -5"),
                            (["--hfov", "120"], "--hfov must lie within [10, 100], low <= high; got 120"),
-                           (["--roll", "-50,0"], "--roll must lie within [-45, 45], low <= high; got -50 to 0")):
+                           (["--roll", "-50,0"], "--roll must lie within [-45, 45], low <= high; got -50 to 0"),
+                           (["--pitch", "-inf,0"], "--pitch must lie within [-45, 45], low <= high; got -inf to 0"),
+                           (["--pitch", "-NaN"], "--pitch must lie within [-45, 45], low <= high; got nan")):
         assert main(["synth", "--out", str(tmp_path / "bad"), "--n", "1", *flags]) == 2
         assert message in capsys.readouterr().err
     with pytest.raises(SystemExit):
