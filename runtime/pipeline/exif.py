@@ -3,11 +3,11 @@
 Phones and most cameras write the 35 mm-equivalent focal (``FocalLengthIn35mmFilm``); many compacts write
 the true focal and the sensor's pixel density instead (``FocalLength``, ``FocalPlaneXResolution``). Either
 gives the focal in pixels to about 10 % — a prior for the classical calibrator, not a calibration
-(crops and a body's rounding move it). Read from JPEG (APP1 ``Exif``, in the first ``HEAD_BYTES``), PNG
+(crops and a body's rounding move it). Read from JPEG (APP1 ``Exif``, before the scan), PNG
 (``eXIf``, before or after the image data: the PNG specifications have said both), WebP (``EXIF``, which
 follows the image data) and TIFF files (the file is itself the structure, its IFDs often after the image
 data). A file is read only where it is looked at (``_Bytes``, unbuffered): the chunk headers walked and the
-IFDs, never the image data. The EXIF block is a small TIFF structure of which only IFD0 and its Exif IFD are
+IFDs, a JPEG's segment heads, never the image data. The EXIF block is a small TIFF structure of which only IFD0 and its Exif IFD are
 visited (no chains, so no loops), each offset checked against the block; a TIFF file's own IFD0 also gives
 the image's size and TIFF/EP's lens tags.
 
@@ -24,10 +24,9 @@ from pathlib import Path
 from typing import BinaryIO, Iterator
 
 from runtime.errors import InvalidOptionError, SofiEdgeError
-from runtime.pipeline.image_header import jpeg_segments
+from runtime.pipeline.image_header import JpegMarkersError, jpeg_segments
 from runtime.pipeline.limits import finite_float
 
-HEAD_BYTES = 1 << 18               # where a JPEG's EXIF block lies (APP1 is at most 64 KiB, after APP0/APP2s)
 FRAME_35MM_DIAGONAL = math.hypot(36.0, 24.0)   # mm: the 35 mm-equivalent focal is relative to this diagonal
 MAX_ENTRIES = 1024                 # entries of one IFD; real ones hold tens
 MAX_CHUNKS = 1 << 16               # chunks of a PNG or WebP walked to find the block (a PNG written in 8 KiB
@@ -117,8 +116,8 @@ def _same_aspect(w: int, h: int, pw: int, ph: int) -> bool:
 
 
 def read_exif_focal(data: bytes) -> ExifFocal | None:
-    """The lens fields of the EXIF block in ``data`` (a file's bytes: its first ``HEAD_BYTES`` do for a JPEG;
-    a PNG, WebP or TIFF may need all of them), or None when it has none.
+    """The lens fields of the EXIF block in ``data`` (a file's bytes, all of them: a PNG's, WebP's or TIFF's
+    block may follow the image data, and a JPEG's large metadata segments), or None when it has none.
 
     Raises ExifError for a block that is there but malformed."""
     return _read(_Bytes(data))
@@ -189,8 +188,7 @@ def _exif_block(d: _Bytes) -> tuple[_Bytes, bool] | None:
     head = d[:12]
     block = None
     if head.startswith(b"\xff\xd8"):
-        found = _jpeg(d[:HEAD_BYTES])
-        block = None if found is None else _Bytes(found)
+        block = _jpeg(d)
     elif head.startswith(b"\x89PNG\r\n\x1a\n"):
         block = _png(d)
     elif head.startswith(b"RIFF") and head[8:12] == b"WEBP":
@@ -200,15 +198,18 @@ def _exif_block(d: _Bytes) -> tuple[_Bytes, bool] | None:
     return None if block is None else (block, False)
 
 
-def _jpeg(d: bytes) -> bytes | None:
-    for marker, i, length in jpeg_segments(d):
-        if marker in (0xDA, 0xD9):                # the scan (or the end): no metadata after it
-            return None
-        body = d[i + 4:i + 2 + length]
-        if marker == 0xE1 and body.startswith(b"Exif\x00"):
-            if i + 2 + length > len(d):
-                raise ExifError(f"the JPEG's EXIF segment declares {length} bytes and is cut short")
-            return body[6:]
+def _jpeg(d: _Bytes) -> _Bytes | None:
+    """The block of the first APP1 ``Exif`` segment before the scan, segments walked as libjpeg walks them."""
+    try:
+        for marker, i, length in jpeg_segments(d):
+            if marker == 0xDA:                    # the scan: no metadata after it
+                return None
+            if marker == 0xE1 and length >= 7 and d[i + 4:i + 9] == b"Exif\x00":
+                if i + 2 + length > len(d):
+                    raise ExifError(f"the JPEG's EXIF segment declares {length} bytes and is cut short")
+                return d.part(i + 10, max(0, length - 8))     # after "Exif\0" and its pad byte
+    except JpegMarkersError as exc:
+        raise ExifError(f"the JPEG has {exc}") from None
     return None
 
 

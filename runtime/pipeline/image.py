@@ -29,13 +29,13 @@ import numpy as np
 
 from runtime import constants as C
 from runtime.errors import ImageReadError, InputTooLargeError, InvalidOptionError
-from runtime.pipeline.image_header import declared_size, tiff_size
+from runtime.pipeline.image_header import JpegMarkersError, declared_size, late_size
 
 PROTOCOLS: tuple[str, ...] = ("crop", "resize")
 MAX_PIXELS: int = C.MAX_IMAGE_PIXELS
 OPENCV_PIXELS_ENV: str = "OPENCV_IO_MAX_IMAGE_PIXELS"
-HEADER_BYTES: int = 65536        # the head the size probes read (a TIFF's IFD is also read where it lies); a
-                                 # size they do not find there is left to OpenCV's own limit
+HEADER_BYTES: int = 65536        # the head the size probes read first; a TIFF's IFD or a JPEG's frame header
+                                 # beyond it is read where it lies (``late_size``)
 # OpenCV reads the variable once, at its first decode, which this import precedes in the runtime.
 os.environ.setdefault(OPENCV_PIXELS_ENV, str(MAX_PIXELS))
 
@@ -54,9 +54,14 @@ def decode_image(data: np.ndarray, what: str, max_pixels: int | None = MAX_PIXEL
 
     The size the header declares is checked against ``max_pixels`` before anything is decoded.
     """
-    size = declared_size(data[:HEADER_BYTES].tobytes()) if data.size else None
-    if size is None and data.size:
-        size = tiff_size(data)                    # a TIFF whose first IFD follows its image data
+    probe = max_pixels is not None and data.size > 0
+    size = declared_size(data[:HEADER_BYTES].tobytes()) if probe else None
+    if size is None and probe:                    # a TIFF's IFD after the image data, a JPEG's after big metadata
+        try:
+            size = late_size(memoryview(np.ascontiguousarray(data).reshape(-1)))
+        except JpegMarkersError as exc:
+            raise ImageReadError(f"{what}: refused: its JPEG header has {exc} (no photo has so many), so "
+                                 "its size cannot be checked before decoding.") from None
     if size is not None:
         check_pixels(size[0], size[1], max_pixels, f"{what}: the image")
     try:

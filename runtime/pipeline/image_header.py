@@ -3,12 +3,17 @@
 A few hundred bytes of a crafted file can declare 20000×20000 pixels; decoding it
 would allocate gigabytes. ``declared_size`` reads the header of the formats OpenCV
 decodes most often (PNG, JPEG, BMP, GIF, WebP, PNM, TIFF) so the caller can refuse
-the file first (``tiff_size`` also reads a TIFF's IFD after the head, where libtiff
-writes it); for other formats it returns None and OpenCV's own limit
+the file first; ``late_size`` reads the whole file where a head does not say (a TIFF's
+IFD after the image data, where libtiff writes it; a JPEG's frame header after large
+metadata segments). For other formats it returns None and OpenCV's own limit
 (``OPENCV_IO_MAX_IMAGE_PIXELS``, set by ``runtime.pipeline.image``) applies.
+
+A JPEG's segments are walked as libjpeg walks them (bytes between segments skipped),
+so a file cannot hide its frame header from the probe and not from the decoder.
 """
 from __future__ import annotations
 
+import re
 import struct
 from typing import Iterator
 
@@ -36,31 +41,65 @@ def _png(d: bytes) -> tuple[int, int] | None:
     return struct.unpack(">II", d[16:24])        # IHDR is the first chunk: width, height
 
 
-def jpeg_segments(d: bytes) -> Iterator[tuple[int, int, int]]:
-    """``(marker, offset, length)`` of each segment with a length in a JPEG's bytes ``d`` (after its SOI), in
-    order, until the bytes end or stop being markers; ``length`` is the declared one, which the caller checks."""
-    i = 2
-    while i + 4 <= len(d):
-        if d[i] != 0xFF:
+MAX_JPEG_MARKERS = 1 << 16       # markers walked before a JPEG's scan: real files have a few dozen
+_MARKER = re.compile(rb"\xff[^\x00\xff]")   # 0xFF and a code (0xFF00 is a stuffed byte, 0xFFFF fill)
+_PARAMETERLESS = frozenset({0x01, 0xD8, *range(0xD0, 0xD8)})   # TEM, SOI, RST0–7: no length follows
+
+
+class JpegMarkersError(ValueError):
+    """A JPEG declares more than ``MAX_JPEG_MARKERS`` markers before its scan (no photo has so many)."""
+
+
+def _next_marker(d, i: int) -> tuple[int, bytes] | None:
+    """Offset of the next marker at or after ``i`` and up to 4 bytes from it, skipping extraneous and fill
+    bytes as libjpeg's ``next_marker`` does; None when the bytes end first."""
+    step = 16                                 # a marker is usually right here: read a little, then more
+    while True:
+        block = bytes(d[i:i + step])
+        if len(block) < 2:
+            return None
+        found = _MARKER.search(block)
+        if found is not None:
+            at = found.start()
+            head = block[at:at + 4] if at + 4 <= len(block) else bytes(d[i + at:i + at + 4])
+            return i + at, head
+        i += len(block) - 1                   # the last byte may be a marker's 0xFF
+        step = min(step * 16, 1 << 16)
+
+
+def jpeg_segments(d) -> Iterator[tuple[int, int, int]]:
+    """``(marker, offset, length)`` of each segment with a length in a JPEG's header, in order, as libjpeg
+    finds them: ``d`` is the file's bytes from its SOI (bytes, a memoryview, or any view whose slices are
+    bytes), read only at the segments' heads. It ends at the scan (SOS, yielded last: its entropy-coded data
+    is not walked), at EOI, or where the bytes end; ``length`` is the declared one, which the caller checks.
+    More than ``MAX_JPEG_MARKERS`` markers: ``JpegMarkersError``."""
+    i, markers = 2, 0
+    while (found := _next_marker(d, i)) is not None:
+        i, head = found
+        markers += 1
+        if markers > MAX_JPEG_MARKERS:
+            raise JpegMarkersError(f"more than {MAX_JPEG_MARKERS} markers before the image data")
+        marker = head[1]
+        if marker == 0xD9:                        # EOI: the file has no image
             return
-        marker = d[i + 1]
-        if marker == 0xFF:                        # fill byte
-            i += 1
-            continue
-        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:   # markers without a length
+        if marker in _PARAMETERLESS:
             i += 2
             continue
-        length = struct.unpack(">H", d[i + 2:i + 4])[0]
+        if len(head) < 4:
+            return
+        length = struct.unpack(">H", head[2:4])[0]
         yield marker, i, length
+        if marker == 0xDA or length < 2:          # the scan, or a length libjpeg refuses
+            return
         i += 2 + length
 
 
-def _jpeg(d: bytes) -> tuple[int, int] | None:
-    if not d.startswith(b"\xff\xd8"):
+def _jpeg(d) -> tuple[int, int] | None:
+    if bytes(d[:2]) != b"\xff\xd8":
         return None
     for marker, i, _ in jpeg_segments(d):
-        if marker in _JPEG_SOF:
-            height, width = struct.unpack(">HH", d[i + 5:i + 9])
+        if marker in _JPEG_SOF:                   # the first frame header is the one libjpeg decodes
+            height, width = struct.unpack(">HH", bytes(d[i + 5:i + 9]))
             return width, height
         if marker == 0xDA:                        # scan data before any frame header: malformed
             return None
@@ -110,7 +149,17 @@ def _pnm(d: bytes) -> tuple[int, int] | None:
     return None
 
 
-def tiff_size(d: bytes | np.ndarray) -> tuple[int, int] | None:
+def late_size(d: bytes | memoryview) -> tuple[int, int] | None:
+    """``(width, height)`` from a whole file whose head did not say: a TIFF's first IFD or a JPEG's frame
+    header wherever they lie, else None. A JPEG with more than ``MAX_JPEG_MARKERS`` markers before its scan
+    raises ``JpegMarkersError`` (the decoder would still read it; the limit could not be held)."""
+    try:
+        return tiff_size(d) or _jpeg(d)
+    except struct.error:                          # the file ends inside the frame header
+        return None
+
+
+def tiff_size(d: bytes | np.ndarray | memoryview) -> tuple[int, int] | None:
     """``(width, height)`` from a TIFF's first IFD, or None. ``d`` is the head or the whole file (bytes, or
     a uint8 array, of which only the IFD is read): libtiff writes the IFD after the image data, beyond any
     head."""

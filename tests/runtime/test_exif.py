@@ -18,13 +18,14 @@ from runtime.classical.calibrator import EXIF_FOCAL_SIGMA, ClassicalCalibrator
 from runtime.cli.main import main
 from runtime.collection.worker import CalibratorWorker
 from runtime.errors import InvalidOptionError
-from runtime.pipeline.exif import (FRAME_35MM_DIAGONAL, HEAD_BYTES, MAX_CHUNKS, ExifError, ExifFocal, exif_reading,
+from runtime.pipeline.exif import (FRAME_35MM_DIAGONAL, MAX_CHUNKS, ExifError, ExifFocal, exif_reading,
                                    read_exif_focal)
 
 from tests.support.manhattan import BLANK, manhattan_frame, project_segments
 from tests.support.photos import photo
 
 W, H = 640, 480
+FAR = 1 << 18                                         # beyond the head of a file a reader might take
 FOCAL_35, FOCAL_MM, PLANE_X, PLANE_UNIT, PIXEL_X, PIXEL_Y = 0xA405, 0x920A, 0xA20E, 0xA210, 0xA002, 0xA003
 
 
@@ -161,10 +162,10 @@ def test_an_ifd_pointer_png_chunk_with_the_jpeg_prefix_and_a_large_webp_are_read
     chunk = struct.pack(">I4s", len(body), b"eXIf") + body + struct.pack(">I", 0)
     png = png.tobytes()
     assert read_exif_focal(png[:33] + chunk + png[33:]) == ExifFocal(focal_35mm=50.0)   # after IHDR (8 + 25)
-    # A WebP's EXIF chunk follows the image data, beyond HEAD_BYTES: it is found by walking the chunks.
+    # A WebP's EXIF chunk follows the image data, beyond any head of the file: it is found by walking the chunks.
     noise = np.random.default_rng(0).integers(0, 256, (768, 1024, 3), np.uint8)
     data = encoded(noise, "WEBP", pil_exif(f35=24, px=1024, py=768))
-    assert len(data) > HEAD_BYTES and data.rindex(b"EXIF") > HEAD_BYTES
+    assert len(data) > FAR and data.rindex(b"EXIF") > FAR
     path = tmp_path / "large.webp"
     path.write_bytes(data)
     assert exif_reading(path) == ExifFocal(focal_35mm=24.0, pixel_size=(1024, 768)) == exif_reading(data)
@@ -199,7 +200,7 @@ def test_a_tiff_whose_ifds_follow_the_image_data_and_a_png_exif_after_it_are_rea
     bgr = cv2.resize(photo("coffee"), (400, 300))
     f35 = [(FOCAL_35, 3, 1, struct.pack("<H", 35))]
     data = tiff_file(bgr, f35)
-    assert data.index(struct.pack("<HHI", FOCAL_35, 3, 1)) > HEAD_BYTES
+    assert data.index(struct.pack("<HHI", FOCAL_35, 3, 1)) > FAR
     path = tmp_path / "libtiff.tif"
     path.write_bytes(data)
     np.testing.assert_array_equal(cv2.imread(str(path)), bgr)        # a TIFF that OpenCV reads as it is
@@ -254,16 +255,25 @@ def test_a_file_is_read_where_its_exif_lies_and_one_that_shrinks_meanwhile_is_an
     body = tiff_block("<", f35)
     late = png.tobytes()[:-12] + struct.pack(">I4s", len(body), b"eXIf") + body + struct.pack(">I", 0) \
         + png.tobytes()[-12:]
+    # A JPEG whose APP1 follows 300 KB of other metadata segments and a few stray bytes (libjpeg skips those,
+    # as this reader does): found beyond any head, reading the segments' heads only.
+    ok, jpg = cv2.imencode(".jpg", noise)
+    pads = b"".join(b"\xff\xed" + struct.pack(">H", 60002) + bytes(60000) for _ in range(5))
+    app1 = b"\xff\xe1" + struct.pack(">H", len(body) + 8) + b"Exif\x00\x00" + body
+    stray = jpg.tobytes()[:2] + pads + b"\x00\x17" + app1 + jpg.tobytes()[2:]
+    assert stray.index(app1) > FAR and np.array_equal(cv2.imdecode(np.frombuffer(stray, np.uint8), 1),
+                                                       cv2.imdecode(jpg, 1))
     for name, data in (("webp", encoded(noise, "WEBP", pil_exif(f35=35).tobytes())), ("tif", tiff_file(noise, f35)),
-                       ("png", late)):
+                       ("png", late), ("jpg", stray)):
         path = tmp_path / f"big.{name}"
         path.write_bytes(data)
         Counting.read_bytes = 0
         with Counting(path) as fh:
             assert _read(_Bytes(fh)).focal_35mm == 35.0
         # The chunk headers and the IFDs only: a PNG's headers are 8 bytes per chunk (OpenCV writes
-        # 8 KiB chunks), a WebP's and a TIFF's a few dozen bytes in all.
-        assert Counting.read_bytes < (12 * len(data) // 8192 + 400), (name, Counting.read_bytes, len(data))
+        # 8 KiB chunks), a WebP's, a TIFF's and a JPEG's a few dozen bytes in all.
+        bound = 12 * len(data) // 8192 + 400 if name == "png" else 400
+        assert Counting.read_bytes < bound, (name, Counting.read_bytes, len(data))
     # A file cut after its size was taken: the read that comes short says so.
     path = tmp_path / "big.tif"
     with open(path, "rb", buffering=0) as fh:
@@ -296,6 +306,8 @@ def test_no_exif_block_is_none_and_unknown_values_are_absent():
     (jpeg_with_app1(tiff_block("<", [(FOCAL_MM, 5, 1, struct.pack("<I", 10**6))])),
      r"tag 0x920A points at bytes 1000000–1000008, beyond its 44"),
     (jpeg_with_app1(tiff_block("<", []))[:40], "the JPEG's EXIF segment declares 40 bytes and is cut short"),
+    (b"\xff\xd8" + b"\xff\x01" * 70000 + jpeg_with_app1(tiff_block("<", []))[2:],
+     "the JPEG has more than 65536 markers before the image data"),
 ])
 def test_a_malformed_block_is_an_exif_error_naming_its_cause(data, cause):
     with pytest.raises(ExifError, match=cause):

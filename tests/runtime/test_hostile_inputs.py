@@ -335,6 +335,38 @@ def test_a_tiff_whose_ifd_follows_its_image_data_is_held_to_the_pixel_limit(tmp_
         load_bgr(tmp_path / "cut.tif")
 
 
+def test_a_jpeg_cannot_hide_its_frame_header_from_the_pixel_limit(tmp_path):
+    # libjpeg skips stray bytes between segments and any number of metadata segments before the frame
+    # header; the probe walks them as it does, beyond its head where it must, so --max-pixels holds for each.
+    image = cv2.resize(photo("brick"), (400, 300))
+    ok, jpg = cv2.imencode(".jpg", image)
+    jpg = jpg.tobytes()
+    app0_end = 4 + struct.unpack(">H", jpg[4:6])[0]
+    pads = b"".join(b"\xff\xed" + struct.pack(">H", 60002) + bytes(60000) for _ in range(3))
+    crafted = {"stray": jpg[:app0_end] + b"\x00\x42\x00" + jpg[app0_end:],
+               "late": jpg[:2] + pads + jpg[2:],
+               "fill": jpg[:2] + pads + b"\xff" * 70000 + jpg[2:]}
+    assert declared_size(crafted["late"][:65536]) is None
+    for name, data in crafted.items():
+        path = tmp_path / f"{name}.jpg"
+        path.write_bytes(data)
+        np.testing.assert_array_equal(load_bgr(path), cv2.imdecode(np.frombuffer(jpg, np.uint8), 1))   # real JPEGs
+        with pytest.raises(InputTooLargeError, match="400x300 = 0.1 MP, over the limit of 0.05 MP; refused before"):
+            load_bgr(path, max_pixels=50_000)
+    # One that declares 60000×60000 behind 180 KB of segments is refused as such, not left to OpenCV's limit.
+    huge = jpg[:2] + pads + b"\xff\xc0\x00\x11\x08" + struct.pack(">HH", 60000, 60000) + bytes(10)
+    (tmp_path / "huge.jpg").write_bytes(huge)
+    with pytest.raises(InputTooLargeError, match="60000x60000 = 3600.0 MP, over the limit of 100 MP"):
+        load_bgr(tmp_path / "huge.jpg")
+    # A header of 70 000 parameterless markers (TEM) cannot be walked to its end in bounded time: refused with
+    # the cause, unless the limit is off (OpenCV then decodes it).
+    tem = jpg[:2] + b"\xff\x01" * 70000 + jpg[2:]
+    (tmp_path / "tem.jpg").write_bytes(tem)
+    with pytest.raises(ImageReadError, match="its JPEG header has more than 65536 markers before the image data"):
+        load_bgr(tmp_path / "tem.jpg")
+    assert load_bgr(tmp_path / "tem.jpg", max_pixels=None).shape == (300, 400, 3)
+
+
 @pytest.mark.skipif(not HEAP_MEASURED, reason="the heap is measured with glibc's mallinfo2 (glibc 2.33+)")
 def test_a_batch_of_crafted_files_leaves_the_heap_as_it_found_it(tmp_path):
     from runtime.classical.calibrator import ClassicalCalibrator

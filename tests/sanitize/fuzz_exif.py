@@ -1,8 +1,10 @@
-"""Fuzz the EXIF reader (atheris): crafted JPEG / PNG / WebP / TIFF files around a valid EXIF block.
+"""Fuzz the EXIF reader and the size probe (atheris): crafted JPEG / PNG / WebP / TIFF files around a valid
+EXIF block.
 
 ``read_exif_focal`` must return None or an ``ExifFocal``, or raise a one-line ExifError, and the same bytes
 read as a file (``exif_focal_of_file``) must give the same; the focal it gives any image size must be a
-finite number > 0 or None with a reason. Any other exception is a bug.
+finite number > 0 or None with a reason. The size probe (``declared_size``, ``late_size``) must give None or
+two ints, or (``late_size``) a JpegMarkersError. Any other exception is a bug.
 Usage (from the checkout's root): python -m tests.sanitize.fuzz_exif -max_total_time=60
 """
 from __future__ import annotations
@@ -17,6 +19,7 @@ import atheris
 
 with atheris.instrument_imports():
     from runtime.pipeline.exif import ExifError, ExifFocal, exif_focal_of_file, read_exif_focal
+    from runtime.pipeline.image_header import JpegMarkersError, declared_size, late_size
 
 
 def _block() -> bytes:
@@ -54,6 +57,9 @@ CONTAINERS = (
     lambda b: b"\x89PNG\r\n\x1a\n" + struct.pack(">I", 3) + b"IDAT" + b"\x78\x9c\x03" + bytes(4)  # after IDAT
     + struct.pack(">I", len(b)) + b"eXIf" + b + struct.pack(">I", zlib.crc32(b)),
     lambda b: b,                                       # a TIFF file: the block is the file
+    lambda b: b"\xff\xd8\xff\xed\x00\x06SOFI\x00\x17\xff\xff"       # a JPEG: stray and fill bytes first
+    + b"\xff\xe1" + struct.pack(">H", len(b) + 8) + b"Exif\x00\x00" + b
+    + b"\xff\xc0\x00\x11\x08\x01\xe0\x02\x80\x03" + bytes(9) + b"\xff\xda",
 )
 
 
@@ -78,6 +84,13 @@ def one_input(data: bytes) -> None:
     FILE.flush()
     # The same bytes as a file (read where they are looked at, not whole) give the same answer.
     assert _reading(lambda: exif_focal_of_file(FILE.name)) == exif, head
+    for probe in (declared_size, late_size):
+        try:
+            size = probe(head)
+        except JpegMarkersError:
+            assert probe is late_size
+            continue
+        assert size is None or (len(size) == 2 and all(isinstance(v, int) for v in size)), (probe, size)
     if isinstance(exif, str):
         assert "\n" not in exif, exif
         return
