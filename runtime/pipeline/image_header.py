@@ -5,7 +5,7 @@ would allocate gigabytes. ``declared_size`` reads the header of the formats Open
 decodes most often (PNG, JPEG, BMP, GIF, WebP, PNM, TIFF) so the caller can refuse
 the file first; ``late_size`` reads the whole file where a head does not say (a TIFF's
 IFD after the image data, where libtiff writes it; a JPEG's frame header after large
-metadata segments). For other formats it returns None and OpenCV's own limit
+metadata segments; a PNM's size after long comments). For other formats it returns None and OpenCV's own limit
 (``OPENCV_IO_MAX_IMAGE_PIXELS``, set by ``runtime.pipeline.image``) applies.
 
 A JPEG's segments are walked as libjpeg walks them (bytes between segments skipped),
@@ -137,24 +137,33 @@ def _webp(d: bytes) -> tuple[int, int] | None:
     return None
 
 
-def _pnm(d: bytes) -> tuple[int, int] | None:
-    if len(d) < 3 or d[0:1] != b"P" or d[1:2] not in b"123456" or not d[2:3].isspace():
+# A PNM header's number as OpenCV's reader finds it: after whitespace and comments ("#" to the line's end), of
+# any length; its end must be seen (a digit cut by the head's end would read as a smaller number).
+_PNM_NUMBER = re.compile(rb"(?>\s+|#[^\n\r]*[\n\r])*+(\d+)(?=\D)")   # atomic: linear on any input
+_PNM_DIGITS = 9                                   # more is no real size (OpenCV refuses it): read as 10**9
+
+
+def _pnm(d) -> tuple[int, int] | None:
+    head = bytes(d[:3])
+    if len(head) < 3 or head[0:1] != b"P" or head[1:2] not in b"123456" or not head[2:3].isspace():
         return None
-    fields: list[int] = []
-    for line in d[2:4096].split(b"\n"):
-        for token in line.split(b"#", 1)[0].split():
-            fields.append(int(token))
-            if len(fields) == 2:
-                return fields[0], fields[1]
-    return None
+    at, fields = 2, []
+    while len(fields) < 2:
+        found = _PNM_NUMBER.match(d, at)
+        if found is None:
+            return None
+        token = found.group(1)
+        fields.append(int(token) if len(token) <= _PNM_DIGITS else 10 ** _PNM_DIGITS)
+        at = found.end()
+    return fields[0], fields[1]
 
 
 def late_size(d: bytes | memoryview) -> tuple[int, int] | None:
-    """``(width, height)`` from a whole file whose head did not say: a TIFF's first IFD or a JPEG's frame
-    header wherever they lie, else None. A JPEG with more than ``MAX_JPEG_MARKERS`` markers before its scan
+    """``(width, height)`` from a whole file whose head did not say: a TIFF's first IFD, a JPEG's frame
+    header or a PNM's size after long comments, wherever they lie, else None. A JPEG with more than ``MAX_JPEG_MARKERS`` markers before its scan
     raises ``JpegMarkersError`` (the decoder would still read it; the limit could not be held)."""
     try:
-        return tiff_size(d) or _jpeg(d)
+        return tiff_size(d) or _jpeg(d) or _pnm(d)
     except struct.error:                          # the file ends inside the frame header
         return None
 

@@ -367,6 +367,24 @@ def test_a_jpeg_cannot_hide_its_frame_header_from_the_pixel_limit(tmp_path):
     assert load_bgr(tmp_path / "tem.jpg", max_pixels=None).shape == (300, 400, 3)
 
 
+def test_a_pnm_cannot_hide_its_size_behind_comments(tmp_path):
+    # OpenCV reads a PNM's size after comments of any length; the probe does too, and a number that the
+    # head's end cuts ("1000 10|00") is read where it ends, not as the smaller one the head shows.
+    pixels = np.full((300, 400, 3), 90, np.uint8)
+    body = b"\n400 300\n255\n" + pixels[:, :, ::-1].tobytes()
+    files = {"long": b"P6\n#" + b"x" * 70000 + body,
+             "many": b"P6\n" + b"# a comment\n" * 10000 + body,
+             "cut": b"P6\n#" + b"x" * (65536 - 3 - 1 - 6 - 1) + b"\n400 30" + body[7:]}
+    assert declared_size(files["cut"][:65536]) is None
+    for name, data in files.items():
+        assert declared_size(data) == (400, 300), name
+        (tmp_path / f"{name}.ppm").write_bytes(data)
+        np.testing.assert_array_equal(load_bgr(tmp_path / f"{name}.ppm"), pixels)
+        with pytest.raises(InputTooLargeError, match="400x300 = 0.1 MP, over the limit of 0.05 MP"):
+            load_bgr(tmp_path / f"{name}.ppm", max_pixels=50_000)
+    assert declared_size(b"P6\n" + b"9" * 5000 + b" 5\n") == (10**9, 5)   # no int of 5000 digits is parsed
+
+
 @pytest.mark.skipif(not HEAP_MEASURED, reason="the heap is measured with glibc's mallinfo2 (glibc 2.33+)")
 def test_a_batch_of_crafted_files_leaves_the_heap_as_it_found_it(tmp_path):
     from runtime.classical.calibrator import ClassicalCalibrator

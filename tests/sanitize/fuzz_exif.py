@@ -60,6 +60,7 @@ CONTAINERS = (
     lambda b: b"\xff\xd8\xff\xed\x00\x06SOFI\x00\x17\xff\xff"       # a JPEG: stray and fill bytes first
     + b"\xff\xe1" + struct.pack(">H", len(b) + 8) + b"Exif\x00\x00" + b
     + b"\xff\xc0\x00\x11\x08\x01\xe0\x02\x80\x03" + bytes(9) + b"\xff\xda",
+    lambda b: b"P6\n#" + b + b"\n#\r640 480\n255\n",     # a PNM (no EXIF): the size probe after a comment
 )
 
 
