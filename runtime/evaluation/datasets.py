@@ -32,11 +32,15 @@ from __future__ import annotations
 
 import csv
 import math
+import zipfile
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 
+from runtime.evaluation import matfile
 from runtime.evaluation import metrics as M
 from runtime.geometry import focal_from_fov
 from runtime.errors import DatasetError
@@ -52,6 +56,7 @@ DEFAULT_SPLITS: dict[str, tuple[str, ...]] = {
     "yud": ("cameraParameters.mat",),
 }
 SPLIT_SOURCE = {"gsv": "gsv_test_20210313.csv", "hlw": "hlw_test.csv", "holicity": "holicity-test-split.csv"}
+YUD_NAMES = "Manhattan_Image_DB_Names"   # the variable of Manhattan_Image_DB_Names.mat
 YUD_LEZAMA_FOCAL = 1.08              # Lezama et al.'s YUD horizon: the horizontal VPs projected with f = 1.08·W
 
 
@@ -112,8 +117,21 @@ class Item:
 
 
 def _rows(path: Path) -> list[list[str]]:
-    with open(path, newline="") as fh:
-        return [row for row in csv.reader(fh) if row and any(cell.strip() for cell in row)]
+    with _reading_csv(path):
+        with open(path, newline="", encoding="utf-8-sig") as fh:
+            return [row for row in csv.reader(fh) if row and any(cell.strip() for cell in row)]
+
+
+@contextmanager
+def _reading_csv(path: Path) -> Iterator[None]:
+    """A split file that is no UTF-8 text or no CSV (a field over csv's limit…) is a DatasetError naming it."""
+    try:
+        yield
+    except UnicodeDecodeError as exc:
+        raise DatasetError(f"{path} is not UTF-8 text (byte {exc.start}: {exc.reason}); is it the split CSV?") \
+            from None
+    except csv.Error as exc:
+        raise DatasetError(f"{path} is not a readable CSV ({exc}); is it the split file?") from None
 
 
 def find_split(dataset: str, root: Path, split: str | Path | None) -> Path:
@@ -178,15 +196,32 @@ def read_holicity(root: Path, split: Path) -> list[Item]:
         geo = root / "geo" / f"{ident}_camr.npz"
         if not geo.is_file():
             raise DatasetError(f"{geo} not found; --root must be the Holicity folder holding image/, geo/, line/.")
-        with np.load(geo) as camr:
-            gt = GroundTruth(pitch=float(camr["pitch"]), roll=0.0, fov=float(camr["fov"]))
+        pitch, fov = _holicity_camera(geo)
+        gt = GroundTruth(pitch=pitch, roll=0.0, fov=fov)
         items.append(Item(ident, root / "image" / f"{ident}_imag.jpg", root / "line" / f"{ident}_line.csv", gt))
     return items
 
 
+def _holicity_camera(geo: Path) -> tuple[float, float]:
+    """``pitch`` and ``fov`` of a Holicity ``_camr.npz``: two finite scalars, each member at most 64 KB
+    inflated (the zip's own sizes, which its reader holds the members to), no pickles."""
+    try:
+        with zipfile.ZipFile(geo) as archive:
+            big = [i.filename for i in archive.infolist() if i.file_size > 1 << 16]
+        if big:
+            raise DatasetError(f"{geo}: member(s) {big} exceed 64 KB; a camera file holds two numbers.")
+        with np.load(geo, allow_pickle=False) as camr:
+            values = tuple(np.asarray(camr[key]) for key in ("pitch", "fov"))
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as exc:
+        raise DatasetError(f"{geo} is not a Holicity camera file with pitch and fov ({exc}).") from None
+    if not all(v.size == 1 and v.dtype.kind in "biuf" and math.isfinite(float(v.ravel()[0])) for v in values):
+        raise DatasetError(f"{geo}: pitch and fov must be finite numbers, got {[v.ravel()[:3] for v in values]}.")
+    return float(values[0].ravel()[0]), float(values[1].ravel()[0])
+
+
 def read_ecd(root: Path, split: Path) -> list[Item]:
     """Eurasian Cities ``gt.csv`` (header): ``file``, ``hor_a, hor_b, hor_c`` (px, y down), ``lezama_split``."""
-    with open(split, newline="") as fh:
+    with _reading_csv(split), open(split, newline="", encoding="utf-8-sig") as fh:
         reader = csv.DictReader(fh)
         missing = {"file", "hor_a", "hor_b", "hor_c"} - set(reader.fieldnames or ())
         if missing:
@@ -206,51 +241,29 @@ def read_ecd(root: Path, split: Path) -> list[Item]:
     return items
 
 
-def _loadmat(path: Path) -> dict:
-    try:
-        from scipy.io import loadmat
-    except ImportError:
-        raise DatasetError("reading the York Urban DB's .mat files needs scipy: pip install 'sofi-edge[eval]' "
-                           "(scipy==1.17.1).") from None
-    if not path.is_file():
-        raise DatasetError(f"{path} not found; --root must be the YorkUrbanDB folder as distributed.")
-    try:
-        return loadmat(str(path))
-    except Exception as exc:                            # scipy raises several unrelated types on bad files
-        raise DatasetError(f"{path} is not a readable MATLAB file ({exc}).") from None
-
-
-def _mat_array(mat: dict, key: str, shape: tuple[int, ...] | None, path: Path) -> np.ndarray:
-    if key not in mat:
-        raise DatasetError(f"{path} has no variable {key!r}; is this the York Urban DB layout?")
-    arr = np.asarray(mat[key], np.float64)
-    if shape is not None:
-        if arr.size != int(np.prod(shape)):
-            raise DatasetError(f"{path}: {key!r} has shape {arr.shape}, expected {shape}.")
-        arr = arr.reshape(shape)
-    if not np.isfinite(arr).all():
-        raise DatasetError(f"{path}: {key!r} holds non-finite values.")
-    return arr
-
-
 def _yud_names(root: Path) -> list[str]:
     """Image folder names in the dataset's order (``Manhattan_Image_DB_Names.mat``), else sorted ``P*/``."""
     names_file = root / "Manhattan_Image_DB_Names.mat"
-    if names_file.is_file():
-        cells = _loadmat(names_file).get("Manhattan_Image_DB_Names")
-        if cells is None:
-            raise DatasetError(f"{names_file} has no variable 'Manhattan_Image_DB_Names'.")
-        return [str(np.ravel(c)[0]).strip().strip("\\/") for c in np.ravel(cells)]
-    return sorted(p.name for p in root.iterdir() if p.is_dir() and p.name.startswith("P"))
+    if not names_file.is_file():
+        return sorted(p.name for p in root.iterdir() if p.is_dir() and p.name.startswith("P"))
+    names = []
+    for k, raw in enumerate(matfile.strings(matfile.load(names_file, (YUD_NAMES,)), YUD_NAMES, names_file)):
+        name = raw.strip().strip("\\/")                # the distributed names end in a backslash
+        if name in ("", ".", "..") or any(c in name for c in "/\\\0"):
+            raise DatasetError(f"{names_file}: entry {k + 1} of {YUD_NAMES!r} is {raw!r}, not the name of "
+                               "a folder under the root.")
+        names.append(name)
+    return names
 
 
 def _yud_subsets(root: Path, count: int) -> list[str]:
     path = root / "ECCV_TrainingAndTestImageNumbers.mat"
     subsets = [""] * count
     if path.is_file():
-        mat = _loadmat(path)
-        for key, label in (("trainingSetIndex", "train"), ("testSetIndex", "test")):
-            for i in np.ravel(mat.get(key, [])).astype(int):
+        keys = ("trainingSetIndex", "testSetIndex")
+        mat = matfile.load(path, keys)
+        for key, label in zip(keys, ("train", "test")):
+            for i in matfile.numbers(mat, key, None, path).ravel().astype(int) if key in mat else ():
                 if 1 <= i <= count:
                     subsets[i - 1] = label
     return subsets
@@ -272,10 +285,10 @@ def lezama_yud_horizon(vp: np.ndarray, pp: tuple[float, float], width: int) -> t
 
 def read_yud(root: Path, split: Path) -> list[Item]:
     """York Urban DB: ``cameraParameters.mat`` (``split``) and one ``P…/`` folder per image."""
-    cam = _loadmat(split)
-    focal_mm = float(_mat_array(cam, "focal", (1,), split)[0])
-    pixel_mm = float(_mat_array(cam, "pixelSize", (1,), split)[0])
-    pp = _mat_array(cam, "pp", (2,), split) - 1.0       # MATLAB's 1-based pixel centres → 0-based
+    cam = matfile.load(split, ("focal", "pixelSize", "pp"))
+    focal_mm = float(matfile.numbers(cam, "focal", (1,), split)[0])
+    pixel_mm = float(matfile.numbers(cam, "pixelSize", (1,), split)[0])
+    pp = matfile.numbers(cam, "pp", (2,), split) - 1.0  # MATLAB's 1-based pixel centres → 0-based
     if not (focal_mm > 0 and pixel_mm > 0):
         raise DatasetError(f"{split}: focal {focal_mm} and pixelSize {pixel_mm} must be positive.")
     names = _yud_names(root)
@@ -285,9 +298,12 @@ def read_yud(root: Path, split: Path) -> list[Item]:
         folder = root / name
         image = folder / f"{name}.jpg"
         gt_file = folder / f"{name}GroundTruthVP_CamParams.mat"
-        vp = _mat_array(_loadmat(gt_file), "vp", (3, 3), gt_file)
+        vp = matfile.numbers(matfile.load(gt_file, ("vp",)), "vp", (3, 3), gt_file)
+        norms = np.linalg.norm(vp, axis=0)
+        if not (norms > 1e-6).all():
+            raise DatasetError(f"{gt_file}: column {int(np.argmin(norms)) + 1} of 'vp' is zero, not a direction.")
+        vp = vp / norms                                 # unit directions, as distributed
         up = np.array([vp[0, 1], -vp[1, 1], vp[2, 1]])  # column 2, y flipped to y down
-        up = up / np.linalg.norm(up)
         if up[1] > 0:
             up = -up                                    # the world's up: up_y < 0 in the image frame
         items.append(Item(name, image, None, GroundTruth(

@@ -23,7 +23,7 @@ from runtime.cli.evaluate import parse_seeds
 
 from runtime.evaluation import synth
 from runtime import constants as C
-from runtime.errors import EvaluationError
+from runtime.errors import DatasetError, EvaluationError
 from runtime.evaluation.datasets import read_dataset
 from runtime.evaluation.evaluate import CSV_COLUMNS, evaluate, summarize, write_outputs
 from runtime.pipeline.metadata import OUTPUT_SEMANTICS, ModelSpec
@@ -159,6 +159,17 @@ def test_ground_truth_predictor_scores_zero_on_holicity_layout(tmp_path):
     run = evaluate(items, Oracle(_gsv_cameras(src)), official_lines=False)
     summary = summarize(run, dataset="holicity")
     _assert_zero(summary, ("angle-err", "pitch-err", "roll-err", "fovy-err", "hl-err"))
+    # A camera file that is no npz, holds no scalars, or inflates beyond a camera file: named, not loaded.
+    geo = root / "geo" / f"{ids[0]}_camr.npz"
+    for write, cause in ((lambda: geo.write_bytes(b"PK\x03\x04 not a zip"), "is not a Holicity camera file"),
+                         (lambda: np.savez(geo, pitch=np.zeros(3), fov=60.0), "pitch and fov must be finite numbers"),
+                         (lambda: np.savez(geo, pitch="high", fov=60.0), "pitch and fov must be finite numbers"),
+                         (lambda: np.savez(geo, fov=60.0), "is not a Holicity camera file .*pitch"),
+                         (lambda: np.savez_compressed(geo, pitch=np.zeros(10**6), fov=60.0),
+                          r"member\(s\) \['pitch.npy'\] exceed 64 KB")):
+        write()
+        with pytest.raises(DatasetError, match=cause):
+            read_dataset("holicity", root)
 
 
 # --------------------------------------------------------------------------- a real ONNX model through the CLI

@@ -8,6 +8,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import re
 from pathlib import Path
 
 import cv2
@@ -119,6 +120,15 @@ def test_ecd_reader_rejects_other_files(tmp_path):
     (tmp_path / "gt.csv").write_text("file,hor_a,hor_b,hor_c\nimages/001.jpg,0,0,5\n")
     with pytest.raises(DatasetError, match="not a line"):
         read_dataset("ecd", tmp_path)
+    # Not text, or a field beyond csv's limit: named, not a traceback; a byte-order mark is text.
+    (tmp_path / "gt.csv").write_bytes(b"file,hor_a,hor_b,hor_c\nimages/\xff\xfe.jpg,0,1,5\n")
+    with pytest.raises(DatasetError, match=r"gt.csv is not UTF-8 text \(byte 30: invalid start byte\)"):
+        read_dataset("ecd", tmp_path)
+    (tmp_path / "gt.csv").write_text("file,hor_a,hor_b,hor_c\nimages/001.jpg,0,1,5," + "x" * 200_000 + "\n")
+    with pytest.raises(DatasetError, match=r"gt.csv is not a readable CSV \(field larger than field limit"):
+        read_dataset("ecd", tmp_path)
+    (tmp_path / "gt.csv").write_bytes(b"\xef\xbb\xbffile,hor_a,hor_b,hor_c\nimages/001.jpg,0,1,5\n")
+    assert read_dataset("ecd", tmp_path)[0][0].gt.horizon_px == (0.0, 1.0, 5.0)
 
 
 # --------------------------------------------------------------------------- York Urban DB
@@ -244,6 +254,34 @@ def test_yud_reader_names_what_is_wrong(tmp_path):
     savemat(root / "P1" / "P1GroundTruthVP_CamParams.mat", {"vp": np.eye(2)})
     with pytest.raises(DatasetError, match=r"'vp' has shape \(2, 2\)"):
         read_dataset("yud", root)
+    gt = root / "P1" / "P1GroundTruthVP_CamParams.mat"
+    # What a file holds is checked before it is used: text, complex numbers, a zero direction.
+    for vp, cause in (("abcdefghi", "'vp' holds text, not real numbers"),
+                      (np.eye(3) * 1j, "'vp' holds complex numbers, not real numbers"),
+                      (np.diag([1.0, 0.0, 1.0]), "column 2 of 'vp' is zero, not a direction")):
+        savemat(gt, {"vp": vp})
+        with pytest.raises(DatasetError, match=re.escape(f"{gt}: {cause}")):
+            read_dataset("yud", root)
+    # A file of compressed zeros that would inflate to 72 MB (scipy would allocate them all), and one
+    # larger than any annotation file: refused before scipy reads them.
+    savemat(gt, {"vp": np.eye(3), "junk": np.zeros((3000, 3000))}, do_compression=True)
+    assert gt.stat().st_size < 200_000
+    with pytest.raises(DatasetError, match="its compressed data inflate to more than 16777216 bytes"):
+        read_dataset("yud", root)
+    savemat(gt, {"vp": np.eye(3), "junk": np.zeros((400, 400))})
+    with pytest.raises(DatasetError, match=r"is 128\d{4} bytes, more than an annotation file's 1048576"):
+        read_dataset("yud", root)
+    savemat(gt, {"vp": np.eye(3), "junk": np.zeros((3, 3))}, do_compression=True)   # small, compressed: read
+    assert read_dataset("yud", root)[0][0].gt.up == pytest.approx((0.0, -1.0, 0.0))
+    # The names list points at folders under the root, nowhere else; its entries must be strings.
+    names = root / "Manhattan_Image_DB_Names.mat"
+    for cells, cause in ((np.array(["..\\"], dtype=object), r"entry 1 of 'Manhattan_Image_DB_Names' is '..\\\\'"),
+                         (np.array(["P1/../../x"], dtype=object), "entry 1 .* is 'P1/../../x', not the name of a folder"),
+                         (np.array([1.0, 2.0]), "'Manhattan_Image_DB_Names' holds float64 values, not strings")):
+        savemat(names, {"Manhattan_Image_DB_Names": cells})
+        with pytest.raises(DatasetError, match=cause):
+            read_dataset("yud", root)
+    names.unlink()
     (root / "cameraParameters.mat").write_bytes(b"not a mat file")
     with pytest.raises(DatasetError, match="not a readable MATLAB file"):
         read_dataset("yud", root)
