@@ -190,7 +190,8 @@ def read_holicity(root: Path, split: Path) -> list[Item]:
     if filelist.is_file() and wanted:
         # The official loader walks filelist.txt and keeps ids whose prefix (length of the first id) is listed.
         keep, width = set(wanted), len(wanted[0])
-        ids = [i for i in filelist.read_text().split("\n") if i and i[:width] in keep]
+        with _reading_csv(filelist):
+            ids = [i for i in filelist.read_text(encoding="utf-8-sig").split("\n") if i and i[:width] in keep]
     items = []
     for ident in ids:
         geo = root / "geo" / f"{ident}_camr.npz"
