@@ -128,8 +128,8 @@ def _reading_csv(path: Path) -> Iterator[None]:
     try:
         yield
     except UnicodeDecodeError as exc:
-        raise DatasetError(f"{path} is not UTF-8 text (byte {exc.start}: {exc.reason}); is it the dataset's own file?") \
-            from None
+        raise DatasetError(f"{path} is not UTF-8 text (byte {exc.start}: {exc.reason}); is it the dataset's "
+                           "own file?") from None
     except csv.Error as exc:
         raise DatasetError(f"{path} is not a readable CSV ({exc}); is it the split file?") from None
 
