@@ -7,9 +7,9 @@ gives the focal in pixels to about 10 % — a prior for the classical calibrator
 (``eXIf``, before or after the image data: the PNG specifications have said both), WebP (``EXIF``, which
 follows the image data) and TIFF files (the file is itself the structure, its IFDs often after the image
 data). A file is read only where it is looked at (``_Bytes``, unbuffered): the chunk headers walked and the
-IFDs, a JPEG's segment heads, never the image data. The EXIF block is a small TIFF structure of which only IFD0 and its Exif IFD are
-visited (no chains, so no loops), each offset checked against the block; a TIFF file's own IFD0 also gives
-the image's size and TIFF/EP's lens tags.
+IFDs, a JPEG's segment heads, never the image data. The EXIF block is a small TIFF structure of which only
+IFD0 and its Exif IFD are visited (no chains, so no loops), each offset checked against the block; a TIFF
+file's own IFD0 also gives the image's size and TIFF/EP's lens tags.
 
 A block that is malformed is reported (``ExifError``, naming the cause); the calibrator then ignores it and
 says so in the result: metadata never costs a photo its calibration.

@@ -160,8 +160,9 @@ def _pnm(d) -> tuple[int, int] | None:
 
 def late_size(d: bytes | memoryview) -> tuple[int, int] | None:
     """``(width, height)`` from a whole file whose head did not say: a TIFF's first IFD, a JPEG's frame
-    header or a PNM's size after long comments, wherever they lie, else None. A JPEG with more than ``MAX_JPEG_MARKERS`` markers before its scan
-    raises ``JpegMarkersError`` (the decoder would still read it; the limit could not be held)."""
+    header or a PNM's size after long comments, wherever they lie, else None. A JPEG with more than
+    ``MAX_JPEG_MARKERS`` markers before its scan raises ``JpegMarkersError`` (the decoder would still read
+    it; the limit could not be held)."""
     try:
         return tiff_size(d) or _jpeg(d) or _pnm(d)
     except struct.error:                          # the file ends inside the frame header
