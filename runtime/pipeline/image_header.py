@@ -64,7 +64,7 @@ def _next_marker(d, i: int) -> tuple[int, bytes] | None:
             head = block[at:at + 4] if at + 4 <= len(block) else bytes(d[i + at:i + at + 4])
             return i + at, head
         i += len(block) - 1                   # the last byte may be a marker's 0xFF
-        step = min(step * 16, 1 << 16)
+        step = min(step * 4, 1 << 16)         # gently: what a block holds past the marker is read again
 
 
 def jpeg_segments(d) -> Iterator[tuple[int, int, int]]:
@@ -89,9 +89,9 @@ def jpeg_segments(d) -> Iterator[tuple[int, int, int]]:
             return
         length = struct.unpack(">H", head[2:4])[0]
         yield marker, i, length
-        if marker == 0xDA or length < 2:          # the scan, or a length libjpeg refuses
+        if marker == 0xDA:                        # the scan
             return
-        i += 2 + length
+        i += 2 + max(length, 2)                   # libjpeg skips a length below 2 as if it were 2
 
 
 def _jpeg(d) -> tuple[int, int] | None:
@@ -152,9 +152,9 @@ def _pnm(d) -> tuple[int, int] | None:
         found = _PNM_NUMBER.match(d, at)
         if found is None:
             return None
-        token = found.group(1)
+        token = found.group(1).lstrip(b"0") or b"0"
         fields.append(int(token) if len(token) <= _PNM_DIGITS else 10 ** _PNM_DIGITS)
-        at = found.end()
+        at = found.end() + 1                      # OpenCV takes the byte after a number with it (even a "#")
     return fields[0], fields[1]
 
 

@@ -260,7 +260,7 @@ def test_a_file_is_read_where_its_exif_lies_and_one_that_shrinks_meanwhile_is_an
     ok, jpg = cv2.imencode(".jpg", noise)
     pads = b"".join(b"\xff\xed" + struct.pack(">H", 60002) + bytes(60000) for _ in range(5))
     app1 = b"\xff\xe1" + struct.pack(">H", len(body) + 8) + b"Exif\x00\x00" + body
-    stray = jpg.tobytes()[:2] + pads + b"\x00\x17" + app1 + jpg.tobytes()[2:]
+    stray = jpg.tobytes()[:2] + pads + b"\x00\x17\xff\xe1\x00\x00" + app1 + jpg.tobytes()[2:]   # and an empty APP1
     assert stray.index(app1) > FAR and np.array_equal(cv2.imdecode(np.frombuffer(stray, np.uint8), 1),
                                                        cv2.imdecode(jpg, 1))
     for name, data in (("webp", encoded(noise, "WEBP", pil_exif(f35=35).tobytes())), ("tif", tiff_file(noise, f35)),

@@ -344,6 +344,7 @@ def test_a_jpeg_cannot_hide_its_frame_header_from_the_pixel_limit(tmp_path):
     app0_end = 4 + struct.unpack(">H", jpg[4:6])[0]
     pads = b"".join(b"\xff\xed" + struct.pack(">H", 60002) + bytes(60000) for _ in range(3))
     crafted = {"stray": jpg[:app0_end] + b"\x00\x42\x00" + jpg[app0_end:],
+               "short": jpg[:2] + b"\xff\xfe\x00\x00\xff\xed\x00\x01" + jpg[2:],   # lengths 0 and 1: skipped as 2
                "late": jpg[:2] + pads + jpg[2:],
                "fill": jpg[:2] + pads + b"\xff" * 70000 + jpg[2:]}
     assert declared_size(crafted["late"][:65536]) is None
@@ -383,6 +384,15 @@ def test_a_pnm_cannot_hide_its_size_behind_comments(tmp_path):
         with pytest.raises(InputTooLargeError, match="400x300 = 0.1 MP, over the limit of 0.05 MP"):
             load_bgr(tmp_path / f"{name}.ppm", max_pixels=50_000)
     assert declared_size(b"P6\n" + b"9" * 5000 + b" 5\n") == (10**9, 5)   # no int of 5000 digits is parsed
+    # OpenCV takes the byte that ends a number with it, so a "#" there starts no comment; leading zeros count
+    # for nothing.
+    for header in (b"P6\n400#300 255\n", b"P6\n0000000000400 300\n255\n"):
+        data = header + pixels[:, :, ::-1].tobytes()
+        assert declared_size(data) == (400, 300), header
+        (tmp_path / "odd.ppm").write_bytes(data)
+        np.testing.assert_array_equal(load_bgr(tmp_path / "odd.ppm"), pixels)
+        with pytest.raises(InputTooLargeError, match="400x300 = 0.1 MP"):
+            load_bgr(tmp_path / "odd.ppm", max_pixels=50_000)
 
 
 @pytest.mark.skipif(not HEAP_MEASURED, reason="the heap is measured with glibc's mallinfo2 (glibc 2.33+)")
