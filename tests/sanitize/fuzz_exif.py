@@ -10,6 +10,7 @@ Usage (from the checkout's root): python -m tests.sanitize.fuzz_exif -max_total_
 from __future__ import annotations
 
 import math
+import os
 import struct
 import sys
 import tempfile
@@ -49,7 +50,12 @@ def _reading(read) -> ExifFocal | str | None:
 
 
 BLOCK = _block()
-FILE = tempfile.NamedTemporaryFile(prefix="fuzz_exif_", suffix=".img")   # rewritten for each input
+# One file rewritten for each input, unlinked at once: libFuzzer exits without Python's cleanup, and a
+# named temporary file would be left behind by every run. Linux reopens it through /proc while it is open.
+_FD, _NAME = tempfile.mkstemp(prefix="fuzz_exif_", suffix=".img")
+os.unlink(_NAME)
+FILE = os.fdopen(_FD, "w+b")
+FILE_PATH = f"/proc/self/fd/{_FD}"
 CONTAINERS = (
     lambda b: b"\xff\xd8\xff\xe1" + struct.pack(">H", len(b) + 8) + b"Exif\x00\x00" + b + b"\xff\xda",
     lambda b: b"\x89PNG\r\n\x1a\n" + struct.pack(">I", len(b)) + b"eXIf" + b + struct.pack(">I", zlib.crc32(b)),
@@ -84,7 +90,7 @@ def one_input(data: bytes) -> None:
     FILE.write(head)
     FILE.flush()
     # The same bytes as a file (read where they are looked at, not whole) give the same answer.
-    assert _reading(lambda: exif_focal_of_file(FILE.name)) == exif, head
+    assert _reading(lambda: exif_focal_of_file(FILE_PATH)) == exif, head
     for probe in (declared_size, late_size):
         try:
             size = probe(head)
