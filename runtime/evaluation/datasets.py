@@ -31,6 +31,7 @@ difference).
 from __future__ import annotations
 
 import csv
+import io
 import math
 import zipfile
 from contextlib import contextmanager
@@ -156,10 +157,13 @@ def find_split(dataset: str, root: Path, split: str | Path | None) -> Path:
 
 def _float(row: list[str], i: int, path: Path, line: int) -> float:
     try:
-        return float(row[i])
+        value = float(row[i])
     except (IndexError, ValueError):
         raise DatasetError(f"{path}:{line}: column {i} is not a number ({row!r}); is this a {path.stem} file "
                            "in the official layout (reference/sofi.md §8)?") from None
+    if not math.isfinite(value):
+        raise DatasetError(f"{path}:{line}: column {i} is {row[i]!r}, not a finite number.")
+    return value
 
 
 def read_gsv(root: Path, split: Path) -> list[Item]:
@@ -167,6 +171,8 @@ def read_gsv(root: Path, split: Path) -> list[Item]:
     items = []
     for n, row in enumerate(_rows(split), 1):
         v = [_float(row, i, split, n) for i in range(2, 10)]
+        if not (0 < v[0] < 180 and v[3] > 0):
+            raise DatasetError(f"{split}:{n}: FoV {v[0]:g}° and focal {v[3]:g} px must be positive (FoV below 180°).")
         gt = GroundTruth(pitch=v[1], roll=v[2], focal_px=v[3], hvps=np.array(v[4:8]).reshape(2, 2))
         items.append(Item(row[0], root / row[0], root / row[1], gt))
     return items
@@ -185,6 +191,8 @@ def read_hlw(root: Path, split: Path) -> list[Item]:
 def read_holicity(root: Path, split: Path) -> list[Item]:
     """Holicity ids → image, ``geo`` npz (pitch, vertical fov; roll 0), line file."""
     wanted = [row[0].strip() for row in _rows(split)]
+    if "" in wanted:
+        raise DatasetError(f"{split}:{wanted.index('') + 1}: an empty id; each row names one Holicity image.")
     filelist = root / "split" / "filelist.txt"
     ids = wanted
     if filelist.is_file() and wanted:
@@ -203,21 +211,36 @@ def read_holicity(root: Path, split: Path) -> list[Item]:
     return items
 
 
+HOLICITY_MEMBER_BYTES = 1 << 16      # a camera file's .npy members hold one number each
+
+
 def _holicity_camera(geo: Path) -> tuple[float, float]:
-    """``pitch`` and ``fov`` of a Holicity ``_camr.npz``: two finite scalars, each member at most 64 KB
-    inflated (the zip's own sizes, which its reader holds the members to), no pickles."""
+    """``pitch`` and ``fov`` of a Holicity ``_camr.npz``: each a finite numeric scalar, read from its .npy
+    member after its header (shape, dtype) is checked, members of at most 64 KB inflated (the zip's own
+    sizes, which its reader holds them to), no pickles; a pitch within ±90° and a FoV in (0°, 180°)."""
+    values = []
     try:
         with zipfile.ZipFile(geo) as archive:
-            big = [i.filename for i in archive.infolist() if i.file_size > 1 << 16]
-        if big:
-            raise DatasetError(f"{geo}: member(s) {big} exceed 64 KB; a camera file holds two numbers.")
-        with np.load(geo, allow_pickle=False) as camr:
-            values = tuple(np.asarray(camr[key]) for key in ("pitch", "fov"))
-    except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as exc:
+            for key in ("pitch", "fov"):
+                info = archive.getinfo(f"{key}.npy")        # KeyError: not there
+                if info.file_size > HOLICITY_MEMBER_BYTES:
+                    raise DatasetError(f"{geo}: {key}.npy is {info.file_size} bytes inflated; a camera file's "
+                                       "member holds one number.")
+                member = io.BytesIO(archive.read(info))
+                version = np.lib.format.read_magic(member)
+                shape, _, dtype = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                                   else np.lib.format.read_array_header_2_0)(member)
+                if math.prod(shape) != 1 or dtype.kind not in "iuf":
+                    raise DatasetError(f"{geo}: {key} is {dtype} of shape {shape}, not one number.")
+                member.seek(0)
+                values.append(float(np.lib.format.read_array(member, allow_pickle=False).ravel()[0]))
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError, MemoryError) as exc:
         raise DatasetError(f"{geo} is not a Holicity camera file with pitch and fov ({exc}).") from None
-    if not all(v.size == 1 and v.dtype.kind in "biuf" and math.isfinite(float(v.ravel()[0])) for v in values):
-        raise DatasetError(f"{geo}: pitch and fov must be finite numbers, got {[v.ravel()[:3] for v in values]}.")
-    return float(values[0].ravel()[0]), float(values[1].ravel()[0])
+    pitch, fov = values
+    if not (math.isfinite(pitch) and abs(pitch) <= 90 and math.isfinite(fov) and 0 < fov < 180):
+        raise DatasetError(f"{geo}: pitch {pitch:g}° and fov {fov:g}° are not a camera's (|pitch| ≤ 90°, "
+                           "0° < fov < 180°).")
+    return pitch, fov
 
 
 def read_ecd(root: Path, split: Path) -> list[Item]:
@@ -237,6 +260,8 @@ def read_ecd(root: Path, split: Path) -> list[Item]:
                 raise DatasetError(f"{split}:{n}: hor_a/hor_b/hor_c are not numbers ({vals!r}).") from None
             if not all(math.isfinite(v) for v in line) or line[0] == 0 and line[1] == 0:
                 raise DatasetError(f"{split}:{n}: the horizon {line} is not a line.")
+            if not (row.get("file") or "").strip():
+                raise DatasetError(f"{split}:{n}: no image in the file column ({vals!r}).")
             items.append(Item(row["file"], root / row["file"], None, GroundTruth(horizon_px=line),
                               subset=(row.get("lezama_split") or "").strip()))
     return items
@@ -264,9 +289,12 @@ def _yud_subsets(root: Path, count: int) -> list[str]:
         keys = ("trainingSetIndex", "testSetIndex")
         mat = matfile.load(path, keys)
         for key, label in zip(keys, ("train", "test")):
-            for i in matfile.numbers(mat, key, None, path).ravel().astype(int) if key in mat else ():
-                if 1 <= i <= count:
-                    subsets[i - 1] = label
+            index = matfile.numbers(mat, key, None, path).ravel() if key in mat else np.zeros(0)
+            bad = index[(index != np.round(index)) | (index < 1) | (index > count)]
+            if bad.size:
+                raise DatasetError(f"{path}: {key!r} holds {bad[0]:g}, not an image number from 1 to {count}.")
+            for i in index.astype(int):
+                subsets[i - 1] = label
     return subsets
 
 
@@ -304,6 +332,13 @@ def read_yud(root: Path, split: Path) -> list[Item]:
         if not (norms > 1e-6).all():
             raise DatasetError(f"{gt_file}: column {int(np.argmin(norms)) + 1} of 'vp' is zero, not a direction.")
         vp = vp / norms                                 # unit directions, as distributed
+        cosines = np.abs(vp.T @ vp)[np.triu_indices(3, 1)]
+        if cosines.max() > 0.5:                         # a Manhattan frame's directions are ~orthogonal
+            k = int(np.argmax(cosines))
+            a, b = ((1, 2), (1, 3), (2, 3))[k]
+            raise DatasetError(f"{gt_file}: columns {a} and {b} of 'vp' are "
+                               f"{math.degrees(math.acos(min(1.0, cosines[k]))):.1f}° apart, not the near-"
+                               "orthogonal directions of a Manhattan frame.")
         up = np.array([vp[0, 1], -vp[1, 1], vp[2, 1]])  # column 2, y flipped to y down
         if up[1] > 0:
             up = -up                                    # the world's up: up_y < 0 in the image frame

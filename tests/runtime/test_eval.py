@@ -5,9 +5,11 @@ from __future__ import annotations
 import argparse
 import csv
 import hashlib
+import io
 import json
 import math
 import statistics
+import zipfile
 from pathlib import Path
 
 import cv2
@@ -161,12 +163,24 @@ def test_ground_truth_predictor_scores_zero_on_holicity_layout(tmp_path):
     _assert_zero(summary, ("angle-err", "pitch-err", "roll-err", "fovy-err", "hl-err"))
     # A camera file that is no npz, holds no scalars, or inflates beyond a camera file: named, not loaded.
     geo = root / "geo" / f"{ids[0]}_camr.npz"
+    huge = io.BytesIO()                                 # a .npy header declaring 2^45 float64s (256 TiB)
+    np.lib.format.write_array_header_1_0(huge, {"descr": "<f8", "fortran_order": False, "shape": (2**45,)})
+
+    def crafted_npz() -> None:
+        with zipfile.ZipFile(geo, "w") as archive:
+            archive.writestr("pitch.npy", huge.getvalue() + bytes(8))
+            archive.writestr("fov.npy", huge.getvalue() + bytes(8))
+
     for write, cause in ((lambda: geo.write_bytes(b"PK\x03\x04 not a zip"), "is not a Holicity camera file"),
-                         (lambda: np.savez(geo, pitch=np.zeros(3), fov=60.0), "pitch and fov must be finite numbers"),
-                         (lambda: np.savez(geo, pitch="high", fov=60.0), "pitch and fov must be finite numbers"),
+                         (lambda: np.savez(geo, pitch=np.zeros(3), fov=60.0), r"pitch is float64 of shape \(3,\)"),
+                         (lambda: np.savez(geo, pitch="high", fov=60.0), "pitch is <U4 of shape"),
+                         (lambda: np.savez(geo, pitch=True, fov=60.0), "pitch is bool of shape"),
+                         (lambda: np.savez(geo, pitch=5.0, fov=0.0), "pitch 5° and fov 0° are not a camera's"),
+                         (lambda: np.savez(geo, pitch=float("nan"), fov=60.0), "pitch nan° and fov 60°"),
                          (lambda: np.savez(geo, fov=60.0), "is not a Holicity camera file .*pitch"),
                          (lambda: np.savez_compressed(geo, pitch=np.zeros(10**6), fov=60.0),
-                          r"member\(s\) \['pitch.npy'\] exceed 64 KB")):
+                          "pitch.npy is 8000128 bytes inflated"),
+                         (crafted_npz, r"pitch is float64 of shape \(35184372088832,\), not one number")):
         write()
         with pytest.raises(DatasetError, match=cause):
             read_dataset("holicity", root)
@@ -288,6 +302,14 @@ def test_cli_reports_missing_dataset_files(tmp_path, capsys):
     assert "--split" in capsys.readouterr().err
     assert cli.main(["eval", "--dataset", "synthetic", "--root", str(tmp_path), "--model", "classical"]) == 2
     assert "sofi-edge synth" in capsys.readouterr().err
+    # A GSV row whose numbers are no camera's: named by file, line and column, exit 2.
+    for row, cause in (("a.jpg,a.csv,60,nan,0,500,1,2,3,4", "gsv.csv:1: column 3 is 'nan', not a finite number"),
+                       ("a.jpg,a.csv,60,1,0,0,1,2,3,4", "gsv.csv:1: FoV 60° and focal 0 px must be positive"),
+                       ("a.jpg,a.csv,inf,1,0,500,1,2,3,4", "gsv.csv:1: column 2 is 'inf', not a finite number")):
+        (tmp_path / "gsv.csv").write_text(row + "\n")
+        assert cli.main(["eval", "--dataset", "gsv", "--root", str(tmp_path), "--split", str(tmp_path / "gsv.csv"),
+                         "--model", "classical"]) == 2
+        assert cause in capsys.readouterr().err
 
 
 def test_cli_classical_model(fixed_camera_set, tmp_path):

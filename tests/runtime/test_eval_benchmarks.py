@@ -9,6 +9,7 @@ import csv
 import json
 import math
 import re
+import struct
 from pathlib import Path
 
 import cv2
@@ -129,6 +130,9 @@ def test_ecd_reader_rejects_other_files(tmp_path):
         read_dataset("ecd", tmp_path)
     (tmp_path / "gt.csv").write_bytes(b"\xef\xbb\xbffile,hor_a,hor_b,hor_c\nimages/001.jpg,0,1,5\n")
     assert read_dataset("ecd", tmp_path)[0][0].gt.horizon_px == (0.0, 1.0, 5.0)
+    (tmp_path / "gt.csv").write_text("hor_a,hor_b,hor_c,file\n0,1,-100\n")      # the row's file is missing
+    with pytest.raises(DatasetError, match=r"gt.csv:2: no image in the file column"):
+        read_dataset("ecd", tmp_path)
 
 
 # --------------------------------------------------------------------------- York Urban DB
@@ -248,6 +252,67 @@ def test_yud_with_camera_dataset_gives_each_image_the_calibrated_camera(tmp_path
     assert float(row["fovy-err"]) == pytest.approx(0.0, abs=1e-9)
 
 
+def _element(kind: int, payload: bytes) -> bytes:
+    """A MAT v5 data element (little-endian): its tag, its bytes, padding to 8."""
+    return struct.pack("<II", kind, len(payload)) + payload + bytes(-len(payload) % 8)
+
+
+def _matrix(name: str, cls: int, dims: tuple[int, ...], *data: bytes, flags: int = 0) -> bytes:
+    """A miMATRIX element: array flags, dimensions, name, then ``data`` (elements already built)."""
+    body = _element(6, struct.pack("<II", cls | flags, 0)) + _element(5, struct.pack(f"<{len(dims)}i", *dims)) \
+        + _element(1, name.encode()) + b"".join(data)
+    return _element(14, body)
+
+
+def _mat5(*elements: bytes, endian: bytes = b"IM") -> bytes:
+    return b"MATLAB 5.0 MAT-file".ljust(124, b" ") + struct.pack("<H", 0x0100) + endian + b"".join(elements)
+
+
+def test_yud_mat_files_outside_an_annotation_structure_are_refused_before_scipy_reads_them(tmp_path):
+    # Each of these makes scipy 1.17's loadmat crash the process (an unknown data type, cells nested 5000
+    # deep), allocate gigabytes from a few hundred bytes (a declared 15000×15000 char, 10^8 cells, an empty
+    # struct array) or read past the check (a header it reads as big-endian): refused by their structure.
+    root = tmp_path / "yud"
+    _write_yud(root, [_yud_camera(0.0, 0.0, 10.0)], ["P1"])
+    gt = root / "P1" / "P1GroundTruthVP_CamParams.mat"
+    nested = _matrix("", 6, (1, 1), _element(9, struct.pack("<d", 1.0)))
+    for _ in range(3):
+        nested = _matrix("", 1, (1, 1), nested)
+    cases = {
+        "an unknown data type": (_mat5(_matrix("vp", 6, (3, 3), _element(8, bytes(72)))),
+                                 "'vp' stores its data as type 8, which this class does not use"),
+        "nested cells": (_mat5(_matrix("vp", 1, (1, 1), nested)), "is a cell within a cell"),
+        "a huge char": (_mat5(_matrix("vp", 4, (15000, 15000), _element(16, b""))),
+                        r"'vp' declares dimensions \(15000, 15000\) \(at most 65536 elements are read\)"),
+        "many cells": (_mat5(_matrix("vp", 1, (1, 10**8))), r"declares dimensions \(1, 100000000\)"),
+        "a struct": (_mat5(_matrix("vp", 2, (3, 3))), "'vp' is a struct"),
+        "short data": (_mat5(_matrix("vp", 6, (3, 3), _element(9, bytes(64)))), "'vp' holds 64 bytes of data for 9"),
+        "trailing bytes": (_mat5(_matrix("vp", 6, (3, 3), _element(9, bytes(72)), _element(9, bytes(8)))),
+                           "'vp' does not end where its size says"),
+        "an odd header": (_mat5(_matrix("vp", 6, (3, 3), _element(9, bytes(72))), endian=b"XX"),
+                          "no MAT v5 header"),
+    }
+    for label, (data, cause) in cases.items():
+        gt.write_bytes(data)
+        with pytest.raises(DatasetError, match=cause):
+            read_dataset("yud", root)
+    # The same builder's valid matrix reads (so the refusals are of the structure, not of the builder).
+    gt.write_bytes(_mat5(_matrix("vp", 6, (3, 3), _element(9, np.eye(3).tobytes(order="F")))))
+    assert read_dataset("yud", root)[0][0].gt.up == pytest.approx((0.0, -1.0, 0.0))
+    # Values a structure allows but ground truth cannot have.
+    savemat(gt, {"vp": np.ones((3, 3), bool)})
+    with pytest.raises(DatasetError, match="columns 1 and 2 of 'vp' are 0.0° apart, not the near-orthogonal"):
+        read_dataset("yud", root)
+    savemat(gt, {"vp": np.eye(3)})
+    lists = root / "ECCV_TrainingAndTestImageNumbers.mat"
+    for index, shown in ((np.array([[1.5]]), "1.5"), (np.array([[2**62]], np.int64), "4.61169e+18"),
+                         (np.array([[0]]), "0")):
+        savemat(lists, {"trainingSetIndex": index, "testSetIndex": np.zeros((0, 1))})
+        with pytest.raises(DatasetError, match=f"'trainingSetIndex' holds {re.escape(shown)}, not an image number "
+                                               "from 1 to 1"):
+            read_dataset("yud", root)
+
+
 def test_yud_reader_names_what_is_wrong(tmp_path):
     root = tmp_path / "yud"
     _write_yud(root, [_yud_camera(0.0, 0.0, 10.0)], ["P1"])
@@ -257,19 +322,19 @@ def test_yud_reader_names_what_is_wrong(tmp_path):
     gt = root / "P1" / "P1GroundTruthVP_CamParams.mat"
     # What a file holds is checked before it is used: text, complex numbers, a zero direction.
     for vp, cause in (("abcdefghi", "'vp' holds text, not real numbers"),
-                      (np.eye(3) * 1j, "'vp' holds complex numbers, not real numbers"),
+                      (np.eye(3) * 1j, "is refused: 'vp' holds complex numbers"),
                       (np.diag([1.0, 0.0, 1.0]), "column 2 of 'vp' is zero, not a direction")):
         savemat(gt, {"vp": vp})
-        with pytest.raises(DatasetError, match=re.escape(f"{gt}: {cause}")):
+        with pytest.raises(DatasetError, match=re.escape(f"{gt}") + r"(:| is refused:) " + re.escape(cause.split(": ")[-1])):
             read_dataset("yud", root)
     # A file of compressed zeros that would inflate to 72 MB (scipy would allocate them all), and one
     # larger than any annotation file: refused before scipy reads them.
     savemat(gt, {"vp": np.eye(3), "junk": np.zeros((3000, 3000))}, do_compression=True)
     assert gt.stat().st_size < 200_000
-    with pytest.raises(DatasetError, match="its compressed data inflate to more than 16777216 bytes"):
+    with pytest.raises(DatasetError, match="its compressed data inflate to more than 4194304 bytes"):
         read_dataset("yud", root)
     savemat(gt, {"vp": np.eye(3), "junk": np.zeros((400, 400))})
-    with pytest.raises(DatasetError, match=r"is 128\d{4} bytes, more than an annotation file's 1048576"):
+    with pytest.raises(DatasetError, match="is larger than an annotation file's 1048576 bytes; refused"):
         read_dataset("yud", root)
     savemat(gt, {"vp": np.eye(3), "junk": np.zeros((3, 3))}, do_compression=True)   # small, compressed: read
     assert read_dataset("yud", root)[0][0].gt.up == pytest.approx((0.0, -1.0, 0.0))
