@@ -54,6 +54,13 @@ def load(path: Path, names: tuple[str, ...]) -> dict[str, object]:
         data = fh.read(MAX_BYTES + 1)               # read once: scipy reads these bytes, not the path again
     if len(data) > MAX_BYTES:
         raise DatasetError(f"{path} is larger than an annotation file's {MAX_BYTES} bytes; refused.")
+    return from_bytes(data, path, names)
+
+
+def from_bytes(data: bytes, path: Path, names: tuple[str, ...]) -> dict[str, object]:
+    """``load`` of a file's bytes ``data`` (``path`` names it in errors)."""
+    from scipy.io import loadmat
+
     _check_file(data, path, frozenset(names))
     try:
         mat = loadmat(io.BytesIO(data), variable_names=list(names))

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Sanitizer check of the native code: build both libraries with ASan + UBSan into their own
 # folder, run the op's and the LSD's tests against them, then fuzz (atheris, a fixed time
-# each) the op's input validation through onnxruntime, the native LSD, the metadata parser and the EXIF reader.
+# each) the op's input validation through onnxruntime, the native LSD, the metadata parser, the EXIF reader
+# and the MATLAB annotation reader.
 # Any ASan/UBSan report, test failure or fuzz finding fails the run.
 #   tests/sanitize/run.sh [PYTHON]          FUZZ_SECONDS (default 45) per fuzz target
 set -euo pipefail
@@ -37,7 +38,7 @@ PY
     -k "not fetch_debian_headers and not debian_archive and not cuda_variant"
 
 artifacts=$(mktemp -d)
-for target in msda lsd metadata exif; do
+for target in msda lsd metadata exif matfile; do
     log="$artifacts/$target.log"
     status=0
     "$PY" -m "tests.sanitize.fuzz_${target}" -max_total_time="$FUZZ_SECONDS" -timeout=30 -rss_limit_mb=4096 \
