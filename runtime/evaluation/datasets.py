@@ -115,6 +115,8 @@ class Item:
     lines: Path | None
     gt: GroundTruth
     subset: str = ""                                    # e.g. ECD's Lezama split (train/test), YUD's ECCV one
+    problem: str = ""                                   # why its own annotation file could not be read: the
+                                                        # image is then a failure of the run, not evaluated
 
 
 def _rows(path: Path) -> list[list[str]]:
@@ -203,11 +205,16 @@ def read_holicity(root: Path, split: Path) -> list[Item]:
     items = []
     for ident in ids:
         geo = root / "geo" / f"{ident}_camr.npz"
-        if not geo.is_file():
-            raise DatasetError(f"{geo} not found; --root must be the Holicity folder holding image/, geo/, line/.")
-        pitch, fov = _holicity_camera(geo)
-        gt = GroundTruth(pitch=pitch, roll=0.0, fov=fov)
-        items.append(Item(ident, root / "image" / f"{ident}_imag.jpg", root / "line" / f"{ident}_line.csv", gt))
+        image, lines = root / "image" / f"{ident}_imag.jpg", root / "line" / f"{ident}_line.csv"
+        try:
+            if not geo.is_file():
+                raise DatasetError(f"{geo} not found; --root must be the Holicity folder holding image/, geo/, "
+                                   "line/.")
+            pitch, fov = _holicity_camera(geo)
+        except DatasetError as exc:                     # this image's camera file only: the others go on
+            items.append(Item(ident, image, lines, GroundTruth(), problem=str(exc)))
+            continue
+        items.append(Item(ident, image, lines, GroundTruth(pitch=pitch, roll=0.0, fov=fov)))
     return items
 
 
@@ -312,6 +319,23 @@ def lezama_yud_horizon(vp: np.ndarray, pp: tuple[float, float], width: int) -> t
     return tuple(float(v) for v in line / norm)
 
 
+def _yud_vp(gt_file: Path) -> np.ndarray:
+    """The ``vp`` of one York Urban image: three unit columns, within 60° of orthogonal (DatasetError)."""
+    vp = matfile.numbers(matfile.load(gt_file, ("vp",)), "vp", (3, 3), gt_file)
+    norms = np.linalg.norm(vp, axis=0)
+    if not (norms > 1e-6).all():
+        raise DatasetError(f"{gt_file}: column {int(np.argmin(norms)) + 1} of 'vp' is zero, not a direction.")
+    vp = vp / norms                                     # unit directions, as distributed
+    cosines = np.abs(vp.T @ vp)[np.triu_indices(3, 1)]
+    if cosines.max() > 0.5:                             # a Manhattan frame's directions are ~orthogonal
+        k = int(np.argmax(cosines))
+        a, b = ((1, 2), (1, 3), (2, 3))[k]
+        raise DatasetError(f"{gt_file}: columns {a} and {b} of 'vp' are "
+                           f"{math.degrees(math.acos(min(1.0, cosines[k]))):.1f}° apart, not the near-orthogonal "
+                           "directions of a Manhattan frame.")
+    return vp
+
+
 def read_yud(root: Path, split: Path) -> list[Item]:
     """York Urban DB: ``cameraParameters.mat`` (``split``) and one ``P…/`` folder per image."""
     cam = matfile.load(split, ("focal", "pixelSize", "pp"))
@@ -327,18 +351,11 @@ def read_yud(root: Path, split: Path) -> list[Item]:
         folder = root / name
         image = folder / f"{name}.jpg"
         gt_file = folder / f"{name}GroundTruthVP_CamParams.mat"
-        vp = matfile.numbers(matfile.load(gt_file, ("vp",)), "vp", (3, 3), gt_file)
-        norms = np.linalg.norm(vp, axis=0)
-        if not (norms > 1e-6).all():
-            raise DatasetError(f"{gt_file}: column {int(np.argmin(norms)) + 1} of 'vp' is zero, not a direction.")
-        vp = vp / norms                                 # unit directions, as distributed
-        cosines = np.abs(vp.T @ vp)[np.triu_indices(3, 1)]
-        if cosines.max() > 0.5:                         # a Manhattan frame's directions are ~orthogonal
-            k = int(np.argmax(cosines))
-            a, b = ((1, 2), (1, 3), (2, 3))[k]
-            raise DatasetError(f"{gt_file}: columns {a} and {b} of 'vp' are "
-                               f"{math.degrees(math.acos(min(1.0, cosines[k]))):.1f}° apart, not the near-"
-                               "orthogonal directions of a Manhattan frame.")
+        try:
+            vp = _yud_vp(gt_file)
+        except DatasetError as exc:                     # this image's annotation only: the others go on
+            items.append(Item(name, image, None, GroundTruth(), subset=subset, problem=str(exc)))
+            continue
         up = np.array([vp[0, 1], -vp[1, 1], vp[2, 1]])  # column 2, y flipped to y down
         if up[1] > 0:
             up = -up                                    # the world's up: up_y < 0 in the image frame
@@ -363,6 +380,8 @@ def read_dataset(dataset: str, root: str | Path, split: str | Path | None = None
     items = _READERS[dataset](root, path)
     if not items:
         raise DatasetError(f"{path} lists no images; check the file.")
+    if all(item.problem for item in items):             # not one image's file: the layout is wrong
+        raise DatasetError(f"none of the {len(items)} annotations could be read; the first: {items[0].problem}")
     return items, path
 
 

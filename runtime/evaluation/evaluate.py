@@ -145,6 +145,11 @@ def evaluate(items: list[Item], predictor, *, official_lines: bool = False,
     run = EvalRun()
     start = time.perf_counter()
     for item in items:
+        if item.problem:                                # its annotation was unreadable: a failure, not a score
+            run.failures.append((item.name, item.problem))
+            if progress is not None:
+                progress(item.name)
+            continue
         try:
             image = load_bgr(item.image)
             segments = read_segments(item.lines) if official_lines else None

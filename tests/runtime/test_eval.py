@@ -8,6 +8,7 @@ import hashlib
 import io
 import json
 import math
+import re
 import statistics
 import zipfile
 from pathlib import Path
@@ -182,8 +183,14 @@ def test_ground_truth_predictor_scores_zero_on_holicity_layout(tmp_path):
                           "pitch.npy is 8000128 bytes inflated"),
                          (crafted_npz, r"pitch is float64 of shape \(35184372088832,\), not one number")):
         write()
-        with pytest.raises(DatasetError, match=cause):
-            read_dataset("holicity", root)
+        bad, good = read_dataset("holicity", root)[0]
+        assert re.search(cause, bad.problem) and bad.problem.startswith(str(geo)) and not good.problem
+    # That image is the run's failure; the other is still scored. Every camera file bad: the layout is wrong.
+    run = evaluate([bad, good], Oracle(_gsv_cameras(src)), official_lines=False)
+    assert [f[0] for f in run.failures] == [ids[0]] and [r["filename"] for r in run.rows] == [ids[1]]
+    (root / "geo" / f"{ids[1]}_camr.npz").unlink()
+    with pytest.raises(DatasetError, match=r"none of the 2 annotations could be read; the first: .*pitch is float64"):
+        read_dataset("holicity", root)
 
 
 # --------------------------------------------------------------------------- a real ONNX model through the CLI

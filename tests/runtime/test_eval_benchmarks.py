@@ -222,7 +222,7 @@ class _PerImage:
         return cal
 
 
-def test_yud_without_lists_takes_the_folders_in_order_and_the_cli_writes_the_outputs(tmp_path):
+def test_yud_without_lists_takes_the_folders_in_order_and_the_cli_writes_the_outputs(tmp_path, capsys):
     cams = [_yud_camera(4.0, 2.0, 25.0), _yud_camera(-6.0, -3.0, 50.0)]
     _write_yud(tmp_path / "yud", cams, ["P2", "P1"], with_lists=False)
     items, _ = read_dataset("yud", tmp_path / "yud")
@@ -235,6 +235,14 @@ def test_yud_without_lists_takes_the_folders_in_order_and_the_cli_writes_the_out
     assert all(float(r["angle-err"]) < 2.0 for r in rows), rows           # rendered streets, real pixels
     plot = cv2.imread(str(out / "cumulative_errors.png"))
     assert plot.shape == (480, 1280, 3)                   # horizon panel and the camera-error panel
+    # One image's annotation unreadable: that image is the run's failure (exit 1), the other is scored.
+    (tmp_path / "yud" / "P2" / "P2GroundTruthVP_CamParams.mat").write_bytes(b"MATLAB 5.0 truncated")
+    assert cli.main(["eval", "--dataset", "yud", "--root", str(tmp_path / "yud"), "--model", "classical",
+                     "--out", str(tmp_path / "out2")]) == 1
+    rows = list(csv.DictReader(open(tmp_path / "out2" / "per_image.csv")))
+    assert [r["filename"] for r in rows] == ["P1"]
+    assert "P2: " + str(tmp_path / "yud" / "P2" / "P2GroundTruthVP_CamParams.mat") + " is not a readable MATLAB file" \
+        in capsys.readouterr().err
 
 
 def test_yud_with_camera_dataset_gives_each_image_the_calibrated_camera(tmp_path):
