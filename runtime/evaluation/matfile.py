@@ -27,14 +27,15 @@ from runtime.errors import DatasetError
 MAX_BYTES = 1 << 20                 # the York Urban DB's files are under 10 KB
 MAX_INFLATED = 1 << 22              # bytes that a file's compressed elements may inflate to, in all
 MAX_ELEMENTS = 1 << 16              # of a variable asked for (a 3×3 matrix, 102 names, two index lists)
-MAX_DIMS = 4
+MAX_DIMS = 4                        # of a variable asked for; any other may have scipy's 32
+_SCIPY_MAX_DIMS = 32
 _HEADER = 128                       # text, subsystem offset, version 0x0100, endian indicator "IM"/"MI"
 _MATRIX, _COMPRESSED = 14, 15       # miMATRIX, miCOMPRESSED
 _INT8, _INT32, _UINT32 = 1, 5, 6
 _ITEM_BYTES = {1: 1, 2: 1, 3: 2, 4: 2, 5: 4, 6: 4, 7: 4, 9: 8, 12: 8, 13: 8, 16: 1, 17: 2, 18: 4}
 _NUMERIC_DATA = frozenset({1, 2, 3, 4, 5, 6, 7, 9, 12, 13})   # miINT8 … miUINT64: a numeric class's storage
 _CHAR_DATA = frozenset({1, 2, 4, 16, 17, 18})                  # bytes, miUINT16 (MATLAB), miUTF8/16/32
-_CELL, _CHAR = 1, 4
+_CELL, _CHAR, _OPAQUE = 1, 4, 17
 _NUMERIC_CLASSES = frozenset(range(6, 16))                     # mxDOUBLE … mxUINT64
 _CLASS_NAMES = {2: "a struct", 3: "an object", 5: "a sparse matrix", 16: "a function handle", 17: "an opaque object"}
 _COMPLEX = 0x0800
@@ -75,7 +76,7 @@ class _Refused(Exception):
 
 def _check_file(data: bytes, path: Path, wanted: frozenset[str]) -> None:
     """Refuse a file that is not a MAT v5 file of the structure annotation files have (module docstring)."""
-    if len(data) < _HEADER or data[126:128] not in (b"IM", b"MI"):
+    if len(data) < _HEADER or data[126:128] not in (b"IM", b"MI") or 0 in data[:4]:   # scipy: a 0 there is v4
         raise DatasetError(f"{path} is not a readable MATLAB file (no MAT v5 header; v4 and v7.3 files are "
                            "not read).")
     end = "<" if data[126:128] == b"IM" else ">"
@@ -146,9 +147,14 @@ class _Walk:
             raise _Refused(f"a matrix at byte {start} has no array flags")
         flags = struct.unpack(self.end + "I", buf[at:at + 4])[0]
         cls = flags & 0xFF
+        if cls == _OPAQUE:                          # MATLAB's objects (strings, tables…): a name, no dimensions
+            kind, count, at, nxt = self.tag(buf, nxt, stop)
+            if kind != _INT8 or wanted is None or buf[at:at + count].decode("latin-1") in wanted:
+                raise _Refused(f"a matrix at byte {start} is an opaque object")
+            return                                  # another variable: scipy steps over it
         kind, count, at, nxt = self.tag(buf, nxt, stop)
-        if kind != _INT32 or count % 4 or not 2 * 4 <= count <= MAX_DIMS * 4:
-            raise _Refused(f"a matrix at byte {start} has no valid dimensions (2 to {MAX_DIMS} int32s)")
+        if kind != _INT32 or count % 4 or not 2 * 4 <= count <= _SCIPY_MAX_DIMS * 4:
+            raise _Refused(f"a matrix at byte {start} has no valid dimensions (2 to {_SCIPY_MAX_DIMS} int32s)")
         dims = struct.unpack(self.end + "i" * (count // 4), buf[at:at + count])
         kind, count, at, nxt = self.tag(buf, nxt, stop)
         if kind not in (_INT8, 2) or count > 255:
@@ -157,6 +163,8 @@ class _Walk:
         if wanted is not None and name not in wanted:
             return                                  # scipy reads only its header and steps over it
         what = f"{name!r}" if wanted is not None else f"a cell's element at byte {start}"
+        if len(dims) > MAX_DIMS:
+            raise _Refused(f"{what} has {len(dims)} dimensions (at most {MAX_DIMS} are read)")
         if min(dims) < 0 or math.prod(dims) > MAX_ELEMENTS:
             raise _Refused(f"{what} declares dimensions {dims} (at most {MAX_ELEMENTS} elements are read)")
         elements = math.prod(dims)
@@ -171,15 +179,16 @@ class _Walk:
         elif cls == _CHAR or cls in _NUMERIC_CLASSES:
             if flags & _COMPLEX:
                 raise _Refused(f"{what} holds complex numbers")
-            if elements or nxt < stop:              # an empty one may carry an empty data element
-                kind, count, at, nxt = self.tag(buf, nxt, stop)
-                allowed = _CHAR_DATA if cls == _CHAR else _NUMERIC_DATA
-                if kind not in allowed:
-                    raise _Refused(f"{what} stores its data as type {kind}, which this class does not use")
-                size = _ITEM_BYTES[kind]
-                fits = (elements <= count <= 4 * elements) if kind == 16 else count == elements * size
-                if not fits:
-                    raise _Refused(f"{what} holds {count} bytes of data for {elements} elements")
+            # A data element always follows, an empty one too: scipy reads one, and takes whatever tag is
+            # there for its type (the next element's, if the file left it out).
+            kind, count, at, nxt = self.tag(buf, nxt, stop)
+            allowed = _CHAR_DATA if cls == _CHAR else _NUMERIC_DATA
+            if kind not in allowed:
+                raise _Refused(f"{what} stores its data as type {kind}, which this class does not use")
+            size = _ITEM_BYTES[kind]
+            fits = (elements <= count <= 4 * elements) if kind == 16 else count == elements * size
+            if not fits:
+                raise _Refused(f"{what} holds {count} bytes of data for {elements} elements")
         else:
             raise _Refused(f"{what} is {_CLASS_NAMES.get(cls, f'of class {cls}')}")
         if nxt != stop:

@@ -299,13 +299,24 @@ def test_yud_mat_files_outside_an_annotation_structure_are_refused_before_scipy_
                            "'vp' does not end where its size says"),
         "an odd header": (_mat5(_matrix("vp", 6, (3, 3), _element(9, bytes(72))), endian=b"XX"),
                           "no MAT v5 header"),
+        "a v4-looking text": (b"MA\0LAB" + _mat5(_matrix("vp", 6, (3, 3), _element(9, bytes(72))))[6:],
+                              "no MAT v5 header"),                  # scipy would read it as MAT v4
+        "an empty array without data": (_mat5(_matrix("vp", 1, (2, 1), _matrix("", 6, (0, 0)),
+                                                      _matrix("", 6, (1, 1), _element(9, bytes(8))))),
+                                        "an element's tag at byte 232 is cut short"),   # scipy would read the
+                                                                        # next element's tag as its data's and crash
+        "five dimensions": (_mat5(_matrix("vp", 6, (3, 3, 1, 1, 1), _element(9, bytes(72)))),
+                            "'vp' has 5 dimensions"),
     }
     for label, (data, cause) in cases.items():
         gt.write_bytes(data)
         with pytest.raises(DatasetError, match=cause):
             read_dataset("yud", root)
-    # The same builder's valid matrix reads (so the refusals are of the structure, not of the builder).
-    gt.write_bytes(_mat5(_matrix("vp", 6, (3, 3), _element(9, np.eye(3).tobytes(order="F")))))
+    # The same builder's valid matrix reads (so the refusals are of the structure, not of the builder), beside
+    # variables that are not read: a MATLAB object (no dimensions), a struct, a five-dimensional array.
+    opaque = _element(14, _element(6, struct.pack("<II", 17, 0)) + _element(1, b"note") + _element(1, b"MCOS"))
+    others = (opaque, _matrix("s", 2, (1, 1)), _matrix("cube", 6, (1, 1, 1, 1, 2), _element(9, bytes(16))))
+    gt.write_bytes(_mat5(*others, _matrix("vp", 6, (3, 3), _element(9, np.eye(3).tobytes(order="F")))))
     assert read_dataset("yud", root)[0][0].gt.up == pytest.approx((0.0, -1.0, 0.0))
     # Values a structure allows but ground truth cannot have.
     savemat(gt, {"vp": np.ones((3, 3), bool)})
