@@ -8,7 +8,7 @@ from custom_ops.errors import CustomOpBuildError, CustomOpLibraryError, LineDete
 
 __all__ = ["SofiEdgeError", "CustomOpLibraryError", "CustomOpBuildError", "LineDetectorError", "ImageReadError",
            "NoSegmentsError", "ModelMetadataError", "ModelLoadError", "ProviderError", "NoVanishingPointsError",
-           "DatasetError", "EvaluationError", "UnknownArchError", "ModelOutputError",
+           "DatasetError", "EvaluationError", "UnknownArchError", "ModelOutputError", "OutputValueError",
            "InvalidOptionError", "MissingExtraError", "CollectionError"]
 
 
@@ -66,6 +66,11 @@ class UnknownArchError(SofiEdgeError):
 
 class ModelOutputError(SofiEdgeError):
     """A model's outputs lack a head, or declare semantics, that decoding needs (re-export the model)."""
+
+
+class OutputValueError(SofiEdgeError):
+    """A model's outputs for one input are no camera (NaN, inf, a zero vector): that input's error, the others
+    of the batch are still decoded."""
 
 
 class InvalidOptionError(SofiEdgeError, ValueError):

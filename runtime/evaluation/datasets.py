@@ -385,12 +385,19 @@ def read_dataset(dataset: str, root: str | Path, split: str | Path | None = None
     return items, path
 
 
+MAX_LINE_FILE_BYTES = 1 << 24       # 16 MiB: ~300 000 segments; np.loadtxt takes ~8× a file's size in memory
+
+
 def read_segments(path: Path) -> np.ndarray:
     """A line file (``x1,y1,x2,y2[,…]`` per row) → float64 ``[N, 4]`` px."""
     if not Path(path).is_file():
         raise DatasetError(f"line file {path} not found; drop --official-lines to detect segments with LSD.")
-    if Path(path).stat().st_size == 0:
+    size = Path(path).stat().st_size
+    if size == 0:
         return np.zeros((0, 4))
+    if size > MAX_LINE_FILE_BYTES:
+        raise DatasetError(f"{path} is {size} bytes, more than a line file's {MAX_LINE_FILE_BYTES} (the official ones "
+                           "hold a few hundred segments); drop --official-lines to use LSD.")
     try:
         return np.loadtxt(path, delimiter=",", usecols=range(4), ndmin=2, dtype=np.float64)
     except ValueError:

@@ -169,6 +169,8 @@ def evaluate(items: list[Item], predictor, *, official_lines: bool = False,
             run.rows.append(row)
         except (SofiEdgeError, cv2.error, OSError, ValueError) as exc:
             run.failures.append((item.name, str(exc)))
+        except MemoryError:                             # this image (or its line file) only: the others go on
+            run.failures.append((item.name, "out of memory while evaluating this image"))
         if progress is not None:
             progress(item.name)
     run.seconds = time.perf_counter() - start

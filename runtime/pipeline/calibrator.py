@@ -12,7 +12,8 @@ import numpy as np
 from runtime.archs import IMAGE
 from runtime.pipeline.calibration import Calibration, per_image
 from runtime.pipeline.decode import decode_outputs
-from runtime.errors import InputTooLargeError, InvalidOptionError, ModelRunError, NoSegmentsError, SofiEdgeError
+from runtime.errors import (InputTooLargeError, InvalidOptionError, ModelRunError, NoSegmentsError, OutputValueError,
+                            SofiEdgeError)
 from runtime.pipeline.image import MAX_PIXELS, PROTOCOLS, load_bgr, network_input
 from runtime.pipeline.lines import detect_segments, filter_segments, resolve_backend
 from runtime.pipeline.queries import SELECTIONS, LineQueries, build_queries, stack_queries
@@ -140,11 +141,18 @@ class Calibrator:
                 results.append(p)
                 continue
             _, segs, _, backend, (w, h) = p
-            results.append(decode_outputs(
-                self.spec.arch, outputs, w, h, protocol=self.protocol, segments=segs, index=k,
-                semantics=self.spec.output_semantics or None, model_file=str(self.model.path),
-                lines_backend=backend))
-            results[-1].engine = self.engine
+            try:
+                cal = decode_outputs(
+                    self.spec.arch, outputs, w, h, protocol=self.protocol, segments=segs, index=k,
+                    semantics=self.spec.output_semantics or None, model_file=str(self.model.path),
+                    lines_backend=backend)
+            except OutputValueError as exc:             # this input's outputs only: the others are decoded
+                if errors != "return":
+                    raise
+                results.append(exc)
+            else:
+                cal.engine = self.engine
+                results.append(cal)
             k += 1
         return results
 

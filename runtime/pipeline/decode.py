@@ -34,7 +34,7 @@ import numpy as np
 
 from runtime.archs import (FOVY, HL, OUTPUT_SEMANTICS, SCORE_CLASS_LINES, VERTICAL_HORIZONTAL_LINES, ZVP, aux_name,
                            line_logits_kind)
-from runtime.errors import InvalidOptionError, ModelOutputError, UnknownArchError
+from runtime.errors import InvalidOptionError, ModelOutputError, OutputValueError, UnknownArchError
 from runtime.geometry import focal_from_fov, fov_from_focal, intrinsics, pixel_points
 from runtime.pipeline.calibration import Calibration
 from runtime.pipeline.image import PROTOCOLS
@@ -65,6 +65,17 @@ def fov_reference_height(width: int, height: int, protocol: str = "crop") -> flo
     if protocol not in PROTOCOLS:
         raise InvalidOptionError(f"unknown image protocol {protocol!r}; choose one of {PROTOCOLS}.")
     return float(min(width, height) if protocol == "crop" else height)
+
+
+def _check_values(zvp: np.ndarray, fovy: float, hl: np.ndarray, suffix: str) -> None:
+    """Raise OutputValueError unless the heads hold a camera: finite numbers, a zenith VP and a horizon
+    normal that are not zero (a NaN would reach every field of the result, and JSON has no NaN)."""
+    finite = np.isfinite(zvp).all() and math.isfinite(fovy) and np.isfinite(hl).all()
+    if not finite or not np.any(zvp) or not np.any(hl[:2]):
+        raise OutputValueError(
+            f"the model's outputs for this input are no camera ({ZVP.name + suffix} {zvp.tolist()}, "
+            f"{FOVY.name + suffix} {fovy}, {HL.name + suffix} {hl.tolist()}); the input is skipped. If every "
+            "input gives this, the model file is broken.")
 
 
 def up_from_zvp(zvp: np.ndarray, f_n: float) -> np.ndarray:
@@ -145,6 +156,7 @@ def decode_outputs(arch: str, outputs: dict, width: int, height: int, *, protoco
     zvp = _pick(outputs, ZVP.name + suffix, index, (3,))
     fovy = float(_pick(outputs, FOVY.name + suffix, index, (1,))[0])
     hl = _pick(outputs, HL.name + suffix, index, (3,))
+    _check_values(zvp, fovy, hl, suffix)
 
     fovy = min(max(fovy, _FOVY_MIN), math.pi - _FOVY_MIN)
     focal = focal_from_fov(fovy, fov_reference_height(width, height, protocol))

@@ -92,6 +92,8 @@ def load_bgr(image: np.ndarray | str | Path, max_pixels: int | None = MAX_PIXELS
         # Reading the bytes and decoding them, unlike imread, also handles non-ASCII paths.
         return decode_image(np.fromfile(str(path), dtype=np.uint8), str(path), max_pixels)
     arr = np.asarray(image)
+    if arr.size == 0:
+        raise ImageReadError(f"image array has shape {arr.shape}: it holds no pixels.")
     if arr.dtype != np.uint8:
         raise ImageReadError(f"image array has dtype {arr.dtype}; pass uint8 BGR (as cv2.imread returns).")
     if arr.ndim == 2:

@@ -245,6 +245,22 @@ def fixed_camera_set(tmp_path_factory):
     return root
 
 
+def test_a_line_file_larger_than_any_official_one_is_that_images_failure(tmp_path):
+    from runtime.classical.calibrator import ClassicalCalibrator
+    from runtime.evaluation.datasets import MAX_LINE_FILE_BYTES
+
+    root = tmp_path / "set"
+    synth.write_dataset(root, 2, seed=2, width=SIZE, height=SIZE)
+    items, _ = read_dataset("synthetic", root)
+    with open(items[0].lines, "ab") as fh:               # np.loadtxt would take ~8x its size in memory
+        fh.truncate(MAX_LINE_FILE_BYTES + 1)
+    run = evaluate(items, ClassicalCalibrator(), official_lines=True)
+    assert [r["filename"] for r in run.rows] == [str(Path(items[1].name).with_suffix(""))]
+    assert run.failures == [(items[0].name, f"{items[0].lines} is {MAX_LINE_FILE_BYTES + 1} bytes, more than a line "
+                             f"file's {MAX_LINE_FILE_BYTES} (the official ones hold a few hundred segments); drop "
+                             "--official-lines to use LSD.")]
+
+
 def test_cli_aux4_layer_with_official_lines_scores_zero(fixed_camera_set, tmp_path, capsys):
     model = toy_aux_model(tmp_path / "toy.onnx")
     out = tmp_path / "aux4"

@@ -63,17 +63,45 @@ def test_a_bad_input_does_not_lose_the_rest_of_the_batch(calibrator, tmp_path):
     broken = tmp_path / "broken.jpg"
     broken.write_text("not an image")
     flat = np.full((200, 300, 3), 80, np.uint8)
-    images = [photo("rocket"), broken, flat, photo("camera")]
+    empty = [np.zeros((0, 0, 3), np.uint8), np.zeros((5, 0, 4), np.uint8)]
+    images = [photo("rocket"), broken, flat, photo("camera"), *empty]
     with pytest.raises(SofiEdgeError):
         calibrator.calibrate_batch(images)
     out = calibrator.calibrate_batch(images, errors="return")
     assert isinstance(out[1], ImageReadError) and "broken.jpg" in str(out[1])
     assert isinstance(out[2], NoSegmentsError)
+    assert [str(o) for o in out[4:]] == ["image array has shape (0, 0, 3): it holds no pixels.",
+                                         "image array has shape (5, 0, 4): it holds no pixels."]
     for i in (0, 3):
         alone = calibrator.calibrate(images[i])
         assert isinstance(out[i], Calibration) and out[i].pitch == pytest.approx(alone.pitch, abs=1e-5)
         np.testing.assert_array_equal(out[i].line_class, alone.line_class)
     assert all(isinstance(o, SofiEdgeError) for o in calibrator.calibrate_batch([broken, flat], errors="return"))
+
+
+def test_outputs_that_are_no_camera_are_that_inputs_error(tmp_path, capsys):
+    from runtime.cli.main import main
+    from runtime.errors import OutputValueError
+
+    # Decoded one by one: the batch item whose heads hold a NaN (or a zero zenith) fails alone.
+    good = {k: np.asarray(v, np.float64) for k, v in CAMERA.items()}
+    batch = {k: np.stack([v, v, v]) for k, v in good.items()}
+    batch["pred_zvp"][0, 1] = np.nan
+    batch["pred_zvp"][2] = 0.0
+    for i in (0, 2):
+        with pytest.raises(OutputValueError, match="the model's outputs for this input are no camera"):
+            decode_outputs("sofi", batch, 640, 480, index=i)
+    assert decode_outputs("sofi", batch, 640, 480, index=1).pitch == decode_outputs("sofi", good, 640, 480).pitch
+    # A model that gives NaN: every input is its own error, and the CLI prints no NaN and exits 1.
+    broken = toy_model(tmp_path / "nan.onnx", "ctrlc", camera={**CAMERA, "pred_fovy": [np.nan]})
+    out = Calibrator(broken).calibrate_batch([photo("rocket"), photo("camera")], errors="return")
+    assert all(isinstance(o, OutputValueError) for o in out)
+    with pytest.raises(OutputValueError):
+        Calibrator(broken).calibrate(photo("rocket"))
+    cv2.imwrite(str(tmp_path / "rocket.jpg"), photo("rocket"))
+    assert main(["calibrate", str(tmp_path / "rocket.jpg"), "--model", str(broken), "--json"]) == 1
+    captured = capsys.readouterr()
+    assert "NaN" not in captured.out and "pred_fovy nan" in captured.err and "rocket.jpg" in captured.err
 
 
 def test_fixed_batch_model_runs_in_chunks(tmp_path):
