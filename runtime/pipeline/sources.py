@@ -5,6 +5,7 @@ expand folders the same way.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
@@ -34,9 +35,15 @@ class Source:
         if not self.video:
             return 1
         cap = cv2.VideoCapture(str(self.path))
-        frames = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) if cap.isOpened() else 0
+        frames = _count(cap, cv2.CAP_PROP_FRAME_COUNT) if cap.isOpened() else 0
         cap.release()
         return max(1, -(-frames // every))
+
+
+def _count(cap: cv2.VideoCapture, prop: int) -> int:
+    """A container's count or size property as an int ≥ 0 (a NaN, inf or negative value there: 0, unknown)."""
+    value = cap.get(prop)
+    return int(value) if math.isfinite(value) and value > 0 else 0
 
 
 def expand_inputs(paths: list[str]) -> tuple[list[Source], list[tuple[str, str]]]:
@@ -79,9 +86,9 @@ def frames(source: Source, every: int,
     if not cap.isOpened():
         raise ImageReadError(f"{source.path}: OpenCV cannot open this video; check the file or convert it to MP4.")
     try:
-        width, height = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+        width, height = _count(cap, cv2.CAP_PROP_FRAME_WIDTH), _count(cap, cv2.CAP_PROP_FRAME_HEIGHT)
         check_pixels(width, height, max_pixels, f"{source.path}: each video frame")
-        declared = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+        declared = _count(cap, cv2.CAP_PROP_FRAME_COUNT)
         index = 0
         while cap.grab():
             if index % every == 0:
