@@ -44,11 +44,6 @@ _COMPLEX = 0x0800
 def load(path: Path, names: tuple[str, ...]) -> dict[str, object]:
     """The variables ``names`` of the MATLAB file ``path`` that it holds (scipy's values, checked for their
     structure; ``numbers``/``strings`` check their values)."""
-    try:
-        from scipy.io import loadmat
-    except ImportError:
-        raise DatasetError("reading the York Urban DB's .mat files needs scipy: pip install 'sofi-edge[eval]' "
-                           "(scipy==1.17.1).") from None
     if not path.is_file():
         raise DatasetError(f"{path} not found; --root must be the YorkUrbanDB folder as distributed.")
     with open(path, "rb") as fh:
@@ -60,8 +55,11 @@ def load(path: Path, names: tuple[str, ...]) -> dict[str, object]:
 
 def from_bytes(data: bytes, path: Path, names: tuple[str, ...]) -> dict[str, object]:
     """``load`` of a file's bytes ``data`` (``path`` names it in errors)."""
-    from scipy.io import loadmat
-
+    try:
+        from scipy.io import loadmat
+    except ImportError:
+        raise DatasetError("reading the York Urban DB's .mat files needs scipy: pip install 'sofi-edge[eval]' "
+                           "(scipy==1.17.1).") from None
     _check_file(data, path, frozenset(names))
     try:
         mat = loadmat(io.BytesIO(data), variable_names=list(names))
@@ -80,9 +78,9 @@ def _check_file(data: bytes, path: Path, wanted: frozenset[str]) -> None:
         raise DatasetError(f"{path} is not a readable MATLAB file (no MAT v5 header; v4 and v7.3 files are "
                            "not read).")
     end = "<" if data[126:128] == b"IM" else ">"
-    if struct.unpack(end + "H", data[124:126])[0] != 0x0100:
-        raise DatasetError(f"{path} is not a readable MATLAB file (MAT version "
-                           f"0x{struct.unpack(end + 'H', data[124:126])[0]:04x}, not 0x0100).")
+    version = struct.unpack(end + "H", data[124:126])[0]
+    if version != 0x0100:
+        raise DatasetError(f"{path} is not a readable MATLAB file (MAT version 0x{version:04x}, not 0x0100).")
     walk = _Walk(end)
     try:
         at = _HEADER
