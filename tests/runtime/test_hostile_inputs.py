@@ -538,10 +538,12 @@ def test_graph_output_of_the_wrong_shape_is_a_model_error(head, keep, axis, shap
 
 # --------------------------------------------------------------------------- external data
 
+@pytest.mark.parametrize("engine", ["onnxruntime", "openvino"])
 @pytest.mark.parametrize("where", ["absolute", "parent", "symlink", "inside"])
-def test_external_data_outside_the_model_folder_is_refused(where, tmp_path):
-    # An initializer stored "externally" can name any file; onnxruntime (1.32) refuses paths that
-    # leave the model's folder, symlinks included, so a model cannot read /etc/... into a tensor.
+def test_external_data_outside_the_model_folder_is_refused(where, engine, tmp_path):
+    # An initializer stored "externally" can name any file; onnxruntime (1.32) and OpenVINO (2026.5)
+    # both refuse paths that leave the model's folder, symlinks included, so a model cannot read
+    # /etc/... into a tensor. OpenVINO's cause follows its source locations, which the message leaves out.
     folder = tmp_path / "model"
     folder.mkdir()
     secret = tmp_path / "secret.txt"
@@ -559,10 +561,16 @@ def test_external_data_outside_the_model_folder_is_refused(where, tmp_path):
     model.graph.output.append(helper.make_tensor_value_info("blob_out", onnx.TensorProto.UINT8, [8]))
     onnx.save(model, str(folder / "m.onnx"))
     if where == "inside":
-        assert open_model(folder / "m.onnx").spec.arch == "ctrlc"
+        raw = Calibrator(folder / "m.onnx", threads=1, engine=engine).calibrate(photo("rocket")).raw
+        blob = raw["blob_out"] if "blob_out" in raw else raw["blob"]    # OpenVINO may keep the Identity's input name
+        assert blob == ord("w")          # raw holds this input's row of each output: the file's first byte
         return
-    with pytest.raises(ModelLoadError, match="External data path"):
-        open_model(folder / "m.onnx")
+    why = "External data path" if engine == "onnxruntime" else "which is outside the base directory"
+    with pytest.raises(ModelLoadError, match=why) as err:
+        Calibrator(folder / "m.onnx", threads=1, engine=engine)
+    assert "\n" not in str(err.value) and "core.cpp" not in str(err.value)
+    res = cli(["calibrate", photo("rocket"), "--model", folder / "m.onnx", "--engine", engine])
+    assert res.returncode == 2 and len(stderr_lines(res)) == 1 and re.search(why, res.stderr)
 
 
 # --------------------------------------------------------------------------- memory

@@ -8,6 +8,7 @@ MSDeformAttn kernel as the onnxruntime op.
 from __future__ import annotations
 
 import functools
+import re
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,6 +26,20 @@ DEVICE = "CPU"
 PRECISIONS: tuple[str, ...] = ("f32", "bf16")
 EXTENSION_LIB = "msda_openvino"
 EXTENSION_BUILD = "python -m custom_ops.build msda_openvino"
+
+
+# OpenVINO prefixes its messages with where in its sources they were raised ("Exception from
+# src/inference/src/cpp/core.cpp:84:", "Check 'false' failed at src/frontends/...:47:"): the cause follows.
+_SOURCE_LINE = re.compile(r"^(?:Exception from \S+:\d+:?|Check '.*' failed at \S+:\d+:?)$")
+MAX_REASON = 400
+
+
+def reason(exc: BaseException) -> str:
+    """OpenVINO's message for ``exc`` on one line, without its source locations."""
+    lines = [" ".join(line.split()) for line in str(exc).splitlines()]
+    kept = [line for line in lines if line and not _SOURCE_LINE.match(line)]
+    text = "; ".join(kept) or type(exc).__name__
+    return text if len(text) <= MAX_REASON else text[:MAX_REASON - 1] + "…"
 
 
 def openvino_module():
@@ -56,7 +71,7 @@ def _core(extension: str | None):
         try:
             core.add_extension(extension)
         except Exception as exc:        # OpenVINO raises RuntimeError subclasses of its own
-            raise CustomOpLibraryError(f"OpenVINO cannot load the MSDeformAttn extension {extension}: {exc}. "
+            raise CustomOpLibraryError(f"OpenVINO cannot load the MSDeformAttn extension {extension}: {reason(exc)}. "
                                        f"Rebuild it with `{EXTENSION_BUILD}`.") from exc
     return core
 
@@ -104,7 +119,7 @@ def _with_batch(model, batch: int, path: Path):
             shapes[port] = shape
         static.reshape(shapes)
     except Exception as exc:           # a graph whose shapes do not follow the batch axis
-        raise ModelLoadError(f"OpenVINO cannot fix the batch of {path} to {batch}: {exc}") from exc
+        raise ModelLoadError(f"OpenVINO cannot fix the batch of {path} to {batch}: {reason(exc)}") from exc
     return static
 
 
@@ -112,7 +127,7 @@ def _compile(core, model, config: dict, path: Path):
     try:
         return core.compile_model(model, DEVICE, config)
     except Exception as exc:
-        raise ModelLoadError(f"OpenVINO cannot compile {path} for the {DEVICE}: {exc}") from exc
+        raise ModelLoadError(f"OpenVINO cannot compile {path} for the {DEVICE}: {reason(exc)}") from exc
 
 
 def _port_name(port, declared: tuple[str, ...]) -> str:
@@ -163,7 +178,7 @@ class OpenVINOEngine:
         try:
             request = compiled.create_infer_request()
         except Exception as exc:       # e.g. the buffers of a large batch do not fit in memory
-            raise EngineError(f"OpenVINO cannot prepare {self.path} for batch {batch}: {exc}") from exc
+            raise EngineError(f"OpenVINO cannot prepare {self.path} for batch {batch}: {reason(exc)}") from exc
         variant = _Variant(compiled, request, [_port_name(p, self.spec.outputs) for p in compiled.outputs])
         self._by_batch[batch] = variant
         return variant
@@ -230,7 +245,7 @@ class OpenVINOEngine:
                     f"{path} uses the custom node {C.MSDA_DOMAIN}:{C.MSDA_OP}, and its OpenVINO extension {found}. "
                     f"Build it with `{EXTENSION_BUILD}` (needs openvino installed: {EXTRA}), use --engine "
                     "onnxruntime, or re-export the model with `--msda grid_sample` (plain ONNX ops).") from exc
-            raise ModelLoadError(f"OpenVINO cannot read {path}: {text.strip().splitlines()[0] if text else exc}. "
+            raise ModelLoadError(f"OpenVINO cannot read {path}: {reason(exc)}. "
                                  "Check that it is an ONNX model written by `sofi-edge export`.") from exc
         spec = _spec_of(model, path)
         names = {p.get_any_name() for p in model.inputs}
@@ -281,7 +296,7 @@ class OpenVINOEngine:
             request.start_async()
             request.wait()
         except Exception as exc:       # e.g. the MSDeformAttn kernel refusing inconsistent shapes
-            raise EngineError(f"OpenVINO inference on {self.path} failed: {exc}") from exc
+            raise EngineError(f"OpenVINO inference on {self.path} failed: {reason(exc)}") from exc
         # The request reuses its output buffers on the next call: hand out copies.
         return {name: np.array(request.get_tensor(port).data, copy=True)
                 for name, port in zip(variant.outputs, variant.compiled.outputs)}
