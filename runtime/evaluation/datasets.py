@@ -33,6 +33,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import os
 import zipfile
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -119,10 +120,22 @@ class Item:
                                                         # image is then a failure of the run, not evaluated
 
 
+MAX_SPLIT_BYTES = 1 << 24           # 16 MiB: the largest official split (GSV, HLW) is under 1 MB; csv takes ~10× in memory
+
+
 def _rows(path: Path) -> list[list[str]]:
-    with _reading_csv(path):
-        with open(path, newline="", encoding="utf-8-sig") as fh:
-            return [row for row in csv.reader(fh) if row and any(cell.strip() for cell in row)]
+    with _reading_csv(path), _open_text(path) as fh:
+        return [row for row in csv.reader(fh) if row and any(cell.strip() for cell in row)]
+
+
+def _open_text(path: Path, newline: str | None = "") -> io.TextIOWrapper:
+    """``path`` opened as UTF-8 text (a byte-order mark allowed), at most ``MAX_SPLIT_BYTES``; ``newline``
+    as ``open``'s ("" for csv, None for plain lines)."""
+    size = path.stat().st_size
+    if size > MAX_SPLIT_BYTES:
+        raise DatasetError(f"{path} is {size} bytes, more than a split file's {MAX_SPLIT_BYTES}; is it the "
+                           "dataset's own file?")
+    return open(path, newline=newline, encoding="utf-8-sig")
 
 
 @contextmanager
@@ -135,6 +148,16 @@ def _reading_csv(path: Path) -> Iterator[None]:
                            "own file?") from None
     except csv.Error as exc:
         raise DatasetError(f"{path} is not a readable CSV ({exc}); is it the split file?") from None
+
+
+def _outside(root: Path, rel: str, where: str) -> str:
+    """Why the file ``rel`` named at ``where`` is not taken ("" when it lies under ``root``): a split
+    file's paths are relative to the dataset's folder, so an absolute one or one that climbs out of it
+    (``../``) is that image's failure. Checked on the path's text: a root may hold symlinked folders."""
+    norm = os.path.normpath(rel)
+    if os.path.isabs(rel) or norm == ".." or norm.startswith(".." + os.sep) or "\0" in rel:
+        return f"{where}: {rel!r} is not a file under --root {root}; the split's paths are relative to it."
+    return ""
 
 
 def find_split(dataset: str, root: Path, split: str | Path | None) -> Path:
@@ -176,7 +199,8 @@ def read_gsv(root: Path, split: Path) -> list[Item]:
         if not (0 < v[0] < 180 and v[3] > 0):
             raise DatasetError(f"{split}:{n}: FoV {v[0]:g}° and focal {v[3]:g} px must be positive (FoV below 180°).")
         gt = GroundTruth(pitch=v[1], roll=v[2], focal_px=v[3], hvps=np.array(v[4:8]).reshape(2, 2))
-        items.append(Item(row[0], root / row[0], root / row[1], gt))
+        problem = _outside(root, row[0], f"{split}:{n}") or _outside(root, row[1], f"{split}:{n}")
+        items.append(Item(row[0], root / row[0], root / row[1], GroundTruth() if problem else gt, problem=problem))
     return items
 
 
@@ -185,8 +209,9 @@ def read_hlw(root: Path, split: Path) -> list[Item]:
     items = []
     for n, row in enumerate(_rows(split), 1):
         hl = tuple(_float(row, i, split, n) for i in range(1, 5))
+        problem = _outside(root, row[0], f"{split}:{n}")
         items.append(Item(row[0], root / row[0], root / row[0].replace(".jpg", "_line.csv"),
-                          GroundTruth(horizon_hlw=hl)))
+                          GroundTruth() if problem else GroundTruth(horizon_hlw=hl), problem=problem))
     return items
 
 
@@ -200,13 +225,15 @@ def read_holicity(root: Path, split: Path) -> list[Item]:
     if filelist.is_file() and wanted:
         # The official loader walks filelist.txt and keeps ids whose prefix (length of the first id) is listed.
         keep, width = set(wanted), len(wanted[0])
-        with _reading_csv(filelist):
-            ids = [i for i in filelist.read_text(encoding="utf-8-sig").split("\n") if i and i[:width] in keep]
+        with _reading_csv(filelist), _open_text(filelist, newline=None) as fh:
+            ids = [i for i in fh.read().split("\n") if i and i[:width] in keep]
     items = []
-    for ident in ids:
+    for n, ident in enumerate(ids, 1):
         geo = root / "geo" / f"{ident}_camr.npz"
         image, lines = root / "image" / f"{ident}_imag.jpg", root / "line" / f"{ident}_line.csv"
         try:
+            if problem := _outside(root / "image", ident, str(filelist) if ids is not wanted else f"{split}:{n}"):
+                raise DatasetError(problem)
             if not geo.is_file():
                 raise DatasetError(f"{geo} not found; --root must be the Holicity folder holding image/, geo/, "
                                    "line/.")
@@ -252,7 +279,7 @@ def _holicity_camera(geo: Path) -> tuple[float, float]:
 
 def read_ecd(root: Path, split: Path) -> list[Item]:
     """Eurasian Cities ``gt.csv`` (header): ``file``, ``hor_a, hor_b, hor_c`` (px, y down), ``lezama_split``."""
-    with _reading_csv(split), open(split, newline="", encoding="utf-8-sig") as fh:
+    with _reading_csv(split), _open_text(split) as fh:
         reader = csv.DictReader(fh)
         missing = {"file", "hor_a", "hor_b", "hor_c"} - set(reader.fieldnames or ())
         if missing:
@@ -269,8 +296,10 @@ def read_ecd(root: Path, split: Path) -> list[Item]:
                 raise DatasetError(f"{split}:{n}: the horizon {line} is not a line.")
             if not (row.get("file") or "").strip():
                 raise DatasetError(f"{split}:{n}: no image in the file column ({vals!r}).")
-            items.append(Item(row["file"], root / row["file"], None, GroundTruth(horizon_px=line),
-                              subset=(row.get("lezama_split") or "").strip()))
+            problem = _outside(root, row["file"], f"{split}:{n}")
+            items.append(Item(row["file"], root / row["file"], None,
+                              GroundTruth() if problem else GroundTruth(horizon_px=line),
+                              subset=(row.get("lezama_split") or "").strip(), problem=problem))
     return items
 
 

@@ -159,6 +159,11 @@ def test_ground_truth_predictor_scores_zero_on_holicity_layout(tmp_path):
     (root / "holicity-test-split.csv").write_text("\n".join(ids) + "\n")
     items, _ = read_dataset("holicity", root)
     assert [i.name for i in items] == ids and items[0].gt.roll == 0.0
+    # split/filelist.txt, when there, gives the order (CRLF or LF), and keeps only the ids the split lists.
+    (root / "split").mkdir()
+    (root / "split" / "filelist.txt").write_bytes("\r\n".join([ids[1], "2018-01/other_LD_000_07", ids[0]]).encode())
+    assert [i.name for i in read_dataset("holicity", root)[0]] == [ids[1], ids[0]]
+    (root / "split" / "filelist.txt").unlink()
     run = evaluate(items, Oracle(_gsv_cameras(src)), official_lines=False)
     summary = summarize(run, dataset="holicity")
     _assert_zero(summary, ("angle-err", "pitch-err", "roll-err", "fovy-err", "hl-err"))

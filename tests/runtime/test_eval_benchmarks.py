@@ -20,6 +20,7 @@ from scipy.io import savemat
 from runtime import decode_outputs
 from runtime.cli import main as cli
 from runtime.errors import DatasetError
+from runtime.evaluation import datasets
 from runtime.evaluation import metrics as M
 from runtime.evaluation import synth
 from runtime.evaluation.datasets import lezama_yud_horizon, read_dataset
@@ -133,6 +134,46 @@ def test_ecd_reader_rejects_other_files(tmp_path):
     (tmp_path / "gt.csv").write_text("hor_a,hor_b,hor_c,file\n0,1,-100\n")      # the row's file is missing
     with pytest.raises(DatasetError, match=r"gt.csv:2: no image in the file column"):
         read_dataset("ecd", tmp_path)
+    # A split file beyond 16 MiB is refused before csv reads it (50 MB of commas took 478 MB).
+    with open(tmp_path / "gt.csv", "wb") as fh:
+        fh.write(b"file,hor_a,hor_b,hor_c\n")
+        fh.truncate(datasets.MAX_SPLIT_BYTES + 1)
+    with pytest.raises(DatasetError, match=rf"gt.csv is {datasets.MAX_SPLIT_BYTES + 1} bytes, more than a split file's"):
+        read_dataset("ecd", tmp_path)
+
+
+def test_split_files_name_images_under_the_root_only(tmp_path):
+    # A split's paths are relative to --root: an absolute one or one that climbs out is that image's
+    # failure (the others are scored), named by the split's line; "a/../b" stays inside and is taken.
+    root = tmp_path / "ecd"
+    _write_ecd(root, [_line_through(0, 120, 320, 120)] * 3)
+    outside = tmp_path / "elsewhere.jpg"
+    outside.write_bytes((root / "images" / "001.jpg").read_bytes())
+    rows = (root / "gt.csv").read_text().splitlines()
+    for rel, cause in ((str(outside), "is not a file under --root"), ("../elsewhere.jpg", "is not a file under --root"),
+                       ("images/../../elsewhere.jpg", "is not a file under --root"),
+                       ("images/x\0.jpg", "is not a file under --root"), ("images/../images/001.jpg", "")):
+        fields = rows[2].split(",")
+        (root / "gt.csv").write_text("\n".join([rows[0], rows[1], ",".join([rel, *fields[1:]]), rows[3]]) + "\n")
+        items, _ = read_dataset("ecd", root)
+        assert [bool(i.problem) for i in items] == [False, bool(cause), False]
+        if cause:
+            assert items[1].problem.startswith(f"{root / 'gt.csv'}:3: {rel!r} {cause} {root}")
+    (root / "gt.csv").write_text("\n".join([rows[0], rows[1], ",".join(["../elsewhere.jpg", *rows[2].split(",")[1:]]),
+                                           rows[3]]) + "\n")
+    out = tmp_path / "out"
+    assert cli.main(["eval", "--dataset", "ecd", "--root", str(root), "--model", "classical", "--out", str(out)]) == 1
+    assert [r["filename"] for r in csv.DictReader(open(out / "per_image.csv"))] == ["images/001", "images/003"]   # per_image.csv names them without the extension
+    # GSV and HLW rows, and Holicity ids, are held to the root alike.
+    (tmp_path / "gsv.csv").write_text("/etc/passwd,a.csv,60,1,0,500,1,2,3,4\nimg.jpg,../../a.csv,60,1,0,500,1,2,3,4\n")
+    with pytest.raises(DatasetError, match=r"none of the 2 annotations .*/gsv.csv:1: '/etc/passwd' is not a file under"):
+        read_dataset("gsv", root, tmp_path / "gsv.csv")
+    (tmp_path / "hlw.csv").write_text("../x.jpg,1,2,3,4\nimages/001.jpg,1,2,3,4\n")
+    items, _ = read_dataset("hlw", root, tmp_path / "hlw.csv")
+    assert "hlw.csv:1: '../x.jpg' is not a file under" in items[0].problem and not items[1].problem
+    (tmp_path / "ids.csv").write_text("../../../etc/x\n")
+    with pytest.raises(DatasetError, match=r"ids.csv:1: '../../../etc/x' is not a file under --root"):
+        read_dataset("holicity", root, tmp_path / "ids.csv")
 
 
 # --------------------------------------------------------------------------- York Urban DB
