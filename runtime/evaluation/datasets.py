@@ -246,6 +246,7 @@ def read_holicity(root: Path, split: Path) -> list[Item]:
 
 
 HOLICITY_MEMBER_BYTES = 1 << 16      # a camera file's .npy members hold one number each
+HOLICITY_FILE_BYTES = 1 << 20        # ... and the file a few of them (~1 KB)
 
 
 def _holicity_camera(geo: Path) -> tuple[float, float]:
@@ -254,6 +255,10 @@ def _holicity_camera(geo: Path) -> tuple[float, float]:
     sizes, which its reader holds them to), no pickles; a pitch within ±90° and a FoV in (0°, 180°)."""
     values = []
     try:
+        size = geo.stat().st_size
+        if size > HOLICITY_FILE_BYTES:          # zipfile reads every member's entry: 200 000 took 139 MB
+            raise DatasetError(f"{geo} is {size} bytes; a Holicity camera file holds a few numbers (at most "
+                               f"{HOLICITY_FILE_BYTES}).")
         with zipfile.ZipFile(geo) as archive:
             for key in ("pitch", "fov"):
                 info = archive.getinfo(f"{key}.npy")        # KeyError: not there

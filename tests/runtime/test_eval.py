@@ -186,7 +186,9 @@ def test_ground_truth_predictor_scores_zero_on_holicity_layout(tmp_path):
                          (lambda: np.savez(geo, fov=60.0), "is not a Holicity camera file .*pitch"),
                          (lambda: np.savez_compressed(geo, pitch=np.zeros(10**6), fov=60.0),
                           "pitch.npy is 8000128 bytes inflated"),
-                         (crafted_npz, r"pitch is float64 of shape \(35184372088832,\), not one number")):
+                         (crafted_npz, r"pitch is float64 of shape \(35184372088832,\), not one number"),
+                         (lambda: np.savez(geo, pitch=5.0, fov=60.0, pad=np.zeros(1 << 17)),
+                          r"_camr.npz is \d+ bytes; a Holicity camera file holds a few numbers")):
         write()
         bad, good = read_dataset("holicity", root)[0]
         assert re.search(cause, bad.problem) and bad.problem.startswith(str(geo)) and not good.problem
@@ -194,7 +196,7 @@ def test_ground_truth_predictor_scores_zero_on_holicity_layout(tmp_path):
     run = evaluate([bad, good], Oracle(_gsv_cameras(src)), official_lines=False)
     assert [f[0] for f in run.failures] == [ids[0]] and [r["filename"] for r in run.rows] == [ids[1]]
     (root / "geo" / f"{ids[1]}_camr.npz").unlink()
-    with pytest.raises(DatasetError, match=r"none of the 2 annotations could be read; the first: .*pitch is float64"):
+    with pytest.raises(DatasetError, match=r"none of the 2 annotations could be read; the first: .*_camr.npz is \d+ bytes"):
         read_dataset("holicity", root)
 
 
