@@ -90,7 +90,8 @@ def run(args: argparse.Namespace) -> int:
             ray.shutdown()
     print(f"{PROG}: {summary.line()}", file=sys.stderr)
     if summary.pending:
-        shown = ", ".join(summary.pending[:5]) + (" …" if len(summary.pending) > 5 else "")
+        from runtime.pipeline.sources import printable
+        shown = ", ".join(printable(k) for k in summary.pending[:5]) + (" …" if len(summary.pending) > 5 else "")
         print(f"{PROG}: {len(summary.pending)} input(s) have no row because workers kept failing on them "
               f"({shown}); rerun the same command to retry them", file=sys.stderr)
     if summary.failed_total:

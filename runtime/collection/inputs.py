@@ -12,9 +12,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Iterable
 
-from runtime.pipeline.sources import expand_inputs
+from runtime.pipeline.sources import expand_inputs, printable
 from runtime.collection.rows import error_row
 
+NOT_UTF8 = ("its name is not valid UTF-8, which the results' input column (Parquet strings, JSON) cannot hold; "
+            "rename the file, or calibrate it without --ray")
 VIDEO_UNSUPPORTED = ("videos are not calibrated with --ray (frames would be decoded one after another on one "
                      "worker); run `sofi-edge calibrate VIDEO` without --ray, or extract frames first (e.g. "
                      "`ffmpeg -i clip.mp4 -vf fps=2 frames/%06d.png`) and pass the folder")
@@ -37,18 +39,31 @@ def list_work(paths: Iterable[str]) -> tuple[list[WorkItem], list[dict[str, Any]
     seen: set[str] = set()
     index = 0
     for raw, why in bad:
-        if raw not in seen:
-            seen.add(raw)
-            failed.append(error_row(raw, index, f"{raw}: {why}", "ImageReadError"))
+        key = raw if _utf8(raw) else printable(raw)
+        if key not in seen:
+            seen.add(key)
+            failed.append(error_row(key, index, f"{key}: {why}", "ImageReadError"))
             index += 1
     for source in sources:
-        key = str(source.path)
+        name = str(source.path)
+        key = name if _utf8(name) else printable(name)   # the key shows the name's bytes: not a path then
         if key in seen:
             continue
         seen.add(key)
-        if source.video:
+        if key != name:
+            failed.append(error_row(key, index, f"{key}: {NOT_UTF8}", "ImageReadError"))
+        elif source.video:
             failed.append(error_row(key, index, f"{key}: {VIDEO_UNSUPPORTED}", "ImageReadError"))
         else:
             items.append(WorkItem(index, key, key))
         index += 1
     return items, failed
+
+
+def _utf8(name: str) -> bool:
+    """Whether ``name`` is UTF-8 text (a file name that is not is held by Python as surrogates)."""
+    try:
+        name.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True

@@ -47,7 +47,7 @@ from runtime.collection.progress import Progress, Summary
 from runtime.collection.results import PartWriter, ResultsFolder
 from runtime.collection.rows import KEY, rows_to_table
 from runtime.collection.worker import CalibratorWorker, make_calibrator
-from runtime.errors import CollectionError, MissingExtraError
+from runtime.errors import CollectionError, MissingExtraError, ModelRunError
 
 RAY_EXTRA = "pip install 'sofi-edge[ray]'"
 DEFAULT_BATCH = 8
@@ -178,9 +178,13 @@ class _Model:
 
 def _cluster_check(ray, actors: int | None, threads: int, gpus: float) -> int:
     cpus = int(ray.cluster_resources().get("CPU", 0))
+    if threads < 1:
+        raise CollectionError(f"threads per actor ({threads}) must be >= 1.")
+    if not (isinstance(gpus, (int, float)) and math.isfinite(gpus) and gpus >= 0):
+        raise CollectionError(f"GPUs per actor ({gpus}) must be a number >= 0.")
     if actors is None:
         actors = max(1, cpus // threads)
-    if actors < 1 or threads < 1:
+    if actors < 1:
         raise CollectionError(f"actors ({actors}) and threads per actor ({threads}) must be >= 1.")
     if actors * threads > cpus:
         raise CollectionError(f"{actors} actor(s) × {threads} thread(s) need {actors * threads} CPUs but the Ray "
@@ -355,7 +359,14 @@ class _Run:
         batches = ds.iter_batches(batch_size=None, batch_format="pyarrow")
         try:
             for batch in batches:
-                self.writer.add(batch.to_pylist())
+                rows = batch.to_pylist()
+                broken = next((r for r in rows if r["error_type"] == ModelRunError.__name__), None)
+                if broken is not None:
+                    # The model, not an input, is broken (the single-process CLI stops on it with exit 2): the
+                    # rows it spoiled are not written, so a rerun with a mended model computes them.
+                    self.writer.add([r for r in rows if r["error_type"] != ModelRunError.__name__])
+                    raise ModelRunError(broken["error"])
+                self.writer.add(rows)
                 self._count()
                 self.bar.update(self.summary.skipped + self.writer.rows, self.summary.failed_total)
                 if self.on_batch is not None:

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import os
+import stat
 import time
 import uuid
 from pathlib import Path
@@ -29,6 +30,7 @@ FORMATS = {".parquet": "parquet", ".jsonl": "jsonl"}
 META_NAME = "_sofi_edge_run.json"
 LOCK_NAME = ".sofi_edge.lock"
 TMP_PREFIX = ".tmp-"
+MAX_META_BYTES = 1 << 16          # what produced the rows: a few hundred bytes
 
 
 def output_format(out: str | Path) -> str:
@@ -67,11 +69,8 @@ class ResultsFolder:
         self.path.mkdir(parents=True, exist_ok=True)
         self._take_lock()
         meta = self.path / META_NAME
-        if meta.exists():
-            try:
-                held = json.loads(meta.read_text())
-            except (OSError, ValueError) as exc:
-                raise CollectionError(f"{meta} is unreadable ({exc}); delete the folder to start over.") from exc
+        if meta.exists() or meta.is_symlink():
+            held = self._read_meta(meta)
             if held != identity:
                 diff = sorted(k for k in set(held) | set(identity) if held.get(k) != identity.get(k))
                 raise CollectionError(
@@ -83,14 +82,46 @@ class ResultsFolder:
         else:
             self._atomic_write(meta, json.dumps(identity, indent=1, sort_keys=True).encode())
         for stale in self.path.glob(TMP_PREFIX + "*"):
-            stale.unlink(missing_ok=True)         # a part whose writer died before the rename
+            if stale.is_file() or stale.is_symlink():
+                stale.unlink(missing_ok=True)     # a part whose writer died before the rename
+
+    @staticmethod
+    def _open_regular(path: Path, flags: int) -> int:
+        """A descriptor of ``path`` if it is a regular file, not followed through a link. Opened without
+        blocking and checked after opening: a FIFO in its place would hang the run, a link to /dev/zero
+        fill the memory."""
+        try:
+            fd = os.open(path, flags | os.O_NONBLOCK | getattr(os, "O_NOFOLLOW", 0), 0o644)
+        except OSError as exc:
+            raise CollectionError(f"{path} cannot be opened ({exc.strerror or exc}); it is not the file sofi-edge "
+                                  "writes there: remove it.") from None
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            os.close(fd)
+            raise CollectionError(f"{path} is not a regular file; it is not the file sofi-edge writes there: "
+                                  "remove it.")
+        return fd
+
+    def _read_meta(self, meta: Path) -> dict[str, Any]:
+        """The folder's record of what produced its rows: at most MAX_META_BYTES holding a JSON object."""
+        with os.fdopen(self._open_regular(meta, os.O_RDONLY), "rb") as f:
+            data = f.read(MAX_META_BYTES + 1)
+        try:
+            if len(data) > MAX_META_BYTES:
+                raise ValueError(f"more than {MAX_META_BYTES} bytes")
+            held = json.loads(data.decode("utf-8"))
+        except ValueError as exc:
+            raise CollectionError(f"{meta} is unreadable ({exc}); delete the folder to start over.") from None
+        if not isinstance(held, dict):
+            raise CollectionError(f"{meta} holds a JSON {type(held).__name__}, not the record sofi-edge writes; "
+                                  "delete the folder to start over.")
+        return held
 
     def _take_lock(self) -> None:
         try:
             import fcntl
         except ImportError:                       # no advisory locks (Windows): one run per folder is on the user
             return
-        handle = open(self.path / LOCK_NAME, "a")
+        handle = os.fdopen(self._open_regular(self.path / LOCK_NAME, os.O_WRONLY | os.O_CREAT | os.O_APPEND), "a")
         try:
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
@@ -126,6 +157,9 @@ class ResultsFolder:
         failed: set[str] = set()
         for part in self.part_files():
             for r in self.read_part(part, columns=[KEY, "ok"]):
+                if not isinstance(r.get(KEY), str) or not isinstance(r.get("ok"), bool):
+                    raise CollectionError(f"part file {part} holds a row whose {KEY!r} is no string or whose 'ok' "
+                                          "is no boolean; delete it and rerun to recompute its inputs.")
                 keys.add(r[KEY])
                 if not r["ok"]:
                     failed.add(r[KEY])

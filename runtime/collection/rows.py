@@ -76,9 +76,11 @@ def result_row(key: str, index: int | None, d: dict) -> dict[str, Any]:
 
 def error_row(key: str, index: int | None, exc: BaseException | str, error_type: str | None = None) -> dict[str, Any]:
     """The row of a failed input: its message and the exception's class name."""
+    from runtime.pipeline.sources import printable
+
     row = _empty(key, index)
     row["ok"] = False
-    row["error"] = str(exc)
+    row["error"] = printable(str(exc))            # a message may quote a name that is not UTF-8
     row["error_type"] = error_type or type(exc).__name__
     return row
 

@@ -24,7 +24,7 @@ from runtime.pipeline.exif import ExifError, exif_reading
 from runtime.pipeline.image import decode_image, load_bgr
 
 # What the single-process CLI reports per input; anything else is an unexpected error (still one row).
-INPUT_ERRORS = (SofiEdgeError, cv2.error, OSError, ValueError)
+INPUT_ERRORS = (SofiEdgeError, cv2.error, OSError, ValueError, MemoryError)
 MODEL_CACHE = "sofi-edge-models"
 
 
@@ -78,7 +78,7 @@ class CalibratorWorker:
                 path = materialise_model(ray.get(ref), digest)
             else:
                 path = Path(model)
-        self.model = model
+        self.model, self.path = model, path
         self.include_lines = include_lines
         self.calibrator = make_calibrator(model, path, threads, options)
 
@@ -93,11 +93,17 @@ class CalibratorWorker:
 
     def _row(self, key: str, index: int | None, result) -> dict[str, Any]:
         if isinstance(result, BaseException):
+            if self.path is not None and self.model is not None and str(self.path) != self.model:
+                # A model error names the node's shipped copy: the user knows the model by their path.
+                return error_row(key, index, str(result).replace(str(self.path), self.model), type(result).__name__)
             return error_row(key, index, result)
-        d = result.to_dict(include_lines=self.include_lines)
-        if self.model is not None:
-            d["model"]["file"] = self.model            # the user's path, not a shipped copy's
-        return result_row(key, index, d)
+        try:
+            d = result.to_dict(include_lines=self.include_lines)
+            if self.model is not None:
+                d["model"]["file"] = self.model        # the user's path, not a shipped copy's
+            return result_row(key, index, d)
+        except Exception as exc:        # noqa: BLE001 — a result that makes no row is that input's error
+            return error_row(key, index, exc)
 
     def __call__(self, batch: dict[str, np.ndarray]):
         keys = [str(k) for k in batch["input"]]

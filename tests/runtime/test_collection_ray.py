@@ -345,3 +345,74 @@ def test_the_lazy_dataset_of_rows(ray_session, collection, reference):
     want = next(r for r in reference[0] if r["input"].endswith("synth_000001.jpg"))
     got = row_to_record(rows[str(collection / "synth_000001.jpg")])
     assert {k: v for k, v in got.items() if k not in ("index", "error", "error_type")} == want
+
+
+def test_a_name_that_is_not_utf8_is_its_own_error_row(ray_session, collection, tmp_path):
+    # Parquet strings are UTF-8: such a name reached the worker and made its whole batch fail at the table,
+    # so every input of it was left without a row, run after run. Now it is an error row from the driver.
+    folder = tmp_path / "names"
+    folder.mkdir()
+    for name in (b"a.jpg", b"b\xff.jpg", b"c\nd.jpg"):
+        (folder / os.fsdecode(name)).write_bytes((collection / "synth_000001.jpg").read_bytes())
+    summary = calibrate_dataset([folder], out=tmp_path / "names.parquet", actors=1, batch_size=3, progress=False)
+    assert (summary.computed, summary.failed, summary.pending) == (3, 1, [])
+    rows = {r["input"]: r for r in read_table(summary.out).to_pylist()}
+    assert sorted(rows) == [f"{folder}/a.jpg", f"{folder}/b\\xff.jpg", f"{folder}/c\nd.jpg"]
+    assert rows[f"{folder}/b\\xff.jpg"]["error"].endswith("its name is not valid UTF-8, which the results' input "
+                                                          "column (Parquet strings, JSON) cannot hold; rename the "
+                                                          "file, or calibrate it without --ray")
+    assert rows[f"{folder}/a.jpg"]["ok"] and rows[f"{folder}/c\nd.jpg"]["ok"]
+
+
+def test_a_model_that_cannot_run_stops_the_run_and_writes_no_row(ray_session, collection, tmp_path):
+    # As without --ray (exit 2): before, every input was written as failed and never retried on a resume.
+    from runtime.errors import ModelRunError
+    from tests.support.runtime_models import model_with_head_sliced
+
+    broken = model_with_head_sliced(tmp_path / "broken.onnx", "pred_zvp", 2, 1)
+    out = tmp_path / "broken.jsonl"
+    images = [collection / f"synth_{i:06d}.jpg" for i in range(3)]
+    with pytest.raises(ModelRunError, match=rf"^{broken}: output 'pred_zvp' is float32\[1, 2\], the decoder needs"):
+        calibrate_dataset(images, broken, out=out, actors=1, batch_size=1, progress=False)
+    assert not list(out.glob("part-*"))
+    res = cli([*images, "--model", broken, "--ray", ray_session, "--out", tmp_path / "cli.jsonl"])
+    assert res.returncode == 2 and "output 'pred_zvp' is float32[1, 2]" in res.stderr, res.stderr[-2000:]
+
+
+@pytest.mark.parametrize("option, value, cause", [("threads_per_actor", 0, r"threads per actor \(0\) must be >= 1"),
+                                                  ("gpus_per_actor", -1, r"GPUs per actor \(-1\) must be a number"),
+                                                  ("gpus_per_actor", float("nan"), r"GPUs per actor \(nan\)")])
+def test_ray_options_out_of_range_are_refused_before_the_folder_is_made(ray_session, collection, tmp_path,
+                                                                         option, value, cause):
+    with pytest.raises(CollectionError, match=cause):
+        calibrate_dataset([collection / "synth_000001.jpg"], out=tmp_path / "o.parquet", progress=False,
+                          **{option: value})
+    assert not (tmp_path / "o.parquet").exists()
+
+
+def test_a_crafted_output_folder_is_refused_not_followed(ray_session, collection, tmp_path):
+    # The folder's lock and record must be regular files (a FIFO hung the run, a link to /dev/zero filled the
+    # memory), the record a JSON object, a part's keys strings; a folder named like a stale part is left.
+    image = collection / "synth_000001.jpg"
+    out = tmp_path / "o.jsonl"
+    out.mkdir()
+    os.mkfifo(out / ".sofi_edge.lock")
+    with pytest.raises(CollectionError, match=r"\.sofi_edge\.lock cannot be opened \(No such device or address\)"):
+        calibrate_dataset([image], out=out, progress=False)
+    (out / ".sofi_edge.lock").unlink()
+    for make, cause in ((lambda p: os.mkfifo(p), "is not a regular file"),
+                        (lambda p: p.symlink_to("/dev/zero"), "cannot be opened"),
+                        (lambda p: p.write_text("5"), "holds a JSON int, not the record sofi-edge writes"),
+                        (lambda p: p.write_text("[]"), "holds a JSON list")):
+        make(out / "_sofi_edge_run.json")
+        with pytest.raises(CollectionError, match=cause):
+            calibrate_dataset([image], out=out, progress=False)
+        (out / "_sofi_edge_run.json").unlink()
+    (out / (TMP_PREFIX + "x")).mkdir()
+    summary = calibrate_dataset([image], out=out, progress=False)
+    assert summary.computed == 1 and (out / (TMP_PREFIX + "x")).is_dir()
+    part = next(out.glob("part-*.jsonl"))
+    record = json.loads(part.read_text())
+    part.write_text(json.dumps({**record, "input": ["x"]}) + "\n")
+    with pytest.raises(CollectionError, match=rf"part file {part} holds a row whose 'input' is no string"):
+        calibrate_dataset([image], out=out, progress=False)
