@@ -12,6 +12,7 @@ would need full unpickling, which can run code from the file: that requires ``tr
 from __future__ import annotations
 
 import argparse
+import math
 import pickle
 from pathlib import Path
 
@@ -26,6 +27,12 @@ from runtime.provenance import file_sha256  # noqa: F401 - re-exported: onnx_exp
 STATE_DICT_KEYS = ("model", "state_dict", "model_state_dict")
 IGNORED_SUFFIXES = ("total_ops", "total_params")     # thop leftovers the official loader drops too
 NPZ_ARCH_KEY = "__sofi_edge_arch__"
+# The three models hold 28-83 M numbers (MSCC's shared backbone counted twice): a file declaring more than
+# ~3x that is no checkpoint of theirs, and is refused before its data is read (a 522 KB .npz inflated to
+# 512 MiB; a 1.6 KB .pth of one expanded tensor became a 1 GB .npz).
+MAX_ELEMENTS = 1 << 28
+DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64, torch.int64, torch.int32, torch.int16,
+          torch.int8, torch.uint8, torch.bool)
 
 
 class CheckpointError(SofiEdgeError):
@@ -75,7 +82,10 @@ def read_state_dict(path: str | Path, trust_pickle: bool = False) -> dict[str, t
     if path.suffix == ".npz":
         try:
             with np.load(path, allow_pickle=False) as data:
+                _check_npz_headers(data, path)
                 sd = {k: torch.from_numpy(np.array(data[k])) for k in data.files if k != NPZ_ARCH_KEY}
+        except CheckpointError:
+            raise
         except Exception as exc:
             raise CheckpointError(f"cannot read {path} as a .npz tensor file: {exc}") from None
     else:
@@ -88,7 +98,7 @@ def read_state_dict(path: str | Path, trust_pickle: bool = False) -> dict[str, t
                 f"cannot read {path} as a PyTorch checkpoint ({type(exc).__name__}: {_first_line(exc)}); "
                 "is it a complete .pth file?") from None
         sd = _find_state_dict(obj, path)
-    return _normalise(sd)
+    return _normalise(sd, path)
 
 
 def _find_state_dict(obj, path: Path) -> dict:
@@ -105,14 +115,52 @@ def _find_state_dict(obj, path: Path) -> dict:
         f"got {type(obj).__name__}" + (f" with keys {sorted(obj)[:8]}" if isinstance(obj, dict) else ""))
 
 
-def _normalise(sd: dict) -> dict[str, torch.Tensor]:
-    out = {}
+def _check_npz_headers(data, path: Path) -> None:
+    """Each member's ``.npy`` header, read before its data: real numbers only (no objects, strings or complex
+    values), at most ``MAX_ELEMENTS`` in all."""
+    total = 0
+    for key in data.files:
+        if key == NPZ_ARCH_KEY:
+            continue
+        with data.zip.open(f"{key}.npy") as member:
+            version = np.lib.format.read_magic(member)
+            shape, _, dtype = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                               else np.lib.format.read_array_header_2_0)(member)
+        if dtype.kind not in "fiub":
+            raise CheckpointError(f"{path}: {key} is {dtype}, not real numbers; it is no checkpoint's tensor.")
+        total += math.prod(shape)
+        if total > MAX_ELEMENTS:
+            raise CheckpointError(f"{path} declares more than {MAX_ELEMENTS} numbers (at {key}, {shape}); the "
+                                  "models hold at most ~83 M: it is no checkpoint of theirs.")
+
+
+def _normalise(sd: dict, path: Path | str = "checkpoint") -> dict[str, torch.Tensor]:
+    """Tensors only, prefixes stripped, floats as float32. Each must be a plain dense tensor of real numbers
+    that owns its elements (an expanded view of one number is refused before it is copied), at most
+    ``MAX_ELEMENTS`` in all, and every float finite."""
+    out, total, bad = {}, 0, []
     for key, value in sd.items():
         if not isinstance(value, torch.Tensor) or key.endswith(IGNORED_SUFFIXES):
             continue
+        if value.layout != torch.strided or value.dtype not in DTYPES:
+            raise CheckpointError(f"{path}: {key} is a {value.layout} {value.dtype} tensor; a checkpoint's are "
+                                  "dense real numbers.")
+        held = value.untyped_storage().nbytes() - value.storage_offset() * value.element_size()
+        if value.numel() * value.element_size() > held:
+            raise CheckpointError(f"{path}: {key} {tuple(value.shape)} repeats {held} bytes of storage (an expanded "
+                                  "view, e.g. of one number); a saved parameter holds its own values.")
+        total += value.numel()
+        if total > MAX_ELEMENTS:
+            raise CheckpointError(f"{path} holds more than {MAX_ELEMENTS} numbers (at {key}); the models hold at "
+                                  "most ~83 M: it is no checkpoint of theirs.")
         if key.startswith("module."):
             key = key[len("module."):]
         out[key] = value.float() if value.is_floating_point() else value
+        if value.is_floating_point() and not bool(torch.isfinite(out[key]).all()):
+            bad.append(key)
+    if bad:
+        raise CheckpointError(f"{path}: {len(bad)} tensor(s) hold NaN or infinity ({_listing(bad, 6)}); the "
+                              "checkpoint is damaged.")
     return out
 
 
@@ -150,6 +198,10 @@ def load_state_dict_into(model: nn.Module, sd: dict[str, torch.Tensor], source: 
     unexpected = [k for k in sd if k not in expected]
     wrong = [f"{k} {tuple(sd[k].shape)} ≠ {tuple(v.shape)}" for k, v in expected.items()
              if k in sd and sd[k].shape != v.shape]
+    # A float parameter from an integer or boolean tensor (or a counter from floats): the checkpoint was
+    # not saved from the model, and export's verification would compare torch with ONNX on the same garbage.
+    wrong += [f"{k} {sd[k].dtype} for {v.dtype}" for k, v in expected.items()
+              if k in sd and sd[k].is_floating_point() != v.is_floating_point()]
     if missing or unexpected or wrong:
         looks = guess_arch(sd)
         want = ARCH_SPECS[arch].display if arch else type(model).__name__
@@ -167,8 +219,8 @@ def load_state_dict_into(model: nn.Module, sd: dict[str, torch.Tensor], source: 
         if unexpected:
             parts.append(f"unexpected {len(unexpected)} keys: {_listing(unexpected)}")
         if wrong:
-            parts.append(f"wrong shape for {len(wrong)} keys: {_listing(wrong)}")
-        raise CheckpointError("\n  ".join(parts))
+            parts.append(f"wrong shape or type for {len(wrong)} keys: {_listing(wrong)}")
+        raise CheckpointError(parts[0] + " " + "; ".join(parts[1:]))
     model.load_state_dict(sd, strict=True)
 
 

@@ -18,7 +18,7 @@ from torch import nn
 from custom_ops import msda as msda_op
 from runtime.constants import DEFAULT_OPSET, IMAGENET_MEAN, IMAGENET_STD, INPUT_SIZE, MSDA_DOMAIN, NUM_LINES
 from runtime.errors import SofiEdgeError
-from runtime.archs import ArchSpec, get_arch
+from runtime.archs import MAX_BATCH, ArchSpec, get_arch
 from runtime.pipeline.metadata import ModelSpec
 from runtime.pipeline.session import open_session
 from runtime.provenance import file_sha256, package_version
@@ -129,7 +129,7 @@ def export_onnx(arch: str, out_path: str | Path, *, checkpoint: str | Path | Non
     args = tuple(torch.from_numpy(example[k]) for k in cfg.input_names)
     dynamic = None
     if batch is None:
-        dim = torch.export.Dim("batch", min=1, max=1024)
+        dim = torch.export.Dim("batch", min=1, max=MAX_BATCH)
         dynamic = (tuple({0: dim} for _ in cfg.input_names),)     # one entry: the *inputs tuple
     names = output_names(cfg, aux)
     with _quiet_exporter(), torch.no_grad():

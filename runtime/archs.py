@@ -14,6 +14,8 @@ from runtime.constants import INPUT_SIZE, NUM_LINES
 from runtime.errors import UnknownArchError
 
 BATCH = "batch"                                  # the symbolic (dynamic) batch axis of every tensor
+MAX_BATCH = 1024                                 # the largest batch an export takes (its Dim's max), and the
+                                                 # largest fixed batch the runtime pads a call to
 AUX_LAYERS = 5                                   # decoder layers before the last one, output as KEY_auxI
 
 

@@ -89,10 +89,17 @@ class MSDeformAttn : public ov::op::Op {
   // Output [N, Lq, M * D] from value [N, S, M, D] and sampling_locations
   // [N, Lq, M, L, P, 2]; fully static shapes are checked as the kernel will.
   void validate_and_infer_types() override {
-    NODE_VALIDATION_CHECK(this, get_input_size() == kInputs, "MSDeformAttn takes 5 inputs, got ", get_input_size());
+    NODE_VALIDATION_CHECK(this, get_input_size() == kInputs, "MSDeformAttn: takes 5 inputs, got ", get_input_size());
     const ov::element::Type type = get_input_element_type(0);
     NODE_VALIDATION_CHECK(this, type.is_dynamic() || type == ov::element::f32, "MSDeformAttn: value must be float32, got ",
                           type);
+    // The level table is read as int64 below: a float one (1e30, NaN) would be converted out of range (UB).
+    // Integers only (the CPU plugin compiles the file's int64 constants as i32).
+    for (size_t i : {size_t{1}, size_t{2}}) {
+      const ov::element::Type t = get_input_element_type(i);
+      NODE_VALIDATION_CHECK(this, t.is_dynamic() || t.is_integral_number(), "MSDeformAttn: ",
+                            i == 1 ? "spatial_shapes" : "level_start_index", " must be int64, got ", t);
+    }
     const ov::PartialShape& value = get_input_partial_shape(0);
     const ov::PartialShape& loc = get_input_partial_shape(3);
     NODE_VALIDATION_CHECK(this, value.rank().compatible(4), "MSDeformAttn: value must be 4-D, got ", value);
@@ -181,9 +188,9 @@ namespace {
 ov::OutputVector convert_onnx_node(const ov::frontend::NodeContext& node) {
   const size_t n = node.get_input_size();
   if (n != kInputs) {
-    OPENVINO_THROW("ONNX node ", SOFI_EDGE_DOMAIN, ":", SOFI_EDGE_MSDA_OP, " has ", n,
-                   " inputs; it takes value, spatial_shapes, level_start_index, sampling_locations, "
-                   "attention_weights");
+    // Worded "MSDeformAttn: …" as the op's own checks are, so the runtime names it as an invalid node.
+    OPENVINO_THROW(SOFI_EDGE_MSDA_OP, ": the node must have 5 inputs (value, spatial_shapes, level_start_index, "
+                   "sampling_locations, attention_weights), it has ", n);
   }
   ov::OutputVector inputs;
   for (size_t i = 0; i < n; ++i) inputs.push_back(node.get_input(static_cast<int>(i)));

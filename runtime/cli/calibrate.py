@@ -11,8 +11,9 @@ import cv2
 
 from runtime.cli.common import (Progress, add_camera_flags, add_lines_flags, add_progress_flag, add_session_flags,
                                 check_camera, check_ensemble, classical_options, error_exit)
-from runtime.errors import ImageReadError, InputTooLargeError, ModelRunError, SofiEdgeError
-from runtime.pipeline.sources import IMAGE_EXTS, VIDEO_EXTS, Source, expand_inputs, frames  # noqa: F401 - also read from here
+from runtime.errors import ImageReadError, InputTooLargeError, InvalidOptionError, ModelRunError, SofiEdgeError
+from runtime.pipeline.sources import (IMAGE_EXTS, VIDEO_EXTS, Source, expand_inputs, frames,  # noqa: F401 - also read
+                                      printable)                                                # from here
 
 PROGRESS_MIN_ITEMS = 10      # below this, a progress bar is noise
 
@@ -20,32 +21,51 @@ PROGRESS_MIN_ITEMS = 10      # below this, a progress bar is noise
 def _row(name: str, d: dict) -> str:
     lines = d["lines"]
     return (f"{d['pitch']:+8.2f} {d['roll']:+8.2f} {d['vfov']:7.2f} {d['hfov']:7.2f} {d['focal_px']:9.1f} "
-            f"{lines['count']:5d} {lines['vertical']:4d} {lines['horizontal']:4d}  {name}")
+            f"{lines['count']:5d} {lines['vertical']:4d} {lines['horizontal']:4d}  {printable(name)}")
 
 
 TABLE_HEADER = f"{'pitch':>8} {'roll':>8} {'vfov':>7} {'hfov':>7} {'focal_px':>9} {'lines':>5} {'vert':>4} {'hor':>4}  input"
 
 
 class DrawWriter:
-    """Writes annotated images to a folder under unique names."""
+    """Writes annotated images to a folder under unique names, never over one of the inputs."""
 
-    def __init__(self, folder: str | None) -> None:
+    def __init__(self, folder: str | None, inputs: list[Source] = ()) -> None:
         self.folder = Path(folder) if folder else None
         self.used: set[str] = set()
+        self.inputs = set()
         if self.folder:
-            self.folder.mkdir(parents=True, exist_ok=True)
+            try:
+                self.folder.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise InvalidOptionError(f"--draw {printable(folder)}: cannot make that folder "
+                                         f"({exc.strerror or exc}); name a new or existing folder.") from None
+            self.inputs = {self._real(s.path) for s in inputs}
+
+    @staticmethod
+    def _real(path: Path) -> str:
+        return os.path.realpath(path)
 
     def write(self, source: Source, frame: int | None, image, cal) -> None:
         if not self.folder:
             return
         stem = source.path.stem if frame is None else f"{source.path.stem}_f{frame:06d}"
         name, n = f"{stem}.jpg", 1
-        while name in self.used:
+        # "a.jpg" drawn into the folder that holds it would replace the photo: it becomes "a_2.jpg".
+        while name in self.used or self._real(self.folder / name) in self.inputs:
             n += 1
             name = f"{stem}_{n}.jpg"
         self.used.add(name)
-        if not cv2.imwrite(str(self.folder / name), cal.draw(image)):
-            raise ImageReadError(f"cannot write {self.folder / name}; check the --draw folder.")
+        target = self.folder / name
+        # Encoded here and written by Python: OpenCV's imwrite crashes on a name that is not UTF-8.
+        ok, data = cv2.imencode(".jpg", cal.draw(image))
+        try:
+            if not ok:
+                raise OSError("OpenCV cannot encode the drawing")
+            target.write_bytes(data.tobytes())
+        except OSError as exc:
+            raise ImageReadError(f"cannot write {printable(str(target))} ({exc.strerror or exc}); check the "
+                                 "--draw folder.") from None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -82,12 +102,15 @@ def run(args: argparse.Namespace) -> int:
     if reads_exif:
         from runtime.pipeline.exif import exif_reading
     sources, bad = expand_inputs(args.paths)
+    try:
+        drawer = DrawWriter(args.draw, sources)
+    except SofiEdgeError as exc:
+        return error_exit(prog, exc)
     for path, why in bad:
-        print(f"{prog}: {path}: {why}; skipped", file=sys.stderr)
+        print(f"{prog}: {printable(path)}: {why}; skipped", file=sys.stderr)
     total = sum(s.count(args.every) for s in sources)
     show = args.progress if args.progress is not None else (sys.stderr.isatty() and total >= PROGRESS_MIN_ITEMS)
     progress = Progress(total, show)
-    drawer = DrawWriter(args.draw)
     failed, done = len(bad), 0
     if not args.json:
         print(TABLE_HEADER, flush=True)
@@ -99,8 +122,8 @@ def run(args: argparse.Namespace) -> int:
 
     def report(name: str, exc: Exception) -> None:
         progress.clear()
-        text = str(exc) if str(exc).startswith(name) else f"{name}: {exc}"
-        print(f"{prog}: {text.rstrip('.')}; skipped", file=sys.stderr, flush=True)
+        text = str(exc) if str(exc).startswith((name, printable(name))) else f"{name}: {exc}"
+        print(f"{prog}: {printable(text).rstrip('.')}; skipped", file=sys.stderr, flush=True)
         progress.draw()
 
     for source in sources:
@@ -132,7 +155,7 @@ def run(args: argparse.Namespace) -> int:
                         emit(json.dumps(head | d))
                     else:
                         emit(_row(name, d))
-                progress.step(name)
+                progress.step(printable(name))
         except SofiEdgeError as exc:
             failed += 1
             report(str(source.path), exc)

@@ -36,6 +36,11 @@ MAX_PIXELS: int = C.MAX_IMAGE_PIXELS
 OPENCV_PIXELS_ENV: str = "OPENCV_IO_MAX_IMAGE_PIXELS"
 HEADER_BYTES: int = 65536        # the head the size probes read first; a TIFF's IFD or a JPEG's frame header
                                  # beyond it is read where it lies (``late_size``)
+# A file is read whole before it is decoded (some formats keep their size at the end), so its length is
+# held to what an image within the pixel limit can take: 8 bytes a pixel (16-bit RGBA, uncompressed) and
+# 16 MiB of metadata. A 1.2 GB file of junk was read in full before "not a readable image".
+FILE_BYTES_PER_PIXEL: int = 8
+FILE_SLACK_BYTES: int = 1 << 24
 # OpenCV reads the variable once, at its first decode, which this import precedes in the runtime.
 os.environ.setdefault(OPENCV_PIXELS_ENV, str(MAX_PIXELS))
 
@@ -90,7 +95,7 @@ def load_bgr(image: np.ndarray | str | Path, max_pixels: int | None = MAX_PIXELS
         if not path.is_file():
             raise ImageReadError(f"{path}: no such file; check the path.")
         # Reading the bytes and decoding them, unlike imread, also handles non-ASCII paths.
-        return decode_image(np.fromfile(str(path), dtype=np.uint8), str(path), max_pixels)
+        return decode_image(_read_file(path, max_pixels), str(path), max_pixels)
     arr = np.asarray(image)
     if arr.size == 0:
         raise ImageReadError(f"image array has shape {arr.shape}: it holds no pixels.")
@@ -103,6 +108,27 @@ def load_bgr(image: np.ndarray | str | Path, max_pixels: int | None = MAX_PIXELS
     if arr.ndim == 3 and arr.shape[2] == 4:
         return cv2.cvtColor(arr, cv2.COLOR_BGRA2BGR)
     raise ImageReadError(f"image array has shape {arr.shape}; pass [H, W, 3] BGR, [H, W, 4] BGRA or [H, W] gray.")
+
+
+def max_file_bytes(max_pixels: int | None) -> int | None:
+    """The longest image file read under ``max_pixels`` (None: no limit)."""
+    return None if max_pixels is None else max_pixels * FILE_BYTES_PER_PIXEL + FILE_SLACK_BYTES
+
+
+def _read_file(path: Path, max_pixels: int | None) -> np.ndarray:
+    """The bytes of ``path`` as uint8 ``[N]``, at most ``max_file_bytes(max_pixels)`` of them (read so, not
+    after a size check alone: the file may grow while it is read)."""
+    limit = max_file_bytes(max_pixels)
+    with open(path, "rb") as f:
+        too_long = limit is not None and os.fstat(f.fileno()).st_size > limit
+        data = b"" if too_long else f.read() if limit is None else f.read(limit + 1)
+    if too_long or limit is not None and len(data) > limit:
+        raise InputTooLargeError(
+            f"{path}: the file is over {limit} bytes, more than an image within the pixel limit of "
+            f"{max_pixels / 1e6:g} MP takes ({FILE_BYTES_PER_PIXEL} bytes a pixel and {FILE_SLACK_BYTES >> 20} MiB "
+            "of metadata); refused before decoding. Raise --max-pixels (max_pixels= in the API) if it is a real "
+            "photo.")
+    return np.frombuffer(data, dtype=np.uint8)
 
 
 def to_gray(image: np.ndarray) -> np.ndarray:

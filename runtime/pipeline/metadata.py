@@ -12,8 +12,9 @@ from pathlib import Path
 
 from custom_ops.paths import BUILD_COMMAND
 from runtime import constants as C
-from runtime.archs import ARCHS, OUTPUT_SEMANTICS  # noqa: F401 - OUTPUT_SEMANTICS: declared per arch there
+from runtime.archs import ARCHS, IMAGE, LINE_MASK, LINES, MAX_BATCH, OUTPUT_SEMANTICS, SEGS  # noqa: F401 - OUTPUT_SEMANTICS: declared per arch there
 from runtime.errors import ModelMetadataError
+from runtime.pipeline.model_props import read_metadata_props
 from runtime.pipeline.metadata_schema import PREFIX, SCHEMA_VERSION, parse_props  # noqa: F401 - PREFIX, SCHEMA_VERSION: read from here
 
 @dataclass(frozen=True)
@@ -87,6 +88,39 @@ class ModelSpec:
                                  "re-export the model.")
 
 
+    def feed_shape(self, name: str) -> tuple[int, ...]:
+        """The shape, after the batch axis, of what the runtime feeds input ``name``."""
+        return {IMAGE.name: (3, self.input_size, self.input_size), LINES.name: (self.num_lines, 3),
+                LINE_MASK.name: (self.num_lines, 1), SEGS.name: (self.num_lines, 4)}[name]
+
+    def check_input_shapes(self, graph_inputs: dict[str, tuple[str, tuple | None]], source: str = "model") -> None:
+        """Raise ModelLoadError unless each graph input takes what the runtime feeds it: float32, its rank,
+        a batch axis that is dynamic or fixed to 1 … ``MAX_BATCH``, and fixed axes equal to the feed's.
+
+        ``graph_inputs``: name → (element type as numpy names it, shape with None for a dynamic axis, or
+        None when the graph declares no shape). Checked at load, so a mismatch stops the run (exit 2)
+        instead of failing each input, and no fixed batch makes the runtime pad a call without bound.
+        """
+        from runtime.errors import ModelLoadError
+
+        for name, (dtype, shape) in graph_inputs.items():
+            want = self.feed_shape(name)
+            fix = "the file is malformed or was not written by `sofi-edge export`: re-export it."
+            if dtype != "float32":
+                raise ModelLoadError(f"{source}: graph input {name!r} is {dtype}; the runtime feeds float32; {fix}")
+            if shape is None or len(shape) != 1 + len(want):
+                shown = "no declared shape" if shape is None else f"rank {len(shape)}"
+                raise ModelLoadError(f"{source}: graph input {name!r} has {shown}; the runtime feeds "
+                                     f"[batch, {', '.join(map(str, want))}]; {fix}")
+            batch, rest = shape[0], shape[1:]
+            if batch is not None and not 1 <= batch <= MAX_BATCH:
+                raise ModelLoadError(f"{source}: graph input {name!r} has a fixed batch of {batch}; an export's is "
+                                     f"1 to {MAX_BATCH}; {fix}")
+            if any(got is not None and got != w for got, w in zip(rest, want)):
+                shown = ", ".join("?" if d is None else str(d) for d in rest)
+                raise ModelLoadError(f"{source}: graph input {name!r} takes [batch, {shown}]; its metadata makes the "
+                                     f"runtime feed [batch, {', '.join(map(str, want))}]; {fix}")
+
     def check_arrays(self, outputs: dict, batch: int, source: str = "model") -> None:
         """Raise ModelRunError unless every head the decoder reads has its shape ``[batch, ...]``.
 
@@ -106,7 +140,11 @@ class ModelSpec:
                 want = (batch, *tail)
                 if arr is None:
                     raise ModelRunError(f"{source}: the model gave no output {head + layer!r}; re-export it.")
-                arr = np.asarray(arr)
+                try:
+                    arr = np.asarray(arr)
+                except (ValueError, TypeError):            # e.g. a list of arrays of different shapes
+                    raise ModelRunError(f"{source}: output {head + layer!r} is no array ({type(arr).__name__}); "
+                                        "re-export the model.") from None
                 kind = arr.dtype.kind
                 if arr.shape != want or kind not in "fiu":
                     raise ModelRunError(f"{source}: output {head + layer!r} is {arr.dtype}{list(arr.shape)}, the "
@@ -115,12 +153,21 @@ class ModelSpec:
 
 
 def read_props_raw(path: Path) -> dict[str, str]:
-    """metadata_props straight from the protobuf, via the onnx package if present."""
-    try:
-        import onnx
-    except ImportError as exc:  # pragma: no cover - runtime-only installs
-        raise ModelMetadataError(
-            f"cannot read metadata of {path} without loading it; install the custom-op library "
-            f"({BUILD_COMMAND}) or the onnx package.") from exc
-    model = onnx.load(str(path), load_external_data=False)
-    return {p.key: p.value for p in model.metadata_props}
+    """metadata_props straight from the file's protobuf (no session, no onnx package); refuses a repeated
+    ``sofi_edge.*`` key as :func:`check_unique_keys` does."""
+    entries = read_metadata_props(path)
+    check_unique_keys(path, entries)
+    return dict(entries)
+
+
+def check_unique_keys(path: Path, entries: list[tuple[str, str]] | None = None) -> None:
+    """Raise ModelMetadataError when the file repeats a ``sofi_edge.*`` key: onnxruntime reads the last of
+    them and OpenVINO the first, so the two engines would configure themselves differently from one file."""
+    seen: set[str] = set()
+    for key, _ in read_metadata_props(path) if entries is None else entries:
+        if key.startswith(PREFIX):
+            if key in seen:
+                raise ModelMetadataError(
+                    f"{path}: metadata key {key!r} appears more than once (onnxruntime reads the last, OpenVINO "
+                    "the first); the file is malformed or was not written by `sofi-edge export`: re-export it.")
+            seen.add(key)

@@ -131,7 +131,8 @@ SCHEMA: dict[str, Key] = {
     "outputs": Key(True, _names(None, 1024), required=True),
     "input_size": Key(True, _int(32, 4096)),
     "mean": Key(True, _triple(_float(-10.0, 10.0))),
-    "std": Key(True, _triple(_float(0.0, 10.0, open_lo=True))),
+    # std divides float32 pixels: below ~1e-38 it rounds to 0 (a NaN camera for every image). ImageNet's is 0.22-0.23.
+    "std": Key(True, _triple(_float(1e-3, 10.0))),
     "num_lines": Key(True, _int(1, 65536)),
     "min_line_length": Key(True, _float(0.0, 1e6)),
     "samples_per_segment": Key(True, _int(1, 1024)),

@@ -15,7 +15,7 @@ import onnxruntime as ort
 from custom_ops import msda
 from custom_ops.paths import BUILD_COMMAND
 from runtime.errors import CustomOpLibraryError, ModelLoadError, ProviderError
-from runtime.pipeline.metadata import ModelSpec, read_props_raw
+from runtime.pipeline.metadata import ModelSpec, check_unique_keys, read_props_raw
 
 CPU, CUDA = "CPUExecutionProvider", "CUDAExecutionProvider"
 PROVIDER_CHOICES: tuple[str, ...] = ("auto", "cpu", "cuda")
@@ -122,9 +122,10 @@ def session_options(threads: int | None = None, library: Path | None = None, opt
 
 
 def _needs_custom_op(exc: Exception) -> bool:
-    # ORT says e.g. "Fatal error: sofi_edge:MSDeformAttn(-1) is not a registered function/op".
+    # ORT says "Fatal error: sofi_edge:MSDeformAttn(-1) is not a registered function/op"; other errors that
+    # name the node (six inputs: "Node with schema(sofi_edge::MSDeformAttn:1) has input size 6") are the file's.
     text = str(exc)
-    return msda.OP in text and msda.DOMAIN in text
+    return f"{msda.DOMAIN}:{msda.OP}" in text and "is not a registered" in text
 
 
 def open_session(model: str | Path | bytes, *, providers: str | list | None = None, threads: int | None = None,
@@ -180,6 +181,7 @@ def open_model(model_path: str | Path, providers: str | list[str] | None = None,
     """
     path = Path(model_path)
     session = open_session(path, providers=providers, threads=threads, custom_ops=custom_ops, optimize=optimize)
+    check_unique_keys(path)
     spec = ModelSpec.from_props(dict(session.get_modelmeta().custom_metadata_map), source=str(path))
     used = session.get_providers()
     if providers == "cuda" and CUDA not in used:
@@ -190,7 +192,24 @@ def open_model(model_path: str | Path, providers: str | list[str] | None = None,
     if missing:
         raise ModelLoadError(f"{path}: metadata declares inputs {missing} the graph lacks; re-export the model.")
     spec.check_graph([i.name for i in session.get_inputs()], [o.name for o in session.get_outputs()], str(path))
+    spec.check_input_shapes({i.name: (_ORT_TYPES.get(i.type, i.type), _ort_shape(i.shape))
+                             for i in session.get_inputs()}, str(path))
+    for out in session.get_outputs():
+        if not out.type.startswith("tensor("):      # a sequence or map: np.asarray of it raised ValueError per image
+            raise ModelLoadError(f"{path}: graph output {out.name!r} is {out.type}, not a tensor; the file is malformed "
+                                 "or was not written by `sofi-edge export`: re-export it.")
     return LoadedModel(path=path, session=session, spec=spec, providers=used)
+
+
+_ORT_TYPES = {"tensor(float)": "float32", "tensor(double)": "float64", "tensor(float16)": "float16"}
+
+
+def _ort_shape(shape) -> tuple | None:
+    """onnxruntime's input shape with None for each dynamic axis; None when the graph declares none
+    (onnxruntime then gives an empty list, as for a scalar: neither is what the runtime feeds)."""
+    if not shape:
+        return None
+    return tuple(d if isinstance(d, int) and d >= 0 else None for d in shape)
 
 
 def read_spec(model_path: str | Path) -> ModelSpec:
@@ -198,15 +217,10 @@ def read_spec(model_path: str | Path) -> ModelSpec:
 
     The session is created as the runtime creates it (custom-op library registered
     when built), without graph optimisations. A model with the custom node and no
-    library falls back to the onnx package when installed, else raises
-    ``CustomOpLibraryError``. To run the model too, use :func:`open_model`
-    (one session for both).
+    library is read from its protobuf instead (``model_props``). To run the model
+    too, use :func:`open_model` (one session for both).
     """
-    import importlib.util
-
     try:
         return open_model(model_path, providers="cpu", optimize=False).spec
     except CustomOpLibraryError:
-        if importlib.util.find_spec("onnx") is None:       # runtime-only install: nothing else reads it
-            raise
         return ModelSpec.from_props(read_props_raw(Path(model_path)), source=str(model_path))

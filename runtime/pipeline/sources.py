@@ -6,6 +6,9 @@ expand folders the same way.
 from __future__ import annotations
 
 import math
+import os
+import re
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
@@ -22,6 +25,30 @@ VIDEO_EXTS = frozenset({".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg",
 # the duration, so a shortfall within VIDEO_COUNT_SLACK of the count is not called truncation.
 EXACT_COUNT_EXTS = frozenset({".avi", ".mp4", ".mov", ".m4v"})
 VIDEO_COUNT_SLACK = 0.02
+_CONTROL = re.compile(r"[\x00-\x1f\x7f]")
+
+
+def printable(text: str) -> str:
+    """``text`` as one line of valid UTF-8: the bytes of a file name that is not UTF-8 (which Python holds
+    as surrogates) and control characters (a newline in a name) shown as ``\\xNN``. For messages and keys."""
+    try:
+        raw = text.encode("utf-8", "surrogateescape")
+    except UnicodeEncodeError:                      # a surrogate that no byte of a name gives
+        raw = text.encode("utf-8", "backslashreplace")
+    shown = raw.decode("utf-8", "backslashreplace")
+    return _CONTROL.sub(lambda m: f"\\x{ord(m.group()):02x}", shown)
+
+
+def opencv_name(path: Path) -> str:
+    """``path`` as OpenCV's functions that take a file name need it: UTF-8 text. A name that is not (bytes
+    Python holds as surrogates) crashes OpenCV's binding, so it is an ImageReadError here."""
+    name = str(path)
+    try:
+        name.encode("utf-8")
+    except UnicodeEncodeError:
+        raise ImageReadError(f"{printable(name)}: its name is not valid UTF-8, which OpenCV cannot open as a "
+                             "video; rename the file.") from None
+    return name
 
 
 @dataclass(frozen=True)
@@ -34,7 +61,11 @@ class Source:
     def count(self, every: int) -> int:
         if not self.video:
             return 1
-        cap = cv2.VideoCapture(str(self.path))
+        try:
+            name = opencv_name(self.path)
+        except ImageReadError:                      # frames() says so
+            return 1
+        cap = cv2.VideoCapture(name)
         frames = _count(cap, cv2.CAP_PROP_FRAME_COUNT) if cap.isOpened() else 0
         cap.release()
         return max(1, -(-frames // every))
@@ -47,20 +78,55 @@ def _count(cap: cv2.VideoCapture, prop: int) -> int:
 
 
 def expand_inputs(paths: list[str]) -> tuple[list[Source], list[tuple[str, str]]]:
-    """Sources from files and folders (recursively, image types only), and ``(path, why)`` for bad paths."""
+    """Sources from files and folders (recursively, image types only), and ``(path, why)`` for bad paths:
+    missing ones, empty folders, and folders or names the system cannot read (too long, no permission)."""
     sources, bad = [], []
     for raw in paths:
         path = Path(raw)
-        if path.is_dir():
-            found = sorted(p for p in path.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_EXTS)
-            if not found:
+        try:
+            is_dir, is_file = path.is_dir(), path.is_file()
+        except OSError as exc:                      # e.g. a name longer than the system's limit
+            bad.append((raw, _why(exc)))
+            continue
+        if is_dir:
+            found, unreadable = _images_under(path)
+            bad.extend(unreadable)
+            if not found and not unreadable:
                 bad.append((raw, f"folder has no image files ({', '.join(sorted(IMAGE_EXTS))})"))
             sources.extend(Source(p) for p in found)
-        elif path.is_file():
+        elif is_file:
             sources.append(Source(path, video=path.suffix.lower() in VIDEO_EXTS))
         else:
             bad.append((raw, "no such file or folder"))
     return sources, bad
+
+
+def _why(exc: OSError) -> str:
+    return exc.strerror or str(exc)
+
+
+def _images_under(folder: Path) -> tuple[list[Path], list[tuple[str, str]]]:
+    """Image files under ``folder``, sorted, and ``(subfolder, why)`` for those that cannot be read. Walked
+    with a stack, not recursion (a tree 1500 folders deep raised RecursionError), into real folders only
+    (a symlinked folder can loop back); a file may be a symlink to one."""
+    found, unreadable, stack = [], [], [folder]
+    while stack:
+        here = stack.pop()
+        try:
+            with os.scandir(here) as entries:
+                listed = list(entries)
+        except OSError as exc:
+            unreadable.append((str(here), f"folder cannot be read ({_why(exc)}); its images are skipped"))
+            continue
+        for entry in listed:
+            try:
+                if entry.is_dir(follow_symlinks=False):
+                    stack.append(Path(entry.path))
+                elif Path(entry.name).suffix.lower() in IMAGE_EXTS and stat.S_ISREG(os.stat(entry.path).st_mode):
+                    found.append(Path(entry.path))
+            except OSError:                         # a dangling link, a name too long to stat: not an image
+                continue
+    return sorted(found), unreadable
 
 
 def _missing_frames(path: Path, read: int, declared: int) -> bool:
@@ -82,7 +148,7 @@ def frames(source: Source, every: int,
         return
     from runtime.pipeline.image import check_pixels
 
-    cap = cv2.VideoCapture(str(source.path))
+    cap = cv2.VideoCapture(opencv_name(source.path))
     if not cap.isOpened():
         raise ImageReadError(f"{source.path}: OpenCV cannot open this video; check the file or convert it to MP4.")
     try:

@@ -186,3 +186,45 @@ def test_checkpoint_whose_pickle_runs_code_is_refused_without_trust(tmp_path, ct
     # The payload is real: trusting the file runs it (which is why trust is opt-in).
     export.load_checkpoint(export.build_model("ctrlc"), ckpt, trust_pickle=True)
     assert marker.read_text() == "the checkpoint ran code"
+
+
+def test_crafted_tensor_files_are_refused_before_their_data_is_copied(tmp_path, ctrlc_weights):
+    # A 1.6 KB .pth of one expanded number (2^28 elements) became a 1 GB .npz; a 522 KB .npz of zeros
+    # inflated to 512 MiB; both are refused from what they declare, before any copy.
+    torch.save({"model": {"w": torch.zeros(1).expand(2**28)}}, tmp_path / "expanded.pth")
+    with pytest.raises(CheckpointError, match=r"expanded.pth: w \(268435456,\) repeats 4 bytes of storage"):
+        read_state_dict(tmp_path / "expanded.pth")
+    torch.save({"model": {"a": torch.zeros(2**27), "b": torch.zeros(2**27 + 1)}}, tmp_path / "many.pth")
+    with pytest.raises(CheckpointError, match=r"many.pth holds more than 268435456 numbers \(at b\)"):
+        read_state_dict(tmp_path / "many.pth")
+    (tmp_path / "many.pth").unlink()
+    np.savez_compressed(tmp_path / "bomb.npz", w=np.zeros(2**28 + 1, np.uint8))
+    with pytest.raises(CheckpointError, match=r"bomb.npz declares more than 268435456 numbers \(at w, "):
+        read_state_dict(tmp_path / "bomb.npz")
+    np.savez(tmp_path / "complex.npz", w=np.zeros(3, np.complex64))
+    with pytest.raises(CheckpointError, match="complex.npz: w is complex64, not real numbers"):
+        read_state_dict(tmp_path / "complex.npz")
+    torch.save({"model": {"w": torch.zeros(3, dtype=torch.complex64)}}, tmp_path / "complex.pth")
+    with pytest.raises(CheckpointError, match=r"complex.pth: w is a torch.strided torch.complex64 tensor"):
+        read_state_dict(tmp_path / "complex.pth")
+    # Views that do not repeat storage are parameters like any other (a transposed one, one of a flat buffer).
+    flat = torch.arange(12, dtype=torch.float32)
+    torch.save({"model": {"t": flat.view(3, 4).t(), "tail": flat[6:]}}, tmp_path / "views.pth")
+    sd = read_state_dict(tmp_path / "views.pth")
+    assert sd["t"].shape == (4, 3) and sd["tail"].tolist() == list(range(6, 12))
+
+
+def test_weights_of_the_wrong_type_or_not_finite_are_named(tmp_path, ctrlc_weights):
+    sd = dict(ctrlc_weights)
+    sd["hl_embed.bias"] = torch.full_like(sd["hl_embed.bias"], float("nan"))
+    sd["fovy_embed.bias"] = torch.full_like(sd["fovy_embed.bias"], float("inf"))
+    torch.save({"model": sd}, tmp_path / "nan.pth")
+    with pytest.raises(CheckpointError, match=r"nan.pth: 2 tensor\(s\) hold NaN or infinity") as err:
+        read_state_dict(tmp_path / "nan.pth")
+    assert "fovy_embed.bias" in str(err.value) and "hl_embed.bias" in str(err.value)
+    sd = dict(ctrlc_weights, **{"hl_embed.weight": ctrlc_weights["hl_embed.weight"].to(torch.int8)})
+    torch.save({"model": sd}, tmp_path / "int8.pth")
+    with pytest.raises(CheckpointError, match=r"wrong shape or type for 1 keys: hl_embed.weight torch.int8 for "
+                                              r"torch.float32") as err:
+        export.load_checkpoint(export.build_model("ctrlc"), tmp_path / "int8.pth")
+    assert "\n" not in str(err.value)

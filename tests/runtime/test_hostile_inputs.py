@@ -26,17 +26,19 @@ from runtime import constants as C
 from runtime.archs import ARCHS
 from runtime.errors import (InvalidOptionError, ImageReadError, InputTooLargeError, InvalidSegmentsError, ModelLoadError,
                             ModelMetadataError, ModelRunError)
-from runtime.pipeline.image import load_bgr
+from runtime.pipeline.image import load_bgr, max_file_bytes
 from runtime.pipeline.image_header import declared_size
 from runtime.pipeline.limits import check_max_pixels, check_threads, max_threads
 from runtime.pipeline.metadata import ModelSpec
 from runtime.pipeline.metadata_schema import SCHEMA
-from runtime.pipeline.session import open_model
+from runtime.pipeline.model_props import read_metadata_props
+from runtime.pipeline.session import open_model, read_spec
+from runtime.pipeline.sources import expand_inputs, printable
 
 from tests.support import REPO
 from tests.support.heap import HEAP_MEASURED, heap_growth
 from tests.support.photos import photo, write_clip
-from tests.support.runtime_models import toy_model
+from tests.support.runtime_models import model_with_head_sliced, toy_model
 
 
 def cli(args: list, **env: str) -> subprocess.CompletedProcess:
@@ -59,14 +61,15 @@ def files(tmp_path_factory) -> dict[str, Path]:
 
 # --------------------------------------------------------------------------- crafted MSDeformAttn tables
 
-def crafted_msda_model(path: Path, shapes: list[tuple[int, int]], starts: list[int], S: int) -> Path:
-    """A toy CTRL-C model plus one MSDeformAttn node whose level table is baked in as initializers."""
+def crafted_msda_model(path: Path, shapes: list[tuple[int, int]], starts: list[int], S: int, batch: int = 1) -> Path:
+    """A toy CTRL-C model plus one MSDeformAttn node whose level table is baked in as initializers; ``batch``
+    the value's batch axis (-1: it follows the image's, as in a real export)."""
     model = onnx.load(str(toy_model(path, "ctrlc")))
     g = model.graph
     g.initializer.extend([
         numpy_helper.from_array(np.asarray(shapes, np.int64).reshape(-1, 2), "spatial_shapes"),
         numpy_helper.from_array(np.asarray(starts, np.int64), "level_start_index"),
-        numpy_helper.from_array(np.array([1, S, 1, 1], np.int64), "value_shape"),
+        numpy_helper.from_array(np.array([batch, S, 1, 1], np.int64), "value_shape"),
         numpy_helper.from_array(np.full((1, 8, 1, len(shapes), 1, 2), 0.5, np.float32), "sampling_locations"),
         numpy_helper.from_array(np.ones((1, 8, 1, len(shapes), 1), np.float32), "attention_weights"),
         numpy_helper.from_array(np.array([0], np.int64), "zero_i"),
@@ -143,7 +146,8 @@ MALFORMED = [  # key, raw value, what the message says
     ("input_size", "200000", "must be in [32, 4096]"),
     ("mean", "[0.5]", "must be a list of 3 numbers"),
     ("mean", '[0.5, 0.5, "x"]', "must be a finite number"),
-    ("std", "[0.2, 0, 0.2]", "must be in (0, 10]"),
+    ("std", "[0.2, 0, 0.2]", "must be in [0.001, 10]"),
+    ("std", "[1e-300, 1, 1]", "must be in [0.001, 10]"),      # 0 in float32: NaN cameras for every image
     ("std", "[1e400, 1, 1]", "must be a finite number"),
     ("samples_per_segment", "0", "must be in [1, 1024]"),
     ("msda", "cuda", "must be one of"),
@@ -482,6 +486,102 @@ def test_truncated_video_is_a_failed_input_with_its_frame_count(files, tmp_path)
     assert "clip.avi: each video frame is 320x240 = 0.1 MP, over the limit of 0.05 MP" in res.stderr
 
 
+# --------------------------------------------------------------------------- names, folders, --draw
+
+def _not_utf8(folder: Path, name: bytes) -> Path:
+    """``folder / name`` for a name that is not UTF-8 (Python holds its bytes as surrogates)."""
+    return folder / os.fsdecode(name)
+
+
+def test_printable_shows_name_bytes_and_control_characters():
+    assert printable(os.fsdecode(b"a\xff\xfe.jpg")) == "a\\xff\\xfe.jpg"
+    assert printable("c\nd\t.jpg") == "c\\x0ad\\x09.jpg" and printable("ü ok.jpg") == "ü ok.jpg"
+    assert printable("\ud800") == "\\ud800"               # a surrogate no name's byte gives
+
+
+def test_names_that_are_not_utf8_fail_or_pass_alone(files, tmp_path):
+    # OpenCV's binding crashed (SIGSEGV) on a video or --draw name that is not UTF-8, losing the batch; a
+    # photo of such a name is read by Python and calibrates. Names are printed with their bytes as \xNN
+    # even where stdout is strict UTF-8 (a UnicodeEncodeError lost the rest of the table).
+    clip = write_clip(tmp_path / "clip.avi", photo("rocket"), 2)
+    os.rename(clip, _not_utf8(tmp_path, b"v\xff.avi"))
+    photo_copy = _not_utf8(tmp_path, b"p\xff.jpg")
+    photo_copy.write_bytes(files["rocket"].read_bytes())
+    newline = tmp_path / "n\nl.jpg"
+    newline.write_bytes(files["rocket"].read_bytes())
+    drawn = tmp_path / "drawn"
+    res = cli(["calibrate", _not_utf8(tmp_path, b"v\xff.avi"), photo_copy, newline, files["rocket"], "--draw", drawn],
+              PYTHONIOENCODING="utf-8")
+    assert res.returncode == 1, res.stderr
+    table = res.stdout.splitlines()
+    assert [line.split()[-1] for line in table[1:]] == [f"{tmp_path}/p\\xff.jpg", f"{tmp_path}/n\\x0al.jpg",
+                                                        str(files["rocket"])]
+    assert f"{tmp_path}/v\\xff.avi: its name is not valid UTF-8, which OpenCV cannot open as a video" in res.stderr
+    assert "1 input(s) failed, 3 calibrated" in res.stderr
+    assert sorted(os.listdir(os.fsencode(drawn))) == [b"n\nl.jpg", b"p\xff.jpg", b"rocket.jpg"]
+    assert cv2.imread(str(drawn / "rocket.jpg")).shape == photo("rocket").shape
+
+
+def test_draw_never_writes_over_an_input(files, tmp_path):
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    original = files["rocket"].read_bytes()
+    (folder / "a.jpg").write_bytes(original)
+    res = cli(["calibrate", folder, "--draw", folder])
+    assert res.returncode == 0, res.stderr
+    assert (folder / "a.jpg").read_bytes() == original and (folder / "a_2.jpg").is_file()
+    # A --draw path that is a file, or lies under one: an option error before anything runs.
+    for target in (folder / "a.jpg", folder / "a.jpg" / "sub"):
+        res = cli(["calibrate", folder, "--draw", target])
+        assert res.returncode == 2 and res.stdout == "" and len(stderr_lines(res)) == 1, res.stderr
+        assert f"--draw {target}: cannot make that folder" in res.stderr
+
+
+def test_folders_deep_or_unreadable_and_names_too_long_are_that_paths_failure(files, tmp_path):
+    # A tree 1500 folders deep (rglob raised RecursionError), a symlink loop, and an argument longer than
+    # the system's name limit (OSError: File name too long lost the batch): each is skipped or reported
+    # alone, the photo beside them is calibrated.
+    deep = tmp_path / "deep"
+    deep.mkdir()
+    fd = os.open(deep, os.O_RDONLY)
+    for _ in range(1500):
+        os.mkdir("d", dir_fd=fd)
+        inner = os.open("d", os.O_RDONLY, dir_fd=fd)
+        os.close(fd)
+        fd = inner
+    (tmp_path / "loop").symlink_to(deep)
+    os.symlink("../..", "up", dir_fd=fd)
+    fd_image = os.open("x.jpg", os.O_WRONLY | os.O_CREAT, 0o644, dir_fd=fd)
+    os.write(fd_image, files["rocket"].read_bytes())
+    os.close(fd_image)
+    os.close(fd)
+    try:
+        sources, bad = expand_inputs([str(deep), str(tmp_path / "loop"), "x" * 300, str(files["rocket"])])
+    finally:                                            # pytest's own cleanup (shutil.rmtree) recurses too
+        bottom = deep.joinpath(*["d"] * 1500)
+        (bottom / "up").unlink()
+        (bottom / "x.jpg").unlink()
+        for level in range(1500, 0, -1):
+            os.rmdir(deep.joinpath(*["d"] * level))
+    assert [s.path.name for s in sources] == ["x.jpg", "x.jpg", "rocket.jpg"]
+    assert len(sources[0].path.parts) > 1500 and bad == [("x" * 300, "File name too long")]
+    res = cli(["calibrate", "x" * 300, files["rocket"]])
+    assert res.returncode == 1 and res.stdout.splitlines()[-1].endswith("rocket.jpg")
+    assert f"{'x' * 300}: File name too long; skipped" in res.stderr
+
+
+def test_an_image_file_longer_than_the_pixel_limit_allows_is_not_read(files, tmp_path):
+    # 8 bytes a pixel plus 16 MiB of metadata: a 1.2 GB file of junk was read whole before being refused.
+    big = tmp_path / "big.jpg"
+    with open(big, "wb") as fh:
+        fh.write(files["rocket"].read_bytes())
+        fh.truncate(max_file_bytes(10**6) + 1)
+    with pytest.raises(InputTooLargeError, match=rf"big.jpg: the file is over {max_file_bytes(10**6)} bytes"):
+        load_bgr(big, 10**6)
+    assert load_bgr(big, None).shape == photo("rocket").shape       # no limit: the JPEG is read, the rest ignored
+    assert load_bgr(big, 2 * 10**6).shape == photo("rocket").shape
+
+
 # --------------------------------------------------------------------------- given segments
 
 @pytest.mark.parametrize("segments, why", [
@@ -508,24 +608,6 @@ def test_crafted_segments_are_refused_per_image(segments, why, files, tmp_path):
 
 # --------------------------------------------------------------------------- graph output shapes
 
-def model_with_head_sliced(path: Path, head: str, keep: int, axis: int) -> Path:
-    """A toy CTRL-C model whose output ``head`` keeps only ``keep`` entries along ``axis`` (shape undeclared)."""
-    model = onnx.load(str(toy_model(path, "ctrlc")))
-    g = model.graph
-    for node in g.node:
-        if node.output and node.output[0] == head:
-            node.output[0] = head + "_full"
-    g.initializer.extend([numpy_helper.from_array(np.array([0], np.int64), "cut_start"),
-                          numpy_helper.from_array(np.array([keep], np.int64), "cut_end"),
-                          numpy_helper.from_array(np.array([axis], np.int64), "cut_axis")])
-    g.node.append(helper.make_node("Slice", [head + "_full", "cut_start", "cut_end", "cut_axis"], [head]))
-    for out in g.output:
-        if out.name == head:
-            out.type.tensor_type.ClearField("shape")
-    onnx.save(model, str(path))
-    return path
-
-
 @pytest.mark.parametrize("head, keep, axis, shape", [("pred_zvp", 2, 1, r"\[1, 2\]"),
                                                      ("pred_vline_logits", 3, 1, r"\[1, 3, 1\]")])
 def test_graph_output_of_the_wrong_shape_is_a_model_error(head, keep, axis, shape, files, tmp_path):
@@ -534,6 +616,121 @@ def test_graph_output_of_the_wrong_shape_is_a_model_error(head, keep, axis, shap
         Calibrator(path, threads=1).calibrate(files["rocket"])
     res = cli(["calibrate", files["rocket"], "--model", path])
     assert res.returncode == 2 and len(stderr_lines(res)) == 1 and f"output '{head}'" in res.stderr
+
+
+def _msda_node_changed(path: Path, case: str) -> Path:
+    model = onnx.load(str(crafted_msda_model(path, [(4, 4)], [0], 16)))
+    node = next(n for n in model.graph.node if n.op_type == C.MSDA_OP)
+    if case == "float_table":                               # read as int64 by OpenVINO's check: UB before
+        at = next(i for i, t in enumerate(model.graph.initializer) if t.name == "spatial_shapes")
+        model.graph.initializer[at].CopyFrom(numpy_helper.from_array(np.array([[1e30, np.nan]], np.float32),
+                                                                     "spatial_shapes"))
+    elif case == "4_inputs":
+        del node.input[4]
+    else:
+        node.input.append("attention_weights")
+    onnx.save(model, str(path))
+    return path
+
+
+MSDA_NODE_CASES = {  # case: (onnxruntime's cause, OpenVINO's)
+    "float_table": ("Type 'tensor\\(float\\)' of input parameter \\(spatial_shapes\\)",
+                    "node is invalid \\(MSDeformAttn: spatial_shapes must be int64, got f32\\)"),
+    "4_inputs": ("MSDeformAttn: the node must have 5 inputs .*it has 4",
+                 "node is invalid \\(MSDeformAttn: the node must have 5 inputs .*it has 4\\)"),
+    "6_inputs": ("has input size 6", "node is invalid \\(MSDeformAttn: the node must have 5 inputs .*it has 6\\)")}
+
+
+@pytest.mark.parametrize("case", sorted(MSDA_NODE_CASES))
+def test_a_malformed_msda_node_is_a_model_error_on_both_engines(case, files, msda_library, openvino_extension,
+                                                               tmp_path):
+    # Before round 14: OpenVINO called 4 or 6 inputs an extension that "did not convert it" (build it), and so
+    # did onnxruntime for 6 inputs; a float level table was converted to int64 out of range.
+    path = _msda_node_changed(tmp_path / "m.onnx", case)
+    for engine, cause in zip(("onnxruntime", "openvino"), MSDA_NODE_CASES[case]):
+        with pytest.raises(ModelLoadError, match=cause):
+            Calibrator(path, threads=1, engine=engine)
+
+
+def test_metadata_props_are_read_from_the_protobuf_as_onnx_reads_them(tmp_path):
+    # Entries in file order, whatever surrounds them: a graph of any size is skipped by its length.
+    model = onnx.load(str(toy_model(tmp_path / "m.onnx", "sofi", custom_node=True)))
+    model.metadata_props.add(key="üñí", value="x" * 70000)
+    model.doc_string = "d" * 100000
+    onnx.save(model, str(tmp_path / "m.onnx"))
+    assert read_metadata_props(tmp_path / "m.onnx") == [(p.key, p.value) for p in model.metadata_props]
+    for junk in (b"", b"\x00" * 10, b"\xff" * 20, b"\x72\xff\xff\xff\xff\x0f"):   # none, or a length past the end
+        (tmp_path / "j.onnx").write_bytes(junk)
+        assert read_metadata_props(tmp_path / "j.onnx") == []
+
+
+@pytest.mark.parametrize("engine", ["onnxruntime", "openvino"])
+def test_a_repeated_metadata_key_is_refused_by_both_engines(engine, tmp_path):
+    # onnxruntime's map keeps the last, OpenVINO's rt_info the first: the file read two ways (random_weights
+    # false under one engine, true under the other; an arch one engine refused, the other ran).
+    model = onnx.load(str(toy_model(tmp_path / "m.onnx", "ctrlc")))
+    model.metadata_props.add(key="sofi_edge.random_weights", value="false")
+    onnx.save(model, str(tmp_path / "m.onnx"))
+    with pytest.raises(ModelMetadataError, match="metadata key 'sofi_edge.random_weights' appears more than once"):
+        Calibrator(tmp_path / "m.onnx", threads=1, engine=engine)
+    assert read_spec(toy_model(tmp_path / "ok.onnx", "ctrlc")).arch == "ctrlc"
+
+
+# --------------------------------------------------------------------------- graph inputs
+
+def model_with_inputs_changed(path: Path, case: str) -> Path:
+    """The toy CTRL-C model with its graph inputs declared otherwise than its metadata makes the runtime feed."""
+    model = onnx.load(str(toy_model(path, "ctrlc")))
+    image = model.graph.input[0].type.tensor_type
+    if case == "float64":
+        image.elem_type = onnx.TensorProto.DOUBLE
+        model.graph.node.insert(0, helper.make_node("Cast", ["image"], ["image_f32"], to=onnx.TensorProto.FLOAT))
+        for node in model.graph.node[1:]:
+            node.input[:] = ["image_f32" if name == "image" else name for name in node.input]
+    elif case == "size":
+        image.shape.dim[2].dim_value = image.shape.dim[3].dim_value = 256
+    elif case == "no_shape":
+        image.ClearField("shape")
+    elif case == "rank":
+        image.shape.dim.add().dim_value = 1
+    else:                                                   # a fixed batch
+        for graph_input in model.graph.input:
+            graph_input.type.tensor_type.shape.dim[0].dim_value = int(case)
+    onnx.save(model, str(path))
+    return path
+
+
+INPUT_CASES = {"float64": "graph input 'image' is float64; the runtime feeds float32",
+               "size": r"graph input 'image' takes \[batch, 3, 256, 256\]; its metadata makes the runtime feed "
+                       r"\[batch, 3, 512, 512\]",
+               "no_shape": r"graph input 'image' has no declared shape; the runtime feeds \[batch, 3, 512, 512\]",
+               "rank": "graph input 'image' has rank 5",
+               "0": "graph input 'image' has a fixed batch of 0; an export's is 1 to 1024",     # range(0, n, 0)
+               "5000": "graph input 'image' has a fixed batch of 5000"}     # each call padded to 5000 copies
+
+
+@pytest.mark.parametrize("engine", ["onnxruntime", "openvino"])
+@pytest.mark.parametrize("case", sorted(INPUT_CASES))
+def test_graph_inputs_that_do_not_take_the_feeds_are_a_model_error_at_load(case, engine, files, tmp_path):
+    # Before round 14: onnxruntime raised IndexError (no shape) or ValueError (batch 0); OpenVINO failed each
+    # image alone (exit 1), under --engine auto too.
+    path = model_with_inputs_changed(tmp_path / "m.onnx", case)
+    with pytest.raises(ModelLoadError, match=INPUT_CASES[case]):
+        Calibrator(path, threads=1, engine=engine)
+    res = cli(["calibrate", files["rocket"], "--model", path, "--engine", engine])
+    assert res.returncode == 2 and len(stderr_lines(res)) == 1 and re.search(INPUT_CASES[case], res.stderr)
+
+
+def test_a_sequence_output_is_a_model_error_at_load(files, tmp_path):
+    model = onnx.load(str(toy_model(tmp_path / "m.onnx", "ctrlc")))
+    next(n for n in model.graph.node if n.output[0] == "pred_zvp").output[0] = "zvp"
+    model.graph.node.append(helper.make_node("SequenceConstruct", ["zvp", "pred_fovy"], ["pred_zvp"]))
+    model.graph.output[0].CopyFrom(helper.make_tensor_sequence_value_info("pred_zvp", onnx.TensorProto.FLOAT, None))
+    onnx.save(model, str(tmp_path / "m.onnx"))
+    with pytest.raises(ModelLoadError, match=r"graph output 'pred_zvp' is seq\(tensor\(float\)\), not a tensor"):
+        Calibrator(tmp_path / "m.onnx", threads=1, engine="onnxruntime")
+    with pytest.raises(ModelLoadError, match="OpenVINO cannot read .* No conversion rule found for operations"):
+        Calibrator(tmp_path / "m.onnx", threads=1, engine="openvino")
 
 
 # --------------------------------------------------------------------------- external data
@@ -609,10 +806,13 @@ def test_out_of_memory_in_one_input_is_that_inputs_error(headroom_mb, tmp_path):
     assert rest == "Calibration (640, 427)"                  # the next image of the batch is calibrated
 
 
+@pytest.mark.parametrize("batch", [1, -1])
 @pytest.mark.parametrize("name", sorted(CRAFTED))
-def test_crafted_level_table_is_refused_by_the_openvino_engine_too(name, files, openvino_extension, tmp_path):
-    # The OpenVINO extension shares validate.h: the baked table is refused when the model is read.
-    path = crafted_msda_model(tmp_path / f"{name}.onnx", *CRAFTED[name])
+def test_crafted_level_table_is_refused_by_the_openvino_engine_too(name, batch, files, openvino_extension, tmp_path):
+    # The OpenVINO extension shares validate.h: the baked table is refused when the model is read, or, where
+    # the value's batch follows the image's (a real export), when it is compiled for batch 1 at load (before
+    # round 14 that refusal sent it to the dynamic graph, which failed each image alone: exit 1, not 2).
+    path = crafted_msda_model(tmp_path / f"{name}.onnx", *CRAFTED[name], batch=batch)
     with pytest.raises(ModelLoadError, match=r"its MSDeformAttn node is invalid \(MSDeformAttn: level 0 .* does "
                                              r"not fit in value's S"):
         Calibrator(path, threads=1, engine="openvino")

@@ -71,7 +71,7 @@ def test_providers():
 
 
 def test_read_spec_of_a_custom_node_model_without_library(tmp_path, monkeypatch):
-    # Metadata needs no kernels: without the library, read_spec falls back to the onnx package.
+    # Metadata needs no kernels: without the library, read_spec reads the file's protobuf itself.
     path = toy_model(tmp_path / "custom.onnx", "sofi", custom_node=True)
     monkeypatch.setenv("SOFI_EDGE_CACHE", str(tmp_path / "empty_cache"))
     spec = read_spec(path)

@@ -128,3 +128,21 @@ def toy_model(path: Path, arch: str = "ctrlc", *, camera: dict | None = None, ba
             model.metadata_props.add(key=key, value=value)
     onnx.save(model, str(path))
     return Path(path)
+
+
+def model_with_head_sliced(path: Path, head: str, keep: int, axis: int) -> Path:
+    """A toy CTRL-C model whose output ``head`` keeps only ``keep`` entries along ``axis`` (shape undeclared)."""
+    model = onnx.load(str(toy_model(path, "ctrlc")))
+    g = model.graph
+    for node in g.node:
+        if node.output and node.output[0] == head:
+            node.output[0] = head + "_full"
+    g.initializer.extend([numpy_helper.from_array(np.array([0], np.int64), "cut_start"),
+                          numpy_helper.from_array(np.array([keep], np.int64), "cut_end"),
+                          numpy_helper.from_array(np.array([axis], np.int64), "cut_axis")])
+    g.node.append(helper.make_node("Slice", [head + "_full", "cut_start", "cut_end", "cut_axis"], [head]))
+    for out in g.output:
+        if out.name == head:
+            out.type.tensor_type.ClearField("shape")
+    onnx.save(model, str(path))
+    return path

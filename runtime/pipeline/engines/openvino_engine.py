@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 
 from runtime import constants as C
-from runtime.errors import (CustomOpLibraryError, EngineError, ModelLoadError, PrecisionError, ProviderError,
-                            SofiEdgeError)
-from runtime.pipeline.metadata import ModelSpec
+from runtime.errors import (CustomOpLibraryError, EngineError, ModelLoadError, ModelRunError, PrecisionError,
+                            ProviderError, SofiEdgeError)
+from runtime.pipeline.metadata import ModelSpec, check_unique_keys
 
 NAME = "openvino"
 EXTRA = "pip install 'sofi-edge[openvino]'"
@@ -104,8 +104,37 @@ MAX_STATIC_BATCHES = 3            # batch sizes compiled statically per engine (
 
 def _static_batch(model) -> int | None:
     """The graph's fixed batch size, or None when its first input's batch axis is dynamic."""
-    dim = model.inputs[0].get_partial_shape()[0]
+    shape = model.inputs[0].get_partial_shape() if model.inputs else None
+    if shape is None or shape.rank.is_dynamic or shape.rank.get_length() == 0:
+        return None                    # refused by ModelSpec.check_graph's caller (check_batch_axis)
+    dim = shape[0]
     return dim.get_length() if dim.is_static else None
+
+
+def _numpy_type(port) -> str:
+    """A port's element type as numpy names it ("float32" for OpenVINO's f32)."""
+    try:
+        return np.dtype(port.get_element_type().to_dtype()).name
+    except Exception:                  # noqa: BLE001 — a type numpy has no name for (e.g. u4, string)
+        return port.get_element_type().get_type_name()
+
+
+def _ov_shape(port) -> tuple | None:
+    """A port's shape with None for each dynamic axis; None when its rank is unknown."""
+    shape = port.get_partial_shape()
+    if shape.rank.is_dynamic:
+        return None
+    return tuple(d.get_length() if d.is_static else None for d in shape)
+
+
+def _invalid_msda(path: Path, text: str) -> ModelLoadError | None:
+    """The error for an MSDeformAttn node that the extension's own checks refused (e.g. a crafted level
+    table), from OpenVINO's message ``text``; None when the message is about something else."""
+    if f"{C.MSDA_OP}: " not in text:
+        return None
+    why = text[text.index(f"{C.MSDA_OP}: "):].splitlines()[0].strip()
+    return ModelLoadError(f"{path}: its {C.MSDA_OP} node is invalid ({why}); the file is malformed or was not "
+                          "written by `sofi-edge export`: re-export it.")
 
 
 def _with_batch(model, batch: int, path: Path):
@@ -119,7 +148,8 @@ def _with_batch(model, batch: int, path: Path):
             shapes[port] = shape
         static.reshape(shapes)
     except Exception as exc:           # a graph whose shapes do not follow the batch axis
-        raise ModelLoadError(f"OpenVINO cannot fix the batch of {path} to {batch}: {reason(exc)}") from exc
+        raise _invalid_msda(path, str(exc)) or ModelLoadError(
+            f"OpenVINO cannot fix the batch of {path} to {batch}: {reason(exc)}") from None
     return static
 
 
@@ -202,7 +232,9 @@ class OpenVINOEngine:
             try:
                 return self._keep(batch, _compile(self._core, _with_batch(self._model, batch, self.path),
                                                   self._config, self.path))
-            except SofiEdgeError:
+            except SofiEdgeError as exc:
+                if "node is invalid" in str(exc) and C.MSDA_OP in str(exc):
+                    raise                       # the op's own checks refused its level table: for any batch
                 self._refused.add(batch)
         # Many batch sizes (each static compile costs about a second), or this size's static copy refused.
         if None in self._by_batch:
@@ -234,11 +266,8 @@ class OpenVINOEngine:
             model = core.read_model(str(path))
         except Exception as exc:
             text = str(exc)
-            if extension is not None and f"{C.MSDA_OP}: " in text:
-                # The extension converted the node and its own checks refused it (e.g. a crafted level table).
-                why = text[text.index(f"{C.MSDA_OP}: "):].splitlines()[0].strip()
-                raise ModelLoadError(f"{path}: its {C.MSDA_OP} node is invalid ({why}); the file is malformed or "
-                                     "was not written by `sofi-edge export`: re-export it.") from None
+            if extension is not None and (invalid := _invalid_msda(path, text)):
+                raise invalid from None
             if C.MSDA_OP in text and C.MSDA_DOMAIN in text:
                 found = "is not built" if extension is None else f"did not convert it ({extension})"
                 raise CustomOpLibraryError(
@@ -247,12 +276,15 @@ class OpenVINOEngine:
                     "onnxruntime, or re-export the model with `--msda grid_sample` (plain ONNX ops).") from exc
             raise ModelLoadError(f"OpenVINO cannot read {path}: {reason(exc)}. "
                                  "Check that it is an ONNX model written by `sofi-edge export`.") from exc
+        check_unique_keys(path)
         spec = _spec_of(model, path)
         names = {p.get_any_name() for p in model.inputs}
         missing = [n for n in spec.inputs if n not in names]
         if missing:
             raise ModelLoadError(f"{path}: metadata declares inputs {missing} the graph lacks; re-export the model.")
         spec.check_graph([p.get_any_name() for p in model.inputs], [p.get_any_name() for p in model.outputs], str(path))
+        spec.check_input_shapes({_port_name(p, spec.inputs): (_numpy_type(p), _ov_shape(p)) for p in model.inputs},
+                                str(path))
         config = {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_PRECISION_HINT": precision}
         if threads:
             config["INFERENCE_NUM_THREADS"] = int(threads)
@@ -285,7 +317,7 @@ class OpenVINOEngine:
         try:
             variant = self._for_batch(batch)
         except ModelLoadError as exc:                 # the dynamic graph, compiled only now, was refused
-            raise EngineError(f"OpenVINO cannot run {self.path} at batch {batch}: {exc}") from None
+            raise ModelRunError(f"OpenVINO cannot run {self.path} at batch {batch}: {exc}") from None
         request = variant.request
         try:
             # start_async + wait, not infer(): with INFERENCE_NUM_THREADS=1, OpenVINO 2026.5's synchronous
@@ -296,7 +328,10 @@ class OpenVINOEngine:
             request.start_async()
             request.wait()
         except Exception as exc:       # e.g. the MSDeformAttn kernel refusing inconsistent shapes
-            raise EngineError(f"OpenVINO inference on {self.path} failed: {reason(exc)}") from exc
+            # The feeds are the runtime's own, made as the metadata says: the model, not the input, is at
+            # fault (a graph input of another type, size or rank), as onnxruntime's failures are.
+            raise ModelRunError(f"OpenVINO inference on {self.path} failed: {reason(exc)}; the file is malformed "
+                                "or was not written by `sofi-edge export`: re-export it") from exc
         # The request reuses its output buffers on the next call: hand out copies.
         return {name: np.array(request.get_tensor(port).data, copy=True)
                 for name, port in zip(variant.outputs, variant.compiled.outputs)}
