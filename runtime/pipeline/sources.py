@@ -96,6 +96,8 @@ def expand_inputs(paths: list[str]) -> tuple[list[Source], list[tuple[str, str]]
             sources.extend(Source(p) for p in found)
         elif is_file:
             sources.append(Source(path, video=path.suffix.lower() in VIDEO_EXTS))
+        elif os.path.lexists(path):                 # a FIFO, a device, a dangling link: never opened
+            bad.append((raw, "not a regular file or folder (a pipe, a device or a broken link?)"))
         else:
             bad.append((raw, "no such file or folder"))
     return sources, bad

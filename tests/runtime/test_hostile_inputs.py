@@ -565,6 +565,11 @@ def test_folders_deep_or_unreadable_and_names_too_long_are_that_paths_failure(fi
             os.rmdir(deep.joinpath(*["d"] * level))
     assert [s.path.name for s in sources] == ["x.jpg", "x.jpg", "rocket.jpg"]
     assert len(sources[0].path.parts) > 1500 and bad == [("x" * 300, "File name too long")]
+    os.mkfifo(tmp_path / "pipe.jpg")
+    (tmp_path / "dangling.jpg").symlink_to(tmp_path / "nowhere.jpg")
+    assert expand_inputs([str(tmp_path / "pipe.jpg"), str(tmp_path / "dangling.jpg")])[1] == [
+        (str(tmp_path / name), "not a regular file or folder (a pipe, a device or a broken link?)")
+        for name in ("pipe.jpg", "dangling.jpg")]
     res = cli(["calibrate", "x" * 300, files["rocket"]])
     assert res.returncode == 1 and res.stdout.splitlines()[-1].endswith("rocket.jpg")
     assert f"{'x' * 300}: File name too long; skipped" in res.stderr
