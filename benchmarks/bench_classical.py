@@ -33,6 +33,7 @@ import numpy as np  # noqa: E402
 
 from runtime.classical.calibrator import ClassicalCalibrator, _long_segments  # noqa: E402
 from runtime.classical.horizon import fit_horizon  # noqa: E402
+from runtime.pipeline.image import load_bgr  # noqa: E402
 from runtime.classical.vanishing import fit_manhattan  # noqa: E402
 from runtime.pipeline.lines import detect_segments, resolve_backend  # noqa: E402
 from runtime.evaluation.synth import JPEG_QUALITY, sample  # noqa: E402
@@ -96,7 +97,7 @@ def ecd_images(root: Path) -> list[tuple[str, np.ndarray]]:
 
     with open(root / "gt.csv", newline="") as fh:
         names = [row["file"] for row in csv.DictReader(fh)]
-    return [(name, cv2.imread(str(root / name), cv2.IMREAD_COLOR)) for name in names]
+    return [(name, load_bgr(root / name, None)) for name in names]       # not imread: any file name
 
 
 def report(label: str, rows: list[tuple[str, float, float, float, int, bool]]) -> tuple[float, float]:

@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 
 from runtime.archs import ARCH_SPECS
+from runtime.pipeline.image import save_image
 
 from .bench_models import BACKENDS as BACKEND_ORDER
 
@@ -275,7 +276,7 @@ def write_outputs(res: dict, folder: Path, stem: str = "bench") -> dict[str, Pat
     paths = {"json": folder / f"{stem}.json", "md": folder / f"{stem}.md", "png": folder / f"{stem}.png"}
     paths["json"].write_text(json.dumps(res, indent=1) + "\n")
     paths["md"].write_text(markdown(res))
-    if not cv2.imwrite(str(paths["png"]), chart(res)):
+    if not save_image(paths["png"], chart(res)):
         raise OSError(f"could not write {paths['png']}")
     return paths
 
@@ -292,8 +293,8 @@ def main(argv: list[str] | None = None) -> int:
         Path(args.md).write_text(text)
     else:
         print(text)
-    if args.png:
-        cv2.imwrite(args.png, chart(res))
+    if args.png and not save_image(args.png, chart(res)):
+        raise OSError(f"could not write {args.png}")
     return 0
 
 

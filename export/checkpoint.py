@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import math
 import pickle
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -89,6 +90,7 @@ def read_state_dict(path: str | Path, trust_pickle: bool = False) -> dict[str, t
         except Exception as exc:
             raise CheckpointError(f"cannot read {path} as a .npz tensor file: {exc}") from None
     else:
+        _check_torch_zip(path)
         try:
             obj = _torch_load(path, trust_pickle)
         except CheckpointError:
@@ -119,6 +121,10 @@ def _check_npz_headers(data, path: Path) -> None:
     """Each member's ``.npy`` header, read before its data: real numbers only (no objects, strings or complex
     values), at most ``MAX_ELEMENTS`` in all."""
     total = 0
+    others = [n for n in data.zip.namelist() if not n.endswith(".npy")]
+    if others:                          # numpy reads such a member raw, past any header check
+        raise CheckpointError(f"{path} holds {others[0]!r}, which is no .npy member; it was not written by "
+                              "numpy.savez or `sofi-edge convert`.")
     for key in data.files:
         if key == NPZ_ARCH_KEY:
             continue
@@ -132,6 +138,34 @@ def _check_npz_headers(data, path: Path) -> None:
         if total > MAX_ELEMENTS:
             raise CheckpointError(f"{path} declares more than {MAX_ELEMENTS} numbers (at {key}, {shape}); the "
                                   "models hold at most ~83 M: it is no checkpoint of theirs.")
+
+
+MAX_TENSOR_BYTES = MAX_ELEMENTS * 8   # float64 at the element cap
+STORED_SLACK = 1 << 20               # torch.save stores its records uncompressed; small ones may be deflated
+
+
+def _check_torch_zip(path: Path) -> None:
+    """The records of a zip-format ``.pth``, from its directory before torch reads them: at most
+    ``MAX_TENSOR_BYTES`` in all, and none inflating beyond what it holds by more than ``STORED_SLACK``
+    (torch writes them stored: a 9.4 MB file deflated to 2 GiB is crafted). The legacy format is no zip
+    and costs what it holds on disk."""
+    if not zipfile.is_zipfile(path):
+        return
+    try:
+        with zipfile.ZipFile(path) as archive:
+            infos = archive.infolist()
+    except (zipfile.BadZipFile, OSError, ValueError) as exc:
+        raise CheckpointError(f"cannot read {path} as a PyTorch checkpoint ({exc}); is it a complete .pth file?") \
+            from None
+    total = sum(i.file_size for i in infos)
+    if total > MAX_TENSOR_BYTES:
+        raise CheckpointError(f"{path} holds {total} bytes once inflated, more than {MAX_TENSOR_BYTES}; the models "
+                              "hold at most ~83 M numbers: it is no checkpoint of theirs.")
+    for info in infos:
+        if info.file_size > info.compress_size + STORED_SLACK:
+            raise CheckpointError(f"{path}: its record {info.filename} inflates from {info.compress_size} to "
+                                  f"{info.file_size} bytes; torch.save writes records uncompressed: the file is "
+                                  "crafted.")
 
 
 def _normalise(sd: dict, path: Path | str = "checkpoint") -> dict[str, torch.Tensor]:

@@ -94,10 +94,10 @@ class MSDeformAttn : public ov::op::Op {
     NODE_VALIDATION_CHECK(this, type.is_dynamic() || type == ov::element::f32, "MSDeformAttn: value must be float32, got ",
                           type);
     // The level table is read as int64 below: a float one (1e30, NaN) would be converted out of range (UB).
-    // Integers only (the CPU plugin compiles the file's int64 constants as i32).
+    // int64 as exported, or i32 (the CPU plugin compiles the file's int64 constants as i32).
     for (size_t i : {size_t{1}, size_t{2}}) {
       const ov::element::Type t = get_input_element_type(i);
-      NODE_VALIDATION_CHECK(this, t.is_dynamic() || t.is_integral_number(), "MSDeformAttn: ",
+      NODE_VALIDATION_CHECK(this, t.is_dynamic() || t == ov::element::i64 || t == ov::element::i32, "MSDeformAttn: ",
                             i == 1 ? "spatial_shapes" : "level_start_index", " must be int64, got ", t);
     }
     const ov::PartialShape& value = get_input_partial_shape(0);

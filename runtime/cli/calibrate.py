@@ -12,6 +12,7 @@ import cv2
 from runtime.cli.common import (Progress, add_camera_flags, add_lines_flags, add_progress_flag, add_session_flags,
                                 check_camera, check_ensemble, classical_options, error_exit)
 from runtime.errors import ImageReadError, InputTooLargeError, InvalidOptionError, ModelRunError, SofiEdgeError
+from runtime.pipeline.image import save_image
 from runtime.pipeline.sources import (IMAGE_EXTS, VIDEO_EXTS, Source, expand_inputs, frames,  # noqa: F401 - also read
                                       printable)                                                # from here
 
@@ -28,41 +29,33 @@ TABLE_HEADER = f"{'pitch':>8} {'roll':>8} {'vfov':>7} {'hfov':>7} {'focal_px':>9
 
 
 class DrawWriter:
-    """Writes annotated images to a folder under unique names, never over one of the inputs."""
+    """Writes annotated images to a folder under unique names, never over a file already there."""
 
-    def __init__(self, folder: str | None, inputs: list[Source] = ()) -> None:
+    def __init__(self, folder: str | None) -> None:
         self.folder = Path(folder) if folder else None
         self.used: set[str] = set()
-        self.inputs = set()
         if self.folder:
             try:
                 self.folder.mkdir(parents=True, exist_ok=True)
             except OSError as exc:
                 raise InvalidOptionError(f"--draw {printable(folder)}: cannot make that folder "
                                          f"({exc.strerror or exc}); name a new or existing folder.") from None
-            self.inputs = {self._real(s.path) for s in inputs}
-
-    @staticmethod
-    def _real(path: Path) -> str:
-        return os.path.realpath(path)
 
     def write(self, source: Source, frame: int | None, image, cal) -> None:
         if not self.folder:
             return
         stem = source.path.stem if frame is None else f"{source.path.stem}_f{frame:06d}"
         name, n = f"{stem}.jpg", 1
-        # "a.jpg" drawn into the folder that holds it would replace the photo: it becomes "a_2.jpg".
-        while name in self.used or self._real(self.folder / name) in self.inputs:
+        # A file already there is never replaced: "a.jpg" drawn into the folder that holds it (or holds
+        # another a.jpg) becomes "a_2.jpg"; a rerun into the same folder adds "_2", "_3", ...
+        while name in self.used or os.path.lexists(self.folder / name):
             n += 1
             name = f"{stem}_{n}.jpg"
         self.used.add(name)
         target = self.folder / name
-        # Encoded here and written by Python: OpenCV's imwrite crashes on a name that is not UTF-8.
-        ok, data = cv2.imencode(".jpg", cal.draw(image))
         try:
-            if not ok:
+            if not save_image(target, cal.draw(image)):
                 raise OSError("OpenCV cannot encode the drawing")
-            target.write_bytes(data.tobytes())
         except OSError as exc:
             raise ImageReadError(f"cannot write {printable(str(target))} ({exc.strerror or exc}); check the "
                                  "--draw folder.") from None
@@ -103,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
         from runtime.pipeline.exif import exif_reading
     sources, bad = expand_inputs(args.paths)
     try:
-        drawer = DrawWriter(args.draw, sources)
+        drawer = DrawWriter(args.draw)
     except SofiEdgeError as exc:
         return error_exit(prog, exc)
     for path, why in bad:
@@ -179,7 +172,8 @@ def register(subparsers) -> None:
                    help="exported model, or 'classical' (the default: weight-free vanishing points)")
     p.add_argument("--json", action="store_true", help="one JSON object per image on stdout (else a table)")
     p.add_argument("--include-lines", action="store_true", help="with --json: every segment with class and score")
-    p.add_argument("--draw", metavar="OUT_DIR", help="write images annotated with horizon, zenith and lines")
+    p.add_argument("--draw", metavar="OUT_DIR", help="write images annotated with horizon, zenith and lines into this folder "
+                                                    "(a file already there is never replaced: a.jpg becomes a_2.jpg)")
     add_session_flags(p)
     p.add_argument("--max-pixels", type=float, default=C.MAX_IMAGE_PIXELS, metavar="N",
                    help=f"refuse images and video frames of more pixels, before decoding them "

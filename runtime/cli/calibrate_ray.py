@@ -13,6 +13,7 @@ import sys
 
 from runtime.cli.common import classical_options, error_exit
 from runtime.errors import SofiEdgeError
+from runtime.pipeline.sources import is_utf8, printable
 
 PROG = "sofi-edge calibrate"
 # Single-process options that have no meaning for a --ray run (rows go to --out, one per image).
@@ -61,6 +62,12 @@ def run(args: argparse.Namespace) -> int:
             return error_exit(PROG, f"{label} is not available with --ray")
     if args.every != 1:
         return error_exit(PROG, "--every is not available with --ray (videos are not expanded there)")
+    # Ray records the process's command line (read from /proc, not sys.argv) as UTF-8: an argument that is
+    # not made ray.init fail with a cause that named the cluster. Inside a folder such a name is an error row.
+    odd = next((a for a in sys.argv if not is_utf8(a)), None)
+    if odd is not None:
+        return error_exit(PROG, f"the argument {printable(odd)} is not valid UTF-8, which Ray cannot record in its "
+                                "job; rename the file, or pass the folder that holds it (it then gets an error row)")
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(logging.Formatter(f"\n{PROG}: %(message)s"))
     logging.getLogger("sofi_edge.collection").addHandler(handler)     # worker failures and restarts
@@ -90,7 +97,6 @@ def run(args: argparse.Namespace) -> int:
             ray.shutdown()
     print(f"{PROG}: {summary.line()}", file=sys.stderr)
     if summary.pending:
-        from runtime.pipeline.sources import printable
         shown = ", ".join(printable(k) for k in summary.pending[:5]) + (" …" if len(summary.pending) > 5 else "")
         print(f"{PROG}: {len(summary.pending)} input(s) have no row because workers kept failing on them "
               f"({shown}); rerun the same command to retry them", file=sys.stderr)

@@ -147,8 +147,9 @@ def _run_one(args: argparse.Namespace, out: Path, summary_out: dict | None = Non
         return error_exit(PROG, exc)
     if summary_out is not None:
         summary_out.update(summary)
+    from runtime.pipeline.sources import printable
     for name, msg in run_.failures:
-        print(f"{PROG}: {name}: {msg}; skipped", file=sys.stderr)
+        print(f"{PROG}: {printable(name)}: {printable(str(msg))}; skipped", file=sys.stderr)
     _print_summary(summary, paths)
     return 1 if run_.failures else 0
 

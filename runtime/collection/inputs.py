@@ -12,9 +12,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Iterable
 
-from runtime.pipeline.sources import expand_inputs, printable
+from runtime.pipeline.sources import expand_inputs, is_utf8, printable
 from runtime.collection.rows import error_row
 
+NOT_UTF8_MARK = "(name not UTF-8)"
 NOT_UTF8 = ("its name is not valid UTF-8, which the results' input column (Parquet strings, JSON) cannot hold; "
             "rename the file, or calibrate it without --ray")
 VIDEO_UNSUPPORTED = ("videos are not calibrated with --ray (frames would be decoded one after another on one "
@@ -39,19 +40,20 @@ def list_work(paths: Iterable[str]) -> tuple[list[WorkItem], list[dict[str, Any]
     seen: set[str] = set()
     index = 0
     for raw, why in bad:
-        key = raw if _utf8(raw) else printable(raw)
+        key = raw if is_utf8(raw) else f"{printable(raw)} {NOT_UTF8_MARK}"
         if key not in seen:
             seen.add(key)
-            failed.append(error_row(key, index, f"{key}: {why}", "ImageReadError"))
+            failed.append(error_row(key, index, f"{printable(raw)}: {why}", "ImageReadError"))
             index += 1
     for source in sources:
         name = str(source.path)
-        key = name if _utf8(name) else printable(name)   # the key shows the name's bytes: not a path then
+        # The key of a name that is not UTF-8 shows its bytes, marked: a real name that reads the same differs.
+        key = name if is_utf8(name) else f"{printable(name)} {NOT_UTF8_MARK}"
         if key in seen:
             continue
         seen.add(key)
         if key != name:
-            failed.append(error_row(key, index, f"{key}: {NOT_UTF8}", "ImageReadError"))
+            failed.append(error_row(key, index, f"{printable(name)}: {NOT_UTF8}", "ImageReadError"))
         elif source.video:
             failed.append(error_row(key, index, f"{key}: {VIDEO_UNSUPPORTED}", "ImageReadError"))
         else:
@@ -59,11 +61,3 @@ def list_work(paths: Iterable[str]) -> tuple[list[WorkItem], list[dict[str, Any]
         index += 1
     return items, failed
 
-
-def _utf8(name: str) -> bool:
-    """Whether ``name`` is UTF-8 text (a file name that is not is held by Python as surrogates)."""
-    try:
-        name.encode("utf-8")
-    except UnicodeEncodeError:
-        return False
-    return True

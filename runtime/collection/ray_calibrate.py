@@ -48,6 +48,7 @@ from runtime.collection.results import PartWriter, ResultsFolder
 from runtime.collection.rows import KEY, rows_to_table
 from runtime.collection.worker import CalibratorWorker, make_calibrator
 from runtime.errors import CollectionError, MissingExtraError, ModelRunError
+from runtime.pipeline.sources import is_utf8, printable
 
 RAY_EXTRA = "pip install 'sofi-edge[ray]'"
 DEFAULT_BATCH = 8
@@ -151,6 +152,9 @@ class _Model:
 
     def __init__(self, ray, model: str | Path | None, options: dict[str, Any], ship: bool | str) -> None:
         self.name = None if model is None else str(model)
+        if self.name is not None and not is_utf8(self.name):   # every row records it as a Parquet string
+            raise CollectionError(f"the model's name {printable(self.name)} is not valid UTF-8, which the rows' "
+                                  "model_file column cannot hold; rename the file.")
         # Opening it here gives a clear error (missing file, no metadata, custom op not built) at once,
         # instead of every actor dying in its constructor.
         probe = make_calibrator(self.name, None if model is None else Path(model), 1,

@@ -31,6 +31,7 @@ META_NAME = "_sofi_edge_run.json"
 LOCK_NAME = ".sofi_edge.lock"
 TMP_PREFIX = ".tmp-"
 MAX_META_BYTES = 1 << 16          # what produced the rows: a few hundred bytes
+MAX_RECORD_BYTES = 1 << 24        # a JSON Lines row: ~0.5 kB, ~100 kB with --include-lines
 
 
 def output_format(out: str | Path) -> str:
@@ -109,7 +110,7 @@ class ResultsFolder:
             if len(data) > MAX_META_BYTES:
                 raise ValueError(f"more than {MAX_META_BYTES} bytes")
             held = json.loads(data.decode("utf-8"))
-        except ValueError as exc:
+        except (ValueError, RecursionError) as exc:      # RecursionError: 60 000 nested brackets
             raise CollectionError(f"{meta} is unreadable ({exc}); delete the folder to start over.") from None
         if not isinstance(held, dict):
             raise CollectionError(f"{meta} holds a JSON {type(held).__name__}, not the record sofi-edge writes; "
@@ -145,8 +146,15 @@ class ResultsFolder:
             if self.format == "parquet":
                 import pyarrow.parquet as pq
                 return pq.read_table(part, columns=columns).to_pylist()
+            rows = []
             with open(part, encoding="utf-8") as f:
-                return [record_to_row(json.loads(line)) for line in f if line.strip()]
+                # A line at most MAX_RECORD_BYTES: a 400 MB part of one line took 815 MB to scan.
+                while line := f.readline(MAX_RECORD_BYTES + 1):
+                    if len(line) > MAX_RECORD_BYTES:
+                        raise ValueError(f"a line longer than {MAX_RECORD_BYTES} characters")
+                    if line.strip():
+                        rows.append(record_to_row(json.loads(line)))
+            return rows
         except Exception as exc:      # pyarrow/json raise many types; all mean the same: this file is bad
             raise CollectionError(f"part file {part} is unreadable ({exc}); delete it and rerun to recompute "
                                   "its inputs.") from exc
@@ -168,10 +176,20 @@ class ResultsFolder:
     # ---------------------------------------------------------------- writing
     def _atomic_write(self, final: Path, data: bytes | None = None, writer=None) -> None:
         tmp = final.with_name(TMP_PREFIX + final.name)
+        # Whatever sits at the temporary name goes first: a FIFO planted there hung the write, a link was
+        # written through (and then renamed into place).
+        if tmp.is_symlink() or tmp.exists():
+            try:
+                tmp.unlink()
+            except OSError as exc:
+                raise CollectionError(f"{tmp} is in the way and cannot be removed ({exc.strerror or exc}); remove "
+                                      "it.") from None
         if writer is not None:
             writer(tmp)
         else:
-            tmp.write_bytes(data)
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0), 0o644)
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
         os.replace(tmp, final)

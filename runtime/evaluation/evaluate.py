@@ -30,7 +30,7 @@ from runtime.evaluation.datasets import Item, read_segments
 from runtime.pipeline.decode import decode_outputs
 from runtime.errors import EvaluationError, SofiEdgeError
 from runtime.pipeline.exif import exif_reading
-from runtime.pipeline.image import load_bgr
+from runtime.pipeline.image import load_bgr, save_image
 
 LAYERS: dict[str, int | None] = {"final": None, "aux4": 4}
 DEFAULT_PROTOCOL: dict[str, str] = {"gsv": "resize", "holicity": "resize", "hlw": "crop", "synthetic": "crop",
@@ -289,7 +289,7 @@ def plot_cumulative(rows: list[dict], summary: dict, path: Path) -> None:
         curves = [(name, np.array([r[col] for r in rows])) for name, col in
                   (("up direction", "angle-err"), ("pitch", "pitch-err"), ("roll", "roll-err"), ("FoV", "fovy-err"))]
         panels.append(cdf_panel(curves, ANGLE_XMAX, "error (degrees)", "camera errors"))
-    if not cv2.imwrite(str(path), np.hstack(panels)):
+    if not save_image(path, np.hstack(panels)):        # not cv2.imwrite: it crashes on a name that is not UTF-8
         raise EvaluationError(f"cannot write {path}; check the --out folder.")
 
 

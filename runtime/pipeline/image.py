@@ -37,9 +37,9 @@ OPENCV_PIXELS_ENV: str = "OPENCV_IO_MAX_IMAGE_PIXELS"
 HEADER_BYTES: int = 65536        # the head the size probes read first; a TIFF's IFD or a JPEG's frame header
                                  # beyond it is read where it lies (``late_size``)
 # A file is read whole before it is decoded (some formats keep their size at the end), so its length is
-# held to what an image within the pixel limit can take: 8 bytes a pixel (16-bit RGBA, uncompressed) and
+# held to what an image within the pixel limit can take: 16 bytes a pixel (float32 RGBA, uncompressed) and
 # 16 MiB of metadata. A 1.2 GB file of junk was read in full before "not a readable image".
-FILE_BYTES_PER_PIXEL: int = 8
+FILE_BYTES_PER_PIXEL: int = 16
 FILE_SLACK_BYTES: int = 1 << 24
 # OpenCV reads the variable once, at its first decode, which this import precedes in the runtime.
 os.environ.setdefault(OPENCV_PIXELS_ENV, str(MAX_PIXELS))
@@ -129,6 +129,16 @@ def _read_file(path: Path, max_pixels: int | None) -> np.ndarray:
             "of metadata); refused before decoding. Raise --max-pixels (max_pixels= in the API) if it is a real "
             "photo.")
     return np.frombuffer(data, dtype=np.uint8)
+
+
+def save_image(path: str | Path, image: np.ndarray, params: list[int] | None = None) -> bool:
+    """``cv2.imwrite`` by another road: encoded by OpenCV (format from the suffix), written by Python, since
+    OpenCV's binding crashes on a file name that is not UTF-8. False when OpenCV cannot encode it; OSError
+    when the file cannot be written."""
+    ok, data = cv2.imencode(Path(path).suffix or ".png", image, params or [])
+    if ok:
+        Path(path).write_bytes(data.tobytes())
+    return bool(ok)
 
 
 def to_gray(image: np.ndarray) -> np.ndarray:

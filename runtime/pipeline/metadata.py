@@ -157,15 +157,19 @@ def read_props_raw(path: Path) -> dict[str, str]:
     ``sofi_edge.*`` key as :func:`check_unique_keys` does."""
     entries = read_metadata_props(path)
     check_unique_keys(path, entries)
-    return dict(entries)
+    for key, value in entries:
+        if key is not None and key.startswith(PREFIX) and value is None:
+            raise ModelMetadataError(f"{path}: metadata key {key!r} holds no UTF-8 text of at most 1 MiB; the file "
+                                     "is malformed or was not written by `sofi-edge export`: re-export it.")
+    return {k: v for k, v in entries if k is not None and v is not None}
 
 
-def check_unique_keys(path: Path, entries: list[tuple[str, str]] | None = None) -> None:
+def check_unique_keys(path: Path, entries: list[tuple[str | None, str | None]] | None = None) -> None:
     """Raise ModelMetadataError when the file repeats a ``sofi_edge.*`` key: onnxruntime reads the last of
     them and OpenVINO the first, so the two engines would configure themselves differently from one file."""
     seen: set[str] = set()
     for key, _ in read_metadata_props(path) if entries is None else entries:
-        if key.startswith(PREFIX):
+        if key is not None and key.startswith(PREFIX):
             if key in seen:
                 raise ModelMetadataError(
                     f"{path}: metadata key {key!r} appears more than once (onnxruntime reads the last, OpenVINO "

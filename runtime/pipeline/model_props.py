@@ -13,98 +13,109 @@ from pathlib import Path
 from typing import BinaryIO
 
 METADATA_PROPS = 14               # ModelProto.metadata_props: repeated StringStringEntryProto
-MAX_ENTRY_BYTES = 1 << 20         # an entry is a key and a value; the schema holds ours to 64 KiB
-MAX_ENTRIES = 4096
-_VARINT, _FIXED64, _LEN, _FIXED32 = 0, 1, 2, 5
+MAX_TEXT_BYTES = 1 << 20          # a key or value kept (the schema holds ours to 64 KiB); longer ones are
+                                  # kept as None: still counted, never read
+MAX_GROUP_DEPTH = 128             # protobuf's own recursion limit is 100
+_VARINT, _FIXED64, _LEN, _START, _END, _FIXED32 = 0, 1, 2, 3, 4, 5
 
 
-def _varint(f: BinaryIO) -> int | None:
-    """A base-128 varint, or None at the end of the file or when it runs past 10 bytes."""
-    value = 0
-    for shift in range(0, 70, 7):
-        byte = f.read(1)
-        if not byte:
-            return None
-        value |= (byte[0] & 0x7F) << shift
-        if byte[0] < 0x80:
-            return value
-    return None
+class _Stop(Exception):
+    """The bytes are no protobuf this walk can follow (the engines refuse such a file themselves)."""
 
 
-def _entry(data: bytes) -> tuple[str, str] | None:
-    """(key, value) of one StringStringEntryProto (unknown fields skipped, the last of a repeated one kept, as
-    protobuf reads it); None when it is not one, or its key or value is not UTF-8 (no sofi_edge key then)."""
-    fields: dict[int, bytes] = {}
-    at = 0
-    while at < len(data):
-        tag, at = _varint_in(data, at)
-        if tag is None:
-            return None
-        wire = tag & 7
+class _Reader:
+    """Varints and fields of a file, read forward; lengths checked against the file's end."""
+
+    def __init__(self, f: BinaryIO, end: int) -> None:
+        self.f, self.end = f, end
+
+    def varint(self) -> int:
+        value = 0
+        for shift in range(0, 70, 7):
+            byte = self.f.read(1)
+            if not byte:
+                raise _Stop
+            value |= (byte[0] & 0x7F) << shift
+            if byte[0] < 0x80:
+                return value
+        raise _Stop
+
+    def skip(self, wire: int, field: int, depth: int = 0) -> None:
+        """Skip one field's value of wire type ``wire`` (a group up to its matching end tag)."""
         if wire == _VARINT:
-            value, at = _varint_in(data, at)
-            if value is None:
-                return None
+            self.varint()
         elif wire in (_FIXED64, _FIXED32):
-            at += 8 if wire == _FIXED64 else 4
+            self.seek(8 if wire == _FIXED64 else 4)
         elif wire == _LEN:
-            size, at = _varint_in(data, at)
-            if size is None:
-                return None
-            if tag >> 3 in (1, 2):
-                fields[tag >> 3] = data[at:at + size]
-            at += size
+            self.seek(self.varint())
+        elif wire == _START and depth < MAX_GROUP_DEPTH:
+            while True:
+                tag = self.varint()
+                if tag & 7 == _END:
+                    if tag >> 3 != field:
+                        raise _Stop
+                    return
+                self.skip(tag & 7, tag >> 3, depth + 1)
         else:
+            raise _Stop
+
+    def seek(self, n: int) -> None:
+        if self.f.tell() + n > self.end:
+            raise _Stop
+        self.f.seek(n, 1)
+
+    def text(self, n: int) -> str | None:
+        """``n`` bytes as UTF-8 text; None when longer than MAX_TEXT_BYTES or not UTF-8."""
+        if n > MAX_TEXT_BYTES:
+            self.seek(n)
             return None
-        if at > len(data):
+        if self.f.tell() + n > self.end:
+            raise _Stop
+        try:
+            return self.f.read(n).decode("utf-8")
+        except UnicodeDecodeError:
             return None
-    try:
-        return fields.get(1, b"").decode("utf-8"), fields.get(2, b"").decode("utf-8")
-    except UnicodeDecodeError:
-        return None
 
 
-def _varint_in(data: bytes, at: int) -> tuple[int | None, int]:
-    value = 0
-    for shift in range(0, 70, 7):
-        if at >= len(data):
-            return None, at
-        byte = data[at]
-        at += 1
-        value |= (byte & 0x7F) << shift
-        if byte < 0x80:
-            return value, at
-    return None, at
+def _entry(r: _Reader, end: int) -> tuple[str | None, str | None]:
+    """(key, value) of the StringStringEntryProto ending at ``end`` (unknown fields skipped, the last of a
+    repeated one kept, as protobuf reads it)."""
+    fields: dict[int, str | None] = {1: "", 2: ""}
+    while r.f.tell() < end:
+        tag = r.varint()
+        if tag & 7 == _LEN and tag >> 3 in (1, 2):
+            fields[tag >> 3] = r.text(r.varint())
+        else:
+            r.skip(tag & 7, tag >> 3)
+    if r.f.tell() != end:
+        raise _Stop
+    return fields[1], fields[2]
 
 
-def read_metadata_props(path: str | Path) -> list[tuple[str, str]]:
-    """The ``(key, value)`` entries of ``path``'s metadata_props, in file order. A file this walk cannot
-    follow (not a protobuf, a group field, a length past its end) gives the entries read up to there:
-    onnxruntime and OpenVINO parse the file themselves and refuse what is malformed."""
-    entries: list[tuple[str, str]] = []
+def read_metadata_props(path: str | Path) -> list[tuple[str | None, str | None]]:
+    """The ``(key, value)`` entries of ``path``'s metadata_props, in file order; a key or value that is not
+    UTF-8 or is over MAX_TEXT_BYTES is None. A file this walk cannot follow (not a protobuf, a length past
+    its end) gives the entries read up to there: onnxruntime and OpenVINO parse the file themselves and
+    refuse what is malformed."""
+    entries: list[tuple[str | None, str | None]] = []
     with open(path, "rb") as f:
-        size = f.seek(0, 2)
+        r = _Reader(f, f.seek(0, 2))
         f.seek(0)
-        while len(entries) < MAX_ENTRIES:
-            tag = _varint(f)
-            if tag is None:
-                break
-            wire = tag & 7
-            if wire == _VARINT:
-                if _varint(f) is None:
-                    break
-            elif wire in (_FIXED64, _FIXED32):
-                f.seek(8 if wire == _FIXED64 else 4, 1)
-            elif wire == _LEN:
-                length = _varint(f)
-                if length is None or f.tell() + length > size:
-                    break
-                if tag >> 3 == METADATA_PROPS and length <= MAX_ENTRY_BYTES:
-                    entry = _entry(f.read(length))
-                    if entry is not None:
-                        entries.append(entry)
+        try:
+            while f.tell() < r.end:
+                tag = r.varint()
+                if tag & 7 == _LEN and tag >> 3 == METADATA_PROPS:
+                    length = r.varint()
+                    if f.tell() + length > r.end:
+                        raise _Stop
+                    entry_end = f.tell() + length
+                    r.end, outer = entry_end, r.end
+                    try:
+                        entries.append(_entry(r, entry_end))
+                    finally:
+                        r.end = outer
                 else:
-                    f.seek(length, 1)
-            else:                                   # groups (wire types 3, 4): not in ModelProto
-                break
+                    r.skip(tag & 7, tag >> 3)
+        except _Stop:
+            pass
     return entries

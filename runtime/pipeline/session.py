@@ -14,7 +14,7 @@ import onnxruntime as ort
 
 from custom_ops import msda
 from custom_ops.paths import BUILD_COMMAND
-from runtime.errors import CustomOpLibraryError, ModelLoadError, ProviderError
+from runtime.errors import CustomOpLibraryError, ModelLoadError, ModelMetadataError, ProviderError
 from runtime.pipeline.metadata import ModelSpec, check_unique_keys, read_props_raw
 
 CPU, CUDA = "CPUExecutionProvider", "CUDAExecutionProvider"
@@ -182,7 +182,12 @@ def open_model(model_path: str | Path, providers: str | list[str] | None = None,
     path = Path(model_path)
     session = open_session(path, providers=providers, threads=threads, custom_ops=custom_ops, optimize=optimize)
     check_unique_keys(path)
-    spec = ModelSpec.from_props(dict(session.get_modelmeta().custom_metadata_map), source=str(path))
+    try:
+        props = dict(session.get_modelmeta().custom_metadata_map)
+    except UnicodeDecodeError as exc:                   # a key or value that is not UTF-8, anyone's
+        raise ModelMetadataError(f"{path}: its metadata holds text that is not UTF-8 ({exc.reason} at byte "
+                                 f"{exc.start}); the file is malformed: re-export it.") from None
+    spec = ModelSpec.from_props(props, source=str(path))
     used = session.get_providers()
     if providers == "cuda" and CUDA not in used:
         raise ProviderError(f"CUDA was requested but onnxruntime could not use a GPU for {path} "

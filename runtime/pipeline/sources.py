@@ -39,15 +39,22 @@ def printable(text: str) -> str:
     return _CONTROL.sub(lambda m: f"\\x{ord(m.group()):02x}", shown)
 
 
+def is_utf8(name: str) -> bool:
+    """Whether ``name`` is UTF-8 text (a file name that is not is held by Python as surrogates)."""
+    try:
+        name.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
+
+
 def opencv_name(path: Path) -> str:
     """``path`` as OpenCV's functions that take a file name need it: UTF-8 text. A name that is not (bytes
     Python holds as surrogates) crashes OpenCV's binding, so it is an ImageReadError here."""
     name = str(path)
-    try:
-        name.encode("utf-8")
-    except UnicodeEncodeError:
+    if not is_utf8(name):
         raise ImageReadError(f"{printable(name)}: its name is not valid UTF-8, which OpenCV cannot open as a "
-                             "video; rename the file.") from None
+                             "video; rename the file.")
     return name
 
 

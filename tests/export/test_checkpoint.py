@@ -228,3 +228,23 @@ def test_weights_of_the_wrong_type_or_not_finite_are_named(tmp_path, ctrlc_weigh
                                               r"torch.float32") as err:
         export.load_checkpoint(export.build_model("ctrlc"), tmp_path / "int8.pth")
     assert "\n" not in str(err.value)
+
+
+def test_crafted_zip_records_are_refused_from_the_directory(tmp_path):
+    # A raw (non-.npy) member that numpy reads past its header check; a .pth whose record is deflated
+    # (torch.save stores them): 256 KB inflated to 256 MB before the element cap could apply.
+    import zipfile
+
+    np.savez(tmp_path / "raw.npz", w=np.zeros(3, np.float32))
+    with zipfile.ZipFile(tmp_path / "raw.npz", "a", compression=zipfile.ZIP_DEFLATED) as archive:
+        archive.writestr("w", bytes(1 << 20))
+    with pytest.raises(CheckpointError, match="raw.npz holds 'w', which is no .npy member"):
+        read_state_dict(tmp_path / "raw.npz")
+    torch.save({"model": {"w": torch.zeros(1 << 20)}}, tmp_path / "stored.pth")
+    assert read_state_dict(tmp_path / "stored.pth")["w"].shape == (1 << 20,)
+    with zipfile.ZipFile(tmp_path / "stored.pth") as src, \
+            zipfile.ZipFile(tmp_path / "deflated.pth", "w", compression=zipfile.ZIP_DEFLATED) as dst:
+        for info in src.infolist():
+            dst.writestr(info.filename, src.read(info))
+    with pytest.raises(CheckpointError, match=r"deflated.pth: its record .*data/0 inflates from \d+ to 4194304 bytes"):
+        read_state_dict(tmp_path / "deflated.pth")

@@ -357,11 +357,25 @@ def test_a_name_that_is_not_utf8_is_its_own_error_row(ray_session, collection, t
     summary = calibrate_dataset([folder], out=tmp_path / "names.parquet", actors=1, batch_size=3, progress=False)
     assert (summary.computed, summary.failed, summary.pending) == (3, 1, [])
     rows = {r["input"]: r for r in read_table(summary.out).to_pylist()}
-    assert sorted(rows) == [f"{folder}/a.jpg", f"{folder}/b\\xff.jpg", f"{folder}/c\nd.jpg"]
-    assert rows[f"{folder}/b\\xff.jpg"]["error"].endswith("its name is not valid UTF-8, which the results' input "
-                                                          "column (Parquet strings, JSON) cannot hold; rename the "
-                                                          "file, or calibrate it without --ray")
+    odd = f"{folder}/b\\xff.jpg (name not UTF-8)"
+    assert sorted(rows) == [f"{folder}/a.jpg", odd, f"{folder}/c\nd.jpg"]
+    assert rows[odd]["error"] == (f"{folder}/b\\xff.jpg: its name is not valid UTF-8, which the results' input "
+                                  "column (Parquet strings, JSON) cannot hold; rename the file, or calibrate it "
+                                  "without --ray")
     assert rows[f"{folder}/a.jpg"]["ok"] and rows[f"{folder}/c\nd.jpg"]["ok"]
+    # A real name that reads like the shown bytes is another input (it was dropped as the same key).
+    (folder / "b\\xff.jpg").write_bytes((collection / "synth_000001.jpg").read_bytes())
+    items, failed = list_work([folder])
+    assert [w.key for w in items] == [f"{folder}/a.jpg", f"{folder}/b\\xff.jpg", f"{folder}/c\nd.jpg"]
+    assert [r["input"] for r in failed] == [f"{folder}/b\\xff.jpg (name not UTF-8)"]
+    # Such a name on the command line: Ray records the command line as UTF-8, and ray.init failed naming the
+    # cluster; now the cause is named before Ray starts, and its folder is the way round.
+    res = cli([folder / "a.jpg", folder / os.fsdecode(b"b\xff.jpg"), "--ray", ray_session, "--out",
+               tmp_path / "cli.parquet"])
+    assert res.returncode == 2 and f"the argument {folder}/b\\xff.jpg is not valid UTF-8" in res.stderr, res.stderr
+    with pytest.raises(CollectionError, match=r"the model's name .*m\\xff.onnx is not valid UTF-8"):
+        calibrate_dataset([folder], tmp_path / os.fsdecode(b"m\xff.onnx"), out=tmp_path / "m.parquet",
+                          progress=False)
 
 
 def test_a_model_that_cannot_run_stops_the_run_and_writes_no_row(ray_session, collection, tmp_path):
@@ -408,9 +422,30 @@ def test_a_crafted_output_folder_is_refused_not_followed(ray_session, collection
         with pytest.raises(CollectionError, match=cause):
             calibrate_dataset([image], out=out, progress=False)
         (out / "_sofi_edge_run.json").unlink()
+    (out / "_sofi_edge_run.json").write_text("[" * 60000)         # json.loads: RecursionError
+    with pytest.raises(CollectionError, match="_sofi_edge_run.json is unreadable"):
+        calibrate_dataset([image], out=out, progress=False)
+    (out / "_sofi_edge_run.json").unlink()
+    # Whatever sits at a temporary name is removed, not written through: a FIFO hung the write, a link
+    # to a file outside was overwritten with the record.
+    victim = tmp_path / "victim.txt"
+    victim.write_text("mine")
+    os.mkfifo(out / (TMP_PREFIX + "_sofi_edge_run.json"))
     (out / (TMP_PREFIX + "x")).mkdir()
     summary = calibrate_dataset([image], out=out, progress=False)
     assert summary.computed == 1 and (out / (TMP_PREFIX + "x")).is_dir()
+    fresh = tmp_path / "fresh.jsonl"
+    fresh.mkdir()
+    (fresh / (TMP_PREFIX + "_sofi_edge_run.json")).symlink_to(victim)
+    assert calibrate_dataset([image], out=fresh, progress=False).computed == 1
+    assert victim.read_text() == "mine" and not (fresh / "_sofi_edge_run.json").is_symlink()
+    assert json.loads((fresh / "_sofi_edge_run.json").read_text())["calibrator"] == "classical"
+    # A JSON Lines part is read a line at a time, each at most 16 MiB (400 MB of one line took 815 MB).
+    with open(out / "part-zzz.jsonl", "wb") as fh:
+        fh.truncate((1 << 24) + 10)
+    with pytest.raises(CollectionError, match="part-zzz.jsonl is unreadable \\(a line longer than 16777216"):
+        calibrate_dataset([image], out=out, progress=False)
+    (out / "part-zzz.jsonl").unlink()
     part = next(out.glob("part-*.jsonl"))
     record = json.loads(part.read_text())
     part.write_text(json.dumps({**record, "input": ["x"]}) + "\n")

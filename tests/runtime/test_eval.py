@@ -8,6 +8,7 @@ import hashlib
 import io
 import json
 import math
+import os
 import re
 import statistics
 import zipfile
@@ -350,6 +351,11 @@ def test_cli_classical_model(fixed_camera_set, tmp_path):
     assert code == (1 if summary["failed"] else 0)
     assert summary["images"] + summary["failed"] == 2 and summary["protocol"] == "none"
     assert (summary["seed"], summary["ensemble"]) == (0, 1)
+    # An --out folder whose name is not UTF-8: the plot was written by cv2.imwrite, which segfaulted on it.
+    odd = tmp_path / os.fsdecode(b"out\xff")
+    cli.main(["eval", "--dataset", "synthetic", "--root", str(fixed_camera_set), "--model", "classical",
+              "--official-lines", "--out", str(odd), "--no-progress"])
+    assert (odd / "cumulative_errors.png").stat().st_size > 1000
 
 
 def test_cli_classical_seed_and_ensemble(fixed_camera_set, tmp_path, capsys):

@@ -527,9 +527,12 @@ def test_draw_never_writes_over_an_input(files, tmp_path):
     folder.mkdir()
     original = files["rocket"].read_bytes()
     (folder / "a.jpg").write_bytes(original)
-    res = cli(["calibrate", folder, "--draw", folder])
+    (folder / "b.jpg").write_bytes(original)                # another photo, not an input of this run
+    cv2.imwrite(str(folder / "b.png"), photo("rocket"))
+    res = cli(["calibrate", folder / "a.jpg", folder / "b.png", "--draw", folder])
     assert res.returncode == 0, res.stderr
     assert (folder / "a.jpg").read_bytes() == original and (folder / "a_2.jpg").is_file()
+    assert (folder / "b.jpg").read_bytes() == original and (folder / "b_2.jpg").is_file()
     # A --draw path that is a file, or lies under one: an option error before anything runs.
     for target in (folder / "a.jpg", folder / "a.jpg" / "sub"):
         res = cli(["calibrate", folder, "--draw", target])
@@ -626,10 +629,10 @@ def test_graph_output_of_the_wrong_shape_is_a_model_error(head, keep, axis, shap
 def _msda_node_changed(path: Path, case: str) -> Path:
     model = onnx.load(str(crafted_msda_model(path, [(4, 4)], [0], 16)))
     node = next(n for n in model.graph.node if n.op_type == C.MSDA_OP)
-    if case == "float_table":                               # read as int64 by OpenVINO's check: UB before
+    if case.endswith("_table"):                             # read as int64 by OpenVINO's check: UB for a float
         at = next(i for i, t in enumerate(model.graph.initializer) if t.name == "spatial_shapes")
-        model.graph.initializer[at].CopyFrom(numpy_helper.from_array(np.array([[1e30, np.nan]], np.float32),
-                                                                     "spatial_shapes"))
+        table = np.array([[1e30, np.nan]], np.float32) if case == "float_table" else np.array([[4, 4]], np.int16)
+        model.graph.initializer[at].CopyFrom(numpy_helper.from_array(table, "spatial_shapes"))
     elif case == "4_inputs":
         del node.input[4]
     else:
@@ -639,6 +642,8 @@ def _msda_node_changed(path: Path, case: str) -> Path:
 
 
 MSDA_NODE_CASES = {  # case: (onnxruntime's cause, OpenVINO's)
+    "int16_table": ("Type 'tensor\\(int16\\)' of input parameter \\(spatial_shapes\\)",
+                    "node is invalid \\(MSDeformAttn: spatial_shapes must be int64, got i16\\)"),
     "float_table": ("Type 'tensor\\(float\\)' of input parameter \\(spatial_shapes\\)",
                     "node is invalid \\(MSDeformAttn: spatial_shapes must be int64, got f32\\)"),
     "4_inputs": ("MSDeformAttn: the node must have 5 inputs .*it has 4",
@@ -667,6 +672,52 @@ def test_metadata_props_are_read_from_the_protobuf_as_onnx_reads_them(tmp_path):
     for junk in (b"", b"\x00" * 10, b"\xff" * 20, b"\x72\xff\xff\xff\xff\x0f"):   # none, or a length past the end
         (tmp_path / "j.onnx").write_bytes(junk)
         assert read_metadata_props(tmp_path / "j.onnx") == []
+
+
+def _field(number: int, payload: bytes) -> bytes:
+    """A length-delimited protobuf field."""
+    def varint(n: int) -> bytes:
+        out = b""
+        while True:
+            out += bytes([(n & 0x7F) | (0x80 if n > 0x7F else 0)])
+            n >>= 7
+            if not n:
+                return out
+    return varint(number << 3 | 2) + varint(len(payload)) + payload
+
+
+def _entry_bytes(key: bytes, value: bytes, extra: bytes = b"") -> bytes:
+    return _field(14, _field(1, key) + extra + _field(2, value))
+
+
+HIDDEN_REPEATS = {  # how the repeated key is hidden from a walker, as protobuf still reads it
+    "plain": b"",
+    "padded": _field(3, b"\0" * (1 << 21)),                # an entry over 1 MiB in all
+    "group_before": bytes([(100 << 3 | 3) & 0x7F | 0x80, (100 << 3 | 3) >> 7, (100 << 3 | 4) & 0x7F | 0x80,
+                           (100 << 3 | 4) >> 7]),           # an unknown top-level group
+    "filler": b"".join(_entry_bytes(f"x{i}".encode(), b"") for i in range(5000)),
+}
+
+
+@pytest.mark.parametrize("hidden", sorted(HIDDEN_REPEATS))
+@pytest.mark.parametrize("engine", ["onnxruntime", "openvino"])
+def test_a_repeated_key_is_found_however_it_is_hidden(hidden, engine, tmp_path):
+    path = toy_model(tmp_path / "m.onnx", "ctrlc")
+    extra = HIDDEN_REPEATS[hidden]
+    tail = _entry_bytes(b"sofi_edge.mean", b"[0.1, 0.2, 0.3]", extra if hidden == "padded" else b"")
+    path.write_bytes(path.read_bytes() + (b"" if hidden == "padded" else extra) + tail)
+    assert [p.key for p in onnx.load(str(path)).metadata_props].count("sofi_edge.mean") == 2
+    with pytest.raises(ModelMetadataError, match="metadata key 'sofi_edge.mean' appears more than once"):
+        Calibrator(path, threads=1, engine=engine)
+
+
+@pytest.mark.parametrize("engine", ["onnxruntime", "openvino"])
+def test_metadata_that_is_not_utf8_is_a_metadata_error(engine, tmp_path):
+    # Anyone's key or value: onnxruntime's map and OpenVINO's rt_info raised UnicodeDecodeError (exit 1).
+    path = toy_model(tmp_path / "m.onnx", "ctrlc")
+    path.write_bytes(path.read_bytes() + _entry_bytes(b"author", b"\xff"))
+    with pytest.raises(ModelMetadataError, match="its metadata holds text that is not UTF-8"):
+        Calibrator(path, threads=1, engine=engine)
 
 
 @pytest.mark.parametrize("engine", ["onnxruntime", "openvino"])

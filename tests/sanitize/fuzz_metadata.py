@@ -58,9 +58,8 @@ def _props_of(fdp: atheris.FuzzedDataProvider) -> None:
         parsed = onnx.load_model_from_string(bytes(raw))
     except Exception:                              # noqa: BLE001 — not a ModelProto: nothing to compare
         return
-    # protobuf keeps a key or value that is not UTF-8 as bytes; the reader leaves such entries out (no
-    # sofi_edge key is one).
-    want = [(p.key, p.value) for p in parsed.metadata_props if isinstance(p.key, str) and isinstance(p.value, str)]
+    # protobuf keeps a key or value that is not UTF-8 as bytes; the reader gives None for it.
+    want = [tuple(t if isinstance(t, str) else None for t in (p.key, p.value)) for p in parsed.metadata_props]
     assert found == want, (found, want)
 
 

@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from runtime import constants as C
-from runtime.errors import (CustomOpLibraryError, EngineError, ModelLoadError, ModelRunError, PrecisionError,
-                            ProviderError, SofiEdgeError)
+from runtime.errors import (CustomOpLibraryError, EngineError, ModelLoadError, ModelMetadataError, ModelRunError,
+                            PrecisionError, ProviderError, SofiEdgeError)
 from runtime.pipeline.metadata import ModelSpec, check_unique_keys
 
 NAME = "openvino"
@@ -86,8 +86,12 @@ def _spec_of(model, path: Path) -> ModelSpec:
     """The sofi-edge metadata of the ONNX file, which OpenVINO keeps under rt_info['framework']."""
     props: dict[str, str] = {}
     if model.has_rt_info(["framework"]):
-        framework = model.get_rt_info(["framework"]).astype(dict)
-        props = {str(k): v.astype(str) if hasattr(v, "astype") else str(v) for k, v in framework.items()}
+        try:
+            framework = model.get_rt_info(["framework"]).astype(dict)
+            props = {str(k): v.astype(str) if hasattr(v, "astype") else str(v) for k, v in framework.items()}
+        except UnicodeDecodeError as exc:              # a key or value that is not UTF-8, anyone's
+            raise ModelMetadataError(f"{path}: its metadata holds text that is not UTF-8 ({exc.reason} at byte "
+                                     f"{exc.start}); the file is malformed: re-export it.") from None
     return ModelSpec.from_props(props, source=str(path))
 
 
