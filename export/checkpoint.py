@@ -149,11 +149,18 @@ def _check_torch_zip(path: Path) -> None:
     ``MAX_TENSOR_BYTES`` in all, and none inflating beyond what it holds by more than ``STORED_SLACK``
     (torch writes them stored: a 9.4 MB file deflated to 2 GiB is crafted). The legacy format is no zip
     and costs what it holds on disk."""
-    if not zipfile.is_zipfile(path):
-        return
+    with open(path, "rb") as f:
+        if f.read(4) != b"PK\x03\x04":           # how torch tells a zip checkpoint (not zipfile's end scan)
+            return
     try:
         with zipfile.ZipFile(path) as archive:
             infos = archive.infolist()
+            with open(path, "rb") as f:
+                end = zipfile._EndRecData(f)     # the end record, where torch's reader (miniz) takes its offset
+        # zipfile finds the central directory before the end record; miniz at the offset that record
+        # states. Where they differ (a second directory planted before the end), each reads another one.
+        if end is None or archive.start_dir != end[zipfile._ECD_OFFSET]:
+            raise zipfile.BadZipFile("its central directory is not where its end record says")
     except (zipfile.BadZipFile, OSError, ValueError) as exc:
         raise CheckpointError(f"cannot read {path} as a PyTorch checkpoint ({exc}); is it a complete .pth file?") \
             from None

@@ -54,7 +54,7 @@ class DrawWriter:
         self.used.add(name)
         target = self.folder / name
         try:
-            if not save_image(target, cal.draw(image)):
+            if not save_image(target, cal.draw(image), exclusive=True):
                 raise OSError("OpenCV cannot encode the drawing")
         except OSError as exc:
             raise ImageReadError(f"cannot write {printable(str(target))} ({exc.strerror or exc}); check the "

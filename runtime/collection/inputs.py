@@ -40,15 +40,14 @@ def list_work(paths: Iterable[str]) -> tuple[list[WorkItem], list[dict[str, Any]
     seen: set[str] = set()
     index = 0
     for raw, why in bad:
-        key = raw if is_utf8(raw) else f"{printable(raw)} {NOT_UTF8_MARK}"
+        key = raw if is_utf8(raw) else _odd_key(raw)
         if key not in seen:
             seen.add(key)
             failed.append(error_row(key, index, f"{printable(raw)}: {why}", "ImageReadError"))
             index += 1
     for source in sources:
         name = str(source.path)
-        # The key of a name that is not UTF-8 shows its bytes, marked: a real name that reads the same differs.
-        key = name if is_utf8(name) else f"{printable(name)} {NOT_UTF8_MARK}"
+        key = name if is_utf8(name) else _odd_key(name)
         if key in seen:
             continue
         seen.add(key)
@@ -61,3 +60,8 @@ def list_work(paths: Iterable[str]) -> tuple[list[WorkItem], list[dict[str, Any]
         index += 1
     return items, failed
 
+
+def _odd_key(name: str) -> str:
+    """The key of a name that is not UTF-8: its bytes as ``\\xNN`` and its backslashes doubled (so that two
+    names never share one), marked so that a real name which reads the same is another key."""
+    return f"{printable(name.replace(chr(92), chr(92) * 2))} {NOT_UTF8_MARK}"

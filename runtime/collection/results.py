@@ -32,6 +32,7 @@ LOCK_NAME = ".sofi_edge.lock"
 TMP_PREFIX = ".tmp-"
 MAX_META_BYTES = 1 << 16          # what produced the rows: a few hundred bytes
 MAX_RECORD_BYTES = 1 << 24        # a JSON Lines row: ~0.5 kB, ~100 kB with --include-lines
+MAX_PART_BYTES = 1 << 29          # a part: 256 rows by default (0.1-25 MB)
 
 
 def output_format(out: str | Path) -> str:
@@ -145,7 +146,13 @@ class ResultsFolder:
         try:
             if self.format == "parquet":
                 import pyarrow.parquet as pq
+                meta = pq.ParquetFile(part).metadata
+                held = sum(meta.row_group(i).total_byte_size for i in range(meta.num_row_groups))
+                if held > MAX_PART_BYTES:            # a 27 KB zstd part of 1M rows took 592 MB to scan
+                    raise ValueError(f"it holds {held} bytes uncompressed, more than a part's {MAX_PART_BYTES}")
                 return pq.read_table(part, columns=columns).to_pylist()
+            if part.stat().st_size > MAX_PART_BYTES:
+                raise ValueError(f"it is over {MAX_PART_BYTES} bytes, more than a part's")
             rows = []
             with open(part, encoding="utf-8") as f:
                 # A line at most MAX_RECORD_BYTES: a 400 MB part of one line took 815 MB to scan.

@@ -131,13 +131,14 @@ def _read_file(path: Path, max_pixels: int | None) -> np.ndarray:
     return np.frombuffer(data, dtype=np.uint8)
 
 
-def save_image(path: str | Path, image: np.ndarray, params: list[int] | None = None) -> bool:
+def save_image(path: str | Path, image: np.ndarray, params: list[int] | None = None, exclusive: bool = False) -> bool:
     """``cv2.imwrite`` by another road: encoded by OpenCV (format from the suffix), written by Python, since
     OpenCV's binding crashes on a file name that is not UTF-8. False when OpenCV cannot encode it; OSError
-    when the file cannot be written."""
+    when the file cannot be written (FileExistsError, with ``exclusive``, when it is there)."""
     ok, data = cv2.imencode(Path(path).suffix or ".png", image, params or [])
     if ok:
-        Path(path).write_bytes(data.tobytes())
+        with open(path, "xb" if exclusive else "wb") as f:
+            f.write(data.tobytes())
     return bool(ok)
 
 

@@ -29,6 +29,11 @@ class _Reader:
     def __init__(self, f: BinaryIO, end: int) -> None:
         self.f, self.end = f, end
 
+    def tag(self) -> int:
+        """A field's tag as protobuf's C++ parser (onnxruntime's) takes it: a varint cut to 32 bits. A tag
+        written in 5 bytes with high bits set is the field it names there, not a field no one reads."""
+        return self.varint() & 0xFFFFFFFF
+
     def varint(self) -> int:
         value = 0
         for shift in range(0, 70, 7):
@@ -50,7 +55,7 @@ class _Reader:
             self.seek(self.varint())
         elif wire == _START and depth < MAX_GROUP_DEPTH:
             while True:
-                tag = self.varint()
+                tag = self.tag()
                 if tag & 7 == _END:
                     if tag >> 3 != field:
                         raise _Stop
@@ -82,7 +87,7 @@ def _entry(r: _Reader, end: int) -> tuple[str | None, str | None]:
     repeated one kept, as protobuf reads it)."""
     fields: dict[int, str | None] = {1: "", 2: ""}
     while r.f.tell() < end:
-        tag = r.varint()
+        tag = r.tag()
         if tag & 7 == _LEN and tag >> 3 in (1, 2):
             fields[tag >> 3] = r.text(r.varint())
         else:
@@ -103,7 +108,7 @@ def read_metadata_props(path: str | Path) -> list[tuple[str | None, str | None]]
         f.seek(0)
         try:
             while f.tell() < r.end:
-                tag = r.varint()
+                tag = r.tag()
                 if tag & 7 == _LEN and tag >> 3 == METADATA_PROPS:
                     length = r.varint()
                     if f.tell() + length > r.end:

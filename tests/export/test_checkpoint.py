@@ -248,3 +248,36 @@ def test_crafted_zip_records_are_refused_from_the_directory(tmp_path):
             dst.writestr(info.filename, src.read(info))
     with pytest.raises(CheckpointError, match=r"deflated.pth: its record .*data/0 inflates from \d+ to 4194304 bytes"):
         read_state_dict(tmp_path / "deflated.pth")
+
+
+def test_a_pth_zip_is_read_as_torch_reads_it(tmp_path):
+    # torch tells a zip by its first bytes and takes the central directory where the end record says;
+    # zipfile scans the end and looks just before the record. A comment ending in the end signature hid the
+    # zip from zipfile.is_zipfile, and a second directory planted before the end showed zipfile other sizes.
+    import struct
+    import zipfile
+
+    torch.save({"model": {"w": torch.zeros(1 << 20)}}, tmp_path / "stored.pth")
+    with zipfile.ZipFile(tmp_path / "stored.pth") as src, \
+            zipfile.ZipFile(tmp_path / "deflated.pth", "w", compression=zipfile.ZIP_DEFLATED) as dst:
+        for info in src.infolist():
+            dst.writestr(info.filename, src.read(info))
+    data = (tmp_path / "deflated.pth").read_bytes()
+    end = data.rfind(b"PK\x05\x06")
+    (tmp_path / "comment.pth").write_bytes(data[:end + 20] + b"\x04\x00" + b"PK\x05\x06")
+    with pytest.raises(CheckpointError, match="comment.pth"):
+        read_state_dict(tmp_path / "comment.pth")
+    size, offset = struct.unpack("<II", data[end + 12:end + 20])
+    honest = bytearray(data[offset:offset + size])
+    at = 0
+    while at < len(honest):                              # a copy whose records inflate to what they hold
+        honest[at + 24:at + 28] = honest[at + 20:at + 24]
+        at += 46 + sum(struct.unpack("<HHH", honest[at + 28:at + 34]))
+    (tmp_path / "two_directories.pth").write_bytes(data[:offset + size] + bytes(honest) + data[end:])
+    with pytest.raises(CheckpointError, match="its central directory is not where its end record says"):
+        read_state_dict(tmp_path / "two_directories.pth")
+    # A legacy (non-zip) checkpoint whose data hold the end signature is read as torch reads it.
+    w = torch.zeros(16)
+    w[8] = struct.unpack("<f", b"PK\x05\x06")[0]
+    torch.save({"model": {"w": w}}, tmp_path / "legacy.pth", _use_new_zipfile_serialization=False)
+    assert torch.equal(read_state_dict(tmp_path / "legacy.pth")["w"], w)

@@ -368,6 +368,10 @@ def test_a_name_that_is_not_utf8_is_its_own_error_row(ray_session, collection, t
     items, failed = list_work([folder])
     assert [w.key for w in items] == [f"{folder}/a.jpg", f"{folder}/b\\xff.jpg", f"{folder}/c\nd.jpg"]
     assert [r["input"] for r in failed] == [f"{folder}/b\\xff.jpg (name not UTF-8)"]
+    # Two names that are not UTF-8 and print alike (a backslash in one) are two keys.
+    (folder / os.fsdecode(b"\xfe\\xff.jpg")).write_bytes(b"x")
+    (folder / os.fsdecode(b"\xfe\xff.jpg")).write_bytes(b"x")
+    assert len({r["input"] for r in list_work([folder])[1]}) == 3
     # Such a name on the command line: Ray records the command line as UTF-8, and ray.init failed naming the
     # cluster; now the cause is named before Ray starts, and its folder is the way round.
     res = cli([folder / "a.jpg", folder / os.fsdecode(b"b\xff.jpg"), "--ray", ray_session, "--out",
@@ -451,3 +455,20 @@ def test_a_crafted_output_folder_is_refused_not_followed(ray_session, collection
     part.write_text(json.dumps({**record, "input": ["x"]}) + "\n")
     with pytest.raises(CollectionError, match=rf"part file {part} holds a row whose 'input' is no string"):
         calibrate_dataset([image], out=out, progress=False)
+
+
+@pytest.mark.parametrize("fmt", ["parquet", "jsonl"])
+def test_a_part_larger_than_any_run_writes_is_refused_before_it_is_read(fmt, tmp_path, monkeypatch):
+    # A 27 KB zstd part of 1M rows took 592 MB to scan: its uncompressed size (Parquet's metadata) or its
+    # length (JSON Lines) is checked first.
+    from runtime.collection import results
+
+    folder = results.ResultsFolder(tmp_path / f"o.{fmt}")
+    folder.open({"version": 1})
+    part = folder.write_part([error_row(f"img{i}.jpg", i, "bad", "ImageReadError") for i in range(50)], "part-a")
+    folder.close()
+    assert len(folder.scan()[0]) == 50
+    monkeypatch.setattr(results, "MAX_PART_BYTES", 100)
+    with pytest.raises(CollectionError, match=rf"part file {part} is unreadable \(it (holds \d+ bytes uncompressed|is "
+                                              r"over 100 bytes), more than a part's"):
+        folder.scan()

@@ -696,6 +696,7 @@ HIDDEN_REPEATS = {  # how the repeated key is hidden from a walker, as protobuf 
     "group_before": bytes([(100 << 3 | 3) & 0x7F | 0x80, (100 << 3 | 3) >> 7, (100 << 3 | 4) & 0x7F | 0x80,
                            (100 << 3 | 4) >> 7]),           # an unknown top-level group
     "filler": b"".join(_entry_bytes(f"x{i}".encode(), b"") for i in range(5000)),
+    "wrapped_tag": None,   # field 14's tag in 5 bytes with high bits set: onnxruntime keeps its low 32 bits
 }
 
 
@@ -703,10 +704,13 @@ HIDDEN_REPEATS = {  # how the repeated key is hidden from a walker, as protobuf 
 @pytest.mark.parametrize("engine", ["onnxruntime", "openvino"])
 def test_a_repeated_key_is_found_however_it_is_hidden(hidden, engine, tmp_path):
     path = toy_model(tmp_path / "m.onnx", "ctrlc")
-    extra = HIDDEN_REPEATS[hidden]
+    extra = HIDDEN_REPEATS[hidden] or b""
     tail = _entry_bytes(b"sofi_edge.mean", b"[0.1, 0.2, 0.3]", extra if hidden == "padded" else b"")
+    if hidden == "wrapped_tag":                 # onnx's own parser refuses it; onnxruntime reads it
+        tail = bytes([0xF2, 0x80, 0x80, 0x80, 0x10]) + tail[1:]
     path.write_bytes(path.read_bytes() + (b"" if hidden == "padded" else extra) + tail)
-    assert [p.key for p in onnx.load(str(path)).metadata_props].count("sofi_edge.mean") == 2
+    if hidden != "wrapped_tag":
+        assert [p.key for p in onnx.load(str(path)).metadata_props].count("sofi_edge.mean") == 2
     with pytest.raises(ModelMetadataError, match="metadata key 'sofi_edge.mean' appears more than once"):
         Calibrator(path, threads=1, engine=engine)
 
