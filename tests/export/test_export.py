@@ -151,14 +151,15 @@ def test_cli_reports_errors_with_nonzero_exit(tmp_path, capsys):
 
 
 def test_failed_verification_leaves_no_file_and_keeps_the_old_one(tmp_path):
-    # A checkpoint with a NaN weight: onnxruntime and torch both give NaN, which no tolerance
-    # accepts, so verification really fails. The file at --out is the earlier good export, untouched.
+    # A checkpoint whose zenith head has weights near float32's limit: finite (a NaN weight is refused at
+    # load since round 14), but the head's sums overflow to inf and NaN in onnxruntime and torch alike,
+    # which no tolerance accepts, so verification really fails. The file at --out is untouched.
     out = tmp_path / "model.onnx"
     out.write_bytes(b"earlier export")
     sd = {k: torch.from_numpy(v) for k, v in state_dict("ctrlc", 2).items()}
     key = next(k for k in sd if k.endswith(".weight") and "zvp" in k)
     sd[key] = sd[key].clone()
-    sd[key].view(-1)[0] = float("nan")
+    sd[key].view(-1)[:] = torch.where(torch.arange(sd[key].numel()) % 2 == 0, 3e38, -3e38)
     ckpt = tmp_path / "nan.pth"
     torch.save({"model": sd}, ckpt)
     with pytest.raises(ExportError, match=rf"verification failed: .* the export of {out} is not trustworthy, "
