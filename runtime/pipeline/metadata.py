@@ -10,7 +10,6 @@ import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from custom_ops.paths import BUILD_COMMAND
 from runtime import constants as C
 from runtime.archs import ARCHS, IMAGE, LINE_MASK, LINES, MAX_BATCH, OUTPUT_SEMANTICS, SEGS  # noqa: F401 - OUTPUT_SEMANTICS: declared per arch there
 from runtime.errors import ModelMetadataError
@@ -162,6 +161,12 @@ def read_props_raw(path: Path) -> dict[str, str]:
             raise ModelMetadataError(f"{path}: metadata key {key!r} holds no UTF-8 text of at most 1 MiB; the file "
                                      "is malformed or was not written by `sofi-edge export`: re-export it.")
     return {k: v for k, v in entries if k is not None and v is not None}
+
+
+def not_utf8_error(path: Path | str, exc: UnicodeDecodeError) -> ModelMetadataError:
+    """The error for metadata text that is not UTF-8, which an engine's reader raised as ``exc``."""
+    return ModelMetadataError(f"{path}: its metadata holds text that is not UTF-8 ({exc.reason} at byte "
+                              f"{exc.start}); the file is malformed: re-export it.")
 
 
 def check_unique_keys(path: Path, entries: list[tuple[str | None, str | None]] | None = None) -> None:

@@ -14,8 +14,8 @@ import onnxruntime as ort
 
 from custom_ops import msda
 from custom_ops.paths import BUILD_COMMAND
-from runtime.errors import CustomOpLibraryError, ModelLoadError, ModelMetadataError, ProviderError
-from runtime.pipeline.metadata import ModelSpec, check_unique_keys, read_props_raw
+from runtime.errors import CustomOpLibraryError, ModelLoadError, ProviderError
+from runtime.pipeline.metadata import ModelSpec, check_unique_keys, not_utf8_error, read_props_raw
 
 CPU, CUDA = "CPUExecutionProvider", "CUDAExecutionProvider"
 PROVIDER_CHOICES: tuple[str, ...] = ("auto", "cpu", "cuda")
@@ -185,8 +185,7 @@ def open_model(model_path: str | Path, providers: str | list[str] | None = None,
     try:
         props = dict(session.get_modelmeta().custom_metadata_map)
     except UnicodeDecodeError as exc:                   # a key or value that is not UTF-8, anyone's
-        raise ModelMetadataError(f"{path}: its metadata holds text that is not UTF-8 ({exc.reason} at byte "
-                                 f"{exc.start}); the file is malformed: re-export it.") from None
+        raise not_utf8_error(path, exc) from None
     spec = ModelSpec.from_props(props, source=str(path))
     used = session.get_providers()
     if providers == "cuda" and CUDA not in used:

@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 
 from runtime import constants as C
-from runtime.errors import (CustomOpLibraryError, EngineError, ModelLoadError, ModelMetadataError, ModelRunError,
+from runtime.errors import (CustomOpLibraryError, EngineError, ModelLoadError, ModelRunError,
                             PrecisionError, ProviderError, SofiEdgeError)
-from runtime.pipeline.metadata import ModelSpec, check_unique_keys
+from runtime.pipeline.metadata import ModelSpec, check_unique_keys, not_utf8_error
 
 NAME = "openvino"
 EXTRA = "pip install 'sofi-edge[openvino]'"
@@ -90,8 +90,7 @@ def _spec_of(model, path: Path) -> ModelSpec:
             framework = model.get_rt_info(["framework"]).astype(dict)
             props = {str(k): v.astype(str) if hasattr(v, "astype") else str(v) for k, v in framework.items()}
         except UnicodeDecodeError as exc:              # a key or value that is not UTF-8, anyone's
-            raise ModelMetadataError(f"{path}: its metadata holds text that is not UTF-8 ({exc.reason} at byte "
-                                     f"{exc.start}); the file is malformed: re-export it.") from None
+            raise not_utf8_error(path, exc) from None
     return ModelSpec.from_props(props, source=str(path))
 
 
