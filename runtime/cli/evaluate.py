@@ -12,13 +12,16 @@ from runtime.errors import SofiEdgeError
 
 
 def _print_summary(summary: dict, paths: dict) -> None:
-    print(f"{summary['dataset']}: {summary['images']} images ({summary['failed']} failed), "
+    print(f"{summary['dataset']}: {summary['images'] + summary['failed']} images ({summary['failed']} failed), "
           f"model {summary['model']}, layer {summary['layer']}, protocol {summary['protocol']}, "
           f"lines {summary['lines']}")
     print(f"{'':10} {'mean':>9} {'median':>9} {'max':>9}")
     for col, s in summary["errors"].items():
         print(f"{col:10} {s['mean']:9.4f} {s['median']:9.4f} {s['max']:9.4f}")
-    print("horizon AUC " + "  ".join(f"@{t}: {v:.2f}" for t, v in summary["auc"].items()))
+    print(f"horizon AUC ({summary['auc_rule']}) " + "  ".join(f"@{t}: {v:.2f}" for t, v in summary["auc"].items()))
+    if summary["failed"]:
+        print(f"  failed images count as misses; over the {summary['images']} that ran: "
+              + "  ".join(f"@{t}: {v:.2f}" for t, v in summary["auc_ran"].items()))
     for name, sub in summary.get("subsets", {}).items():
         print(f"  subset {name}: {sub['images']} images, AUC@0.25 {sub['auc@0.25']:.2f}")
     conf = summary.get("confidence")
@@ -80,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
             return codes[-1]
         per_seed[seed] = summary
     spread = _seed_spread(per_seed)
-    report = {"seeds": list(per_seed), "ensemble": args.ensemble, "focal_px": args.focal_px,
+    report = {"seeds": list(per_seed), "auc_rule": next(iter(per_seed.values()))["auc_rule"], "ensemble": args.ensemble, "focal_px": args.focal_px,
               "focal_sigma": args.focal_sigma, "principal_point": args.principal_point, "camera": args.camera,
               "exif": args.exif if args.model == "classical" else None, "spread": spread,
               "per_seed": {str(s): {"auc": v["auc"], "subsets": v.get("subsets", {})} for s, v in per_seed.items()}}
@@ -111,7 +114,8 @@ def _check_dataset_camera(args: argparse.Namespace) -> str | None:
 def _run_one(args: argparse.Namespace, out: Path, summary_out: dict | None = None) -> int:
     """One evaluation with ``args`` (``args.seed``) into ``out``; its summary also into ``summary_out``."""
     from runtime.evaluation.datasets import read_dataset
-    from runtime.evaluation.evaluate import DEFAULT_PROTOCOL, evaluate, load_predictor, summarize, write_outputs
+    from runtime.evaluation.evaluate import (DEFAULT_AUC, DEFAULT_PROTOCOL, evaluate, load_predictor, summarize,
+                                             write_outputs)
 
     if (why := check_ensemble(args) or check_camera(args) or _check_dataset_camera(args)) is not None:
         return error_exit(PROG, why)
@@ -140,7 +144,7 @@ def _run_one(args: argparse.Namespace, out: Path, summary_out: dict | None = Non
             "lines": lines, "selection": args.selection, "seed": args.seed, "ensemble": args.ensemble,
             "focal_px": args.focal_px, "focal_sigma": args.focal_sigma, "principal_point": args.principal_point,
             "camera": args.camera, "exif": args.exif if args.model == "classical" else None}
-    summary = summarize(run_, **meta)
+    summary = summarize(run_, auc_rule=args.auc or DEFAULT_AUC[args.dataset], **meta)
     try:
         paths = write_outputs(run_, summary, out)
     except (SofiEdgeError, OSError) as exc:
@@ -157,13 +161,15 @@ def _run_one(args: argparse.Namespace, out: Path, summary_out: dict | None = Non
 def register(subparsers) -> None:
     from runtime.evaluation.datasets import DATASETS
     from runtime.evaluation.evaluate import LAYERS
+    from runtime.evaluation.metrics import AUC_RULES
     from runtime.pipeline.image import PROTOCOLS
 
     p = subparsers.add_parser(
         "eval", help="evaluate a model on GSV, HLW, Holicity, ECD, YUD or a synthetic set (official metrics)",
         description="Per-image up-direction, pitch, roll and FoV errors (degrees) and horizon error (fraction "
                     "of the image height) by the official formulas; mean/median/max and the horizon AUC at "
-                    "0.10/0.15/0.25; writes per_image.csv, summary.json and cumulative_errors.png. "
+                    "0.10/0.15/0.25 (an image that fails counts as a miss); writes per_image.csv, summary.json "
+                    "and cumulative_errors.png. "
                     "Exit status 1 if some images failed (listed in the summary), 2 if nothing could run.")
     p.add_argument("--dataset", required=True, choices=DATASETS)
     p.add_argument("--root", required=True, metavar="DIR", help="dataset folder (see the README for each layout)")
@@ -177,6 +183,10 @@ def register(subparsers) -> None:
     p.add_argument("--split", metavar="CSV", help="split/annotation file (default: looked up under --root)")
     p.add_argument("--out", metavar="DIR", help="output folder (default eval-DATASET)")
     p.add_argument("--limit", type=int, metavar="N", help="only the first N images")
+    p.add_argument("--auc", choices=tuple(AUC_RULES), default=None,
+                   help="how the horizon AUC integrates the cumulative error curve: trapezoid (Lezama's "
+                        "calc_auc.m, the ECD/YUD tables; default for ecd and yud) or step (SOFI's results.py "
+                        "AA(); default for gsv, hlw, holicity and synthetic)")
     p.add_argument("--protocol", choices=PROTOCOLS, default=None,
                    help="network input: default resize for gsv/holicity (official), crop for hlw (official) "
                         "and synthetic")

@@ -210,6 +210,8 @@ def read_hlw(root: Path, split: Path) -> list[Item]:
     for n, row in enumerate(_rows(split), 1):
         hl = tuple(_float(row, i, split, n) for i in range(1, 5))
         problem = _outside(root, row[0], f"{split}:{n}")
+        if hl[:2] == hl[2:]:
+            problem = problem or f"{split}:{n}: the horizon's two points coincide ({hl[0]:g}, {hl[1]:g}); no line."
         items.append(Item(row[0], root / row[0], root / row[0].replace(".jpg", "_line.csv"),
                           GroundTruth() if problem else GroundTruth(horizon_hlw=hl), problem=problem))
     return items
@@ -221,12 +223,15 @@ def read_holicity(root: Path, split: Path) -> list[Item]:
     if "" in wanted:
         raise DatasetError(f"{split}:{wanted.index('') + 1}: an empty id; each row names one Holicity image.")
     filelist = root / "split" / "filelist.txt"
-    ids = wanted
+    ids, missing = wanted, []
     if filelist.is_file() and wanted:
-        # The official loader walks filelist.txt and keeps ids whose prefix (length of the first id) is listed.
+        # Holicity's own filelist.txt gives the order; an id of the split that it lacks is not dropped
+        # (the score would rise with it gone) but fails, named; one it repeats is scored once.
         keep, width = set(wanted), len(wanted[0])
         with _reading_csv(filelist), _open_text(filelist, newline=None) as fh:
-            ids = [i for i in fh.read().split("\n") if i and i[:width] in keep]
+            ids = list(dict.fromkeys(i for i in fh.read().split("\n") if i and i[:width] in keep))
+        listed = {i[:width] for i in ids}
+        missing = [i for i in wanted if i not in listed]
     items = []
     for n, ident in enumerate(ids, 1):
         geo = root / "geo" / f"{ident}_camr.npz"
@@ -242,6 +247,8 @@ def read_holicity(root: Path, split: Path) -> list[Item]:
             items.append(Item(ident, image, lines, GroundTruth(), problem=str(exc)))
             continue
         items.append(Item(ident, image, lines, GroundTruth(pitch=pitch, roll=0.0, fov=fov)))
+    items += [Item(i, root / "image" / f"{i}_imag.jpg", root / "line" / f"{i}_line.csv", GroundTruth(),
+                   problem=f"{filelist} does not list {i!r}, which {split} does") for i in missing]
     return items
 
 
@@ -353,15 +360,19 @@ def lezama_yud_horizon(vp: np.ndarray, pp: tuple[float, float], width: int) -> t
     return tuple(float(v) for v in line / norm)
 
 
+YUD_VP_SKEW_DEG = 10.0      # the distributed directions are 0.6–0.8° from orthogonal; more is not a Manhattan frame
+
+
 def _yud_vp(gt_file: Path) -> np.ndarray:
-    """The ``vp`` of one York Urban image: three unit columns, within 60° of orthogonal (DatasetError)."""
+    """The ``vp`` of one York Urban image: three unit columns, each pair within ``YUD_VP_SKEW_DEG`` of
+    orthogonal (DatasetError)."""
     vp = matfile.numbers(matfile.load(gt_file, ("vp",)), "vp", (3, 3), gt_file)
     norms = np.linalg.norm(vp, axis=0)
     if not (norms > 1e-6).all():
         raise DatasetError(f"{gt_file}: column {int(np.argmin(norms)) + 1} of 'vp' is zero, not a direction.")
     vp = vp / norms                                     # unit directions, as distributed
     cosines = np.abs(vp.T @ vp)[np.triu_indices(3, 1)]
-    if cosines.max() > 0.5:                             # a Manhattan frame's directions are ~orthogonal
+    if cosines.max() > math.sin(math.radians(YUD_VP_SKEW_DEG)):   # a Manhattan frame's are ~orthogonal
         k = int(np.argmax(cosines))
         a, b = ((1, 2), (1, 3), (2, 3))[k]
         raise DatasetError(f"{gt_file}: columns {a} and {b} of 'vp' are "

@@ -35,6 +35,10 @@ from runtime.pipeline.image import load_bgr, save_image
 LAYERS: dict[str, int | None] = {"final": None, "aux4": 4}
 DEFAULT_PROTOCOL: dict[str, str] = {"gsv": "resize", "holicity": "resize", "hlw": "crop", "synthetic": "crop",
                                     "ecd": "resize", "yud": "resize"}
+# How each dataset's horizon AUC is integrated in the tables it is compared with: SOFI's results.py
+# (``AA()``, a step) for its own datasets, Lezama's calc_auc.m (trapezoid) for the horizon benchmarks.
+DEFAULT_AUC: dict[str, str] = {"gsv": "step", "holicity": "step", "hlw": "step", "synthetic": "step",
+                               "ecd": "trapezoid", "yud": "trapezoid"}
 VALUE_COLUMNS: tuple[str, ...] = ("pred-pitch", "pred-roll", "pred-fovy", "gt-pitch", "gt-roll", "gt-fovy")
 CSV_COLUMNS: tuple[str, ...] = ("filename", *M.ERROR_COLUMNS, *VALUE_COLUMNS, "num-segs", "seconds",
                                  "subset", "confidence", "reliable", "focal-source", "exif")
@@ -114,11 +118,17 @@ def image_errors(cal: Calibration, item: Item, width: int, height: int) -> dict[
 
 @dataclass
 class EvalRun:
-    """Per-image rows (``CSV_COLUMNS`` keys), failures ``(name, message)`` and the loop's wall time."""
+    """Per-image rows (``CSV_COLUMNS`` keys), failures ``(name, message)`` with each one's subset
+    (``failure_subsets``, in the same order) and the loop's wall time."""
 
     rows: list[dict] = field(default_factory=list)
     failures: list[tuple[str, str]] = field(default_factory=list)
+    failure_subsets: list[str] = field(default_factory=list)
     seconds: float = 0.0
+
+    def fail(self, item: Item, message: str) -> None:
+        self.failures.append((item.name, message))
+        self.failure_subsets.append(item.subset)
 
 
 def dataset_camera(item: Item, width: int, height: int) -> dict[str, float | tuple[float, float] | None]:
@@ -146,7 +156,7 @@ def evaluate(items: list[Item], predictor, *, official_lines: bool = False,
     start = time.perf_counter()
     for item in items:
         if item.problem:                                # its annotation was unreadable: a failure, not a score
-            run.failures.append((item.name, item.problem))
+            run.fail(item, item.problem)
             if progress is not None:
                 progress(item.name)
             continue
@@ -168,54 +178,73 @@ def evaluate(items: list[Item], predictor, *, official_lines: bool = False,
                             "exif": cal.exif})                      # what its EXIF said, used or ignored and why
             run.rows.append(row)
         except (SofiEdgeError, cv2.error, OSError, ValueError) as exc:
-            run.failures.append((item.name, str(exc)))
+            run.fail(item, str(exc))
         except MemoryError:                             # this image (or its line file) only: the others go on
-            run.failures.append((item.name, "out of memory while evaluating this image"))
+            run.fail(item, "out of memory while evaluating this image")
         if progress is not None:
             progress(item.name)
     run.seconds = time.perf_counter() - start
     return run
 
 
-def summarize(run: EvalRun, **meta) -> dict:
-    """Mean/std/median/max of every error column present, horizon AUC at ``M.THRESHOLDS``, timing and ``meta``."""
+def _scored(run: EvalRun) -> list[dict]:
+    """Every listed image's horizon error, subset and confidence: the rows, and each failure as a miss
+    (an infinite error, the least confidence) — the protocol gives every image an error, so an image
+    that fails must lower the AUC, not leave it."""
+    return [*run.rows, *({"hl-err": math.inf, "subset": subset} for subset in run.failure_subsets)]
+
+
+def summarize(run: EvalRun, auc_rule: str = "step", **meta) -> dict:
+    """Mean/std/median/max of every error column present (the images that ran), horizon AUC at
+    ``M.THRESHOLDS`` by ``auc_rule`` (``M.AUC_RULES``) over every listed image — failures count as
+    misses; ``auc_ran`` is over the images that ran only — timing and ``meta``."""
+    if auc_rule not in M.AUC_RULES:
+        raise EvaluationError(f"unknown AUC rule {auc_rule!r}; choose one of {tuple(M.AUC_RULES)}.")
+    area = M.AUC_RULES[auc_rule]
     errors = {}
     for col in M.ERROR_COLUMNS:
         values = [r[col] for r in run.rows if col in r]
         if values:
             errors[col] = M.statistics(np.array(values))
-    hl = np.array([r["hl-err"] for r in run.rows])
+    scored = _scored(run)
+    hl, ran = np.array([r["hl-err"] for r in scored]), np.array([r["hl-err"] for r in run.rows])
     n = len(run.rows)
-    return {**meta, "images": n, "failed": len(run.failures),
+    return {**meta, "auc_rule": auc_rule, "images": n, "failed": len(run.failures),
             "failures": [{"image": name, "error": msg} for name, msg in run.failures],
-            "errors": errors, "auc": {f"{t:.2f}": M.auc(hl, t) for t in M.THRESHOLDS},
-            "subsets": subset_aucs(run.rows), "confidence": confidence_summary(run.rows),
+            "errors": errors, "auc": {f"{t:.2f}": area(hl, t) for t in M.THRESHOLDS},
+            "auc_ran": {f"{t:.2f}": area(ran, t) for t in M.THRESHOLDS},
+            "subsets": subset_aucs(scored, auc_rule),
+            "confidence": confidence_summary(run.rows, auc_rule=auc_rule, misses=len(run.failures)),
             "seconds": run.seconds, "images_per_s": n / run.seconds if run.seconds > 0 else None,
             "calibrate_ms_median": 1000 * float(np.median([r["seconds"] for r in run.rows])) if n else None}
 
 
-def subset_aucs(rows: list[dict]) -> dict[str, dict]:
-    """Horizon AUC@0.25 and image count per named subset (e.g. ECD's Lezama train/test split)."""
+def subset_aucs(rows: list[dict], auc_rule: str = "step") -> dict[str, dict]:
+    """Horizon AUC@0.25 and image count per named subset (e.g. ECD's Lezama train/test split); a row with
+    an infinite error (a failed image) counts, as a miss."""
     names = sorted({r.get("subset", "") for r in rows} - {""})
     out = {}
     for name in names:
         hl = np.array([r["hl-err"] for r in rows if r.get("subset") == name])
-        out[name] = {"images": int(len(hl)), "auc@0.25": M.auc(hl, 0.25)}
+        out[name] = {"images": int(len(hl)), "auc@0.25": M.AUC_RULES[auc_rule](hl, 0.25)}
     return out
 
 
-def confidence_summary(rows: list[dict], fraction: float = CONFIDENT_FRACTION) -> dict | None:
+def confidence_summary(rows: list[dict], fraction: float = CONFIDENT_FRACTION, *, auc_rule: str = "step",
+                       misses: int = 0) -> dict | None:
     """Does the confidence rank the results? AUC@0.25 of the most confident ``fraction`` beside all, where
-    the large errors (> 0.1 of the height) fall, and how many were flagged unreliable (None without one)."""
+    the large errors (> 0.1 of the height) fall, and how many were flagged unreliable (None without one).
+    ``misses`` failed images count as the least confident results, each a large error."""
     if not rows or any("confidence" not in r for r in rows):
         return None
-    conf = np.array([r["confidence"] for r in rows])
-    hl = np.array([r["hl-err"] for r in rows])
+    area = M.AUC_RULES[auc_rule]
+    conf = np.array([r["confidence"] for r in rows] + [-math.inf] * misses)
+    hl = np.array([r["hl-err"] for r in rows] + [math.inf] * misses)
     order = np.argsort(-conf, kind="stable")
-    k = int(round(fraction * len(rows)))
+    k = int(round(fraction * len(hl)))
     big = hl > 0.1
-    return {"fraction": fraction, "auc@0.25_confident": M.auc(hl[order[:k]], 0.25),
-            "auc@0.25_all": M.auc(hl, 0.25), "large_errors": int(big.sum()),
+    return {"fraction": fraction, "auc@0.25_confident": area(hl[order[:k]], 0.25),
+            "auc@0.25_all": area(hl, 0.25), "large_errors": int(big.sum()),
             "large_errors_in_least_confident": int(big[order[k:]].sum()),
             "unreliable": int(sum(not r["reliable"] for r in rows))}
 
@@ -279,12 +308,14 @@ def cdf_panel(curves: list[tuple[str, np.ndarray]], xmax: float, xlabel: str, ti
     return img
 
 
-def plot_cumulative(rows: list[dict], summary: dict, path: Path) -> None:
-    """The horizon-error CDF on [0, 0.25] (and, with a camera GT, the angle errors on [0°, 10°]) as one PNG."""
-    hl = np.array([r["hl-err"] for r in rows])
+def plot_cumulative(rows: list[dict], summary: dict, path: Path, misses: int = 0) -> None:
+    """The horizon-error CDF on [0, 0.25] (``misses`` failed images among its fractions, never reached)
+    and, with a camera GT, the angle errors on [0°, 10°] of the images that ran, as one PNG."""
+    hl = np.array([r["hl-err"] for r in rows] + [math.inf] * misses)
     auc = summary["auc"].get("0.25", float("nan"))
+    failed = f" ({misses} failed)" if misses else ""
     panels = [cdf_panel([(f"horizon  AUC@0.25 {auc:.2f}", hl)], 0.25, "horizon error / image height",
-                        f"{summary.get('dataset', '')}: {len(rows)} images")]
+                        f"{summary.get('dataset', '')}: {len(hl)} images{failed}")]
     if rows and "angle-err" in rows[0]:
         curves = [(name, np.array([r[col] for r in rows])) for name, col in
                   (("up direction", "angle-err"), ("pitch", "pitch-err"), ("roll", "roll-err"), ("FoV", "fovy-err"))]
@@ -299,5 +330,5 @@ def write_outputs(run: EvalRun, summary: dict, out: Path) -> dict[str, Path]:
     paths = {"csv": out / CSV_NAME, "summary": out / SUMMARY_NAME, "plot": out / PLOT_NAME}
     write_csv(run.rows, paths["csv"])
     paths["summary"].write_text(json.dumps(summary, indent=1, allow_nan=True))
-    plot_cumulative(run.rows, summary, paths["plot"])
+    plot_cumulative(run.rows, summary, paths["plot"], misses=len(run.failures))
     return paths

@@ -194,7 +194,8 @@ class _Walk:
 
 
 def numbers(mat: dict, key: str, shape: tuple[int, ...] | None, path: Path) -> np.ndarray:
-    """Variable ``key`` as finite float64 numbers (of ``shape``'s size, reshaped to it, when given)."""
+    """Variable ``key`` as finite float64 numbers: of ``shape``, when given — a vector (one axis) in any
+    orientation, a matrix exactly (a flattened one would be read in the wrong order: MATLAB's is by column)."""
     if key not in mat:
         raise DatasetError(f"{path} has no variable {key!r}; is this the York Urban DB layout?")
     arr = np.asarray(mat[key])
@@ -202,7 +203,7 @@ def numbers(mat: dict, key: str, shape: tuple[int, ...] | None, path: Path) -> n
         raise DatasetError(f"{path}: {key!r} holds {_kind(arr)}, not real numbers.")
     arr = arr.astype(np.float64)
     if shape is not None:
-        if arr.size != int(np.prod(shape)):
+        if arr.size != int(np.prod(shape)) or (len(shape) > 1 and arr.shape != shape):
             raise DatasetError(f"{path}: {key!r} has shape {arr.shape}, expected {shape}.")
         arr = arr.reshape(shape)
     if not np.isfinite(arr).all():

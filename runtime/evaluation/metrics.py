@@ -10,7 +10,9 @@ Errors (§3.3): up direction ``deg(acos(clip(|cos|, 0, 1)))``; pitch and roll fr
 ``pitch = asin(up_z)``, ``roll = atan(−up_x/up_y)`` of both vectors (the prediction
 negated when ``cos < 0``), absolute differences in degrees; FoV ``|Δ fovy|`` in
 degrees; horizon ``max(|Δy_left|, |Δy_right|)/H`` with the two lines evaluated at the
-left and right image borders. Horizon AUC (§3.4): the official ``AA()``.
+left and right image borders. Horizon AUC (§3.4): the official ``AA()`` (``auc``), and for the
+horizon benchmarks ECD and YUD the trapezoid rule of Lezama's ``calc_auc.m`` (``auc_trapezoid``,
+reference/horizon-benchmarks.md), which the published ECD/YUD tables use.
 
 The horizon is evaluated at the borders x = ±W/2 (centred pixels). For W ≤ H that is
 exactly the official GSV/Holicity ``compute_hl_np`` (which evaluates at x_n = ±1 and
@@ -139,6 +141,21 @@ def auc(errors: np.ndarray, threshold: float) -> float:
     x = np.concatenate([x[:index], [threshold]])
     y = np.concatenate([y[:index], [threshold]])        # the appended y is never used (as in AA)
     return float(((x[1:] - x[:-1]) * y[:-1]).sum() / threshold * 100)
+
+
+def auc_trapezoid(errors: np.ndarray, threshold: float) -> float:
+    """Lezama's ``calc_auc.m`` (the ECD/YUD tables): errors clipped at ``threshold`` and sorted, the
+    polyline through ``(e_k, k/n)`` and ``(threshold, 1)`` integrated by the trapezoid rule, over
+    threshold, in %. NaN counts as a miss, like an error beyond the threshold."""
+    e = np.asarray(errors, np.float64).ravel()
+    if e.size == 0:
+        return float("nan")
+    x = np.concatenate([np.sort(np.where(np.isnan(e), threshold, np.minimum(e, threshold))), [threshold]])
+    y = np.concatenate([np.arange(1, e.size + 1) / e.size, [1.0]])
+    return float(((x[1:] - x[:-1]) * (y[1:] + y[:-1]) / 2).sum() / threshold * 100)
+
+
+AUC_RULES = {"step": auc, "trapezoid": auc_trapezoid}     # --auc: the official AA(), Lezama's calc_auc.m
 
 
 def statistics(values: np.ndarray) -> dict[str, float]:

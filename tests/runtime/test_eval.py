@@ -140,6 +140,12 @@ def test_ground_truth_predictor_scores_zero_on_hlw_layout(tmp_path):
     _assert_zero(summary, ("hl-err",))
     paths = write_outputs(run, summary, tmp_path / "out")
     assert cv2.imread(str(paths["plot"])).shape == (480, 640, 3)     # horizon panel only
+    # Two coincident points are no line (the official code would score a level horizon through the
+    # centre): that image fails, named, and the others are scored.
+    (root / "hlw_test.csv").write_text("\n".join([rows[0], f"{rows[1].split(',')[0]},7,3,7,3"]) + "\n")
+    items, _ = read_dataset("hlw", root)
+    assert not items[0].problem
+    assert items[1].problem == f"{root / 'hlw_test.csv'}:2: the horizon's two points coincide (7, 3); no line."
 
 
 def test_ground_truth_predictor_scores_zero_on_holicity_layout(tmp_path):
@@ -164,6 +170,12 @@ def test_ground_truth_predictor_scores_zero_on_holicity_layout(tmp_path):
     (root / "split").mkdir()
     (root / "split" / "filelist.txt").write_bytes("\r\n".join([ids[1], "2018-01/other_LD_000_07", ids[0]]).encode())
     assert [i.name for i in read_dataset("holicity", root)[0]] == [ids[1], ids[0]]
+    # An id it repeats is scored once; one of the split that it lacks fails, named, and is not dropped.
+    (root / "split" / "filelist.txt").write_text("\n".join([ids[1], ids[1]]))
+    got = read_dataset("holicity", root)[0]
+    assert [i.name for i in got] == [ids[1], ids[0]] and not got[0].problem
+    assert got[1].problem == f"{root / 'split' / 'filelist.txt'} does not list {ids[0]!r}, which " \
+                             f"{root / 'holicity-test-split.csv'} does"
     (root / "split" / "filelist.txt").unlink()
     run = evaluate(items, Oracle(_gsv_cameras(src)), official_lines=False)
     summary = summarize(run, dataset="holicity")
@@ -280,7 +292,7 @@ def test_cli_aux4_layer_with_official_lines_scores_zero(fixed_camera_set, tmp_pa
     assert summary["protocol"] == "crop"
     _assert_zero(summary, ("angle-err", "pitch-err", "roll-err", "fovy-err", "hl-err"), float32=True)
     text = capsys.readouterr().out
-    assert "horizon AUC @0.10: 100.00  @0.15: 100.00  @0.25: 100.00" in text and "images/s" in text
+    assert "horizon AUC (step) @0.10: 100.00  @0.15: 100.00  @0.25: 100.00" in text and "images/s" in text
 
 
 

@@ -90,13 +90,41 @@ def test_ecd_layout_gives_the_hand_computed_errors_and_auc(tmp_path):
     assert split == tmp_path / "gt.csv" and [it.subset for it in items] == ["train", "test"]
     run = evaluate(items, LevelCentre())
     assert [r["hl-err"] for r in run.rows] == pytest.approx([0.2, 0.05], abs=1e-12)
-    summary = summarize(run, dataset="ecd")
-    # AUC on [0, 0.25]: (0.2 − 0.05)·½ + (0.25 − 0.2)·1 = 0.125 of 0.25.
-    assert summary["auc"]["0.25"] == pytest.approx(50.0, abs=1e-9)
+    summary = summarize(run, auc_rule="trapezoid", dataset="ecd")
+    # Lezama's trapezoid on [0, 0.25]: (0.2 − 0.05)·(½ + 1)/2 + (0.25 − 0.2)·1 = 0.1625 of 0.25; SOFI's
+    # step AA(): (0.2 − 0.05)·½ + (0.25 − 0.2)·1 = 0.125.
+    assert summary["auc_rule"] == "trapezoid" and summary["auc"]["0.25"] == pytest.approx(65.0, abs=1e-9)
+    assert summarize(run, dataset="ecd")["auc"]["0.25"] == pytest.approx(50.0, abs=1e-9)
     assert summary["subsets"] == {"test": {"images": 1, "auc@0.25": pytest.approx(80.0)},
                                   "train": {"images": 1, "auc@0.25": pytest.approx(20.0)}}
     assert summary["confidence"] is None                  # the predictor has no confidence
     assert "angle-err" not in summary["errors"]            # no camera in ECD's ground truth
+
+
+def test_an_image_that_fails_counts_as_a_miss_in_every_auc(tmp_path):
+    # Three images, the level-centre answer off by 0.2, 0.05 and 0.05; the third image's file is junk.
+    _write_ecd(tmp_path, [_line_through(0, 72, 320, 144), _line_through(0, 108, 320, 108),
+                          _line_through(0, 108, 320, 108)])
+    (tmp_path / "images" / "003.jpg").write_bytes(b"not a JPEG")
+    run = evaluate(read_dataset("ecd", tmp_path)[0], LevelCentre())
+    assert [r["hl-err"] for r in run.rows] == pytest.approx([0.2, 0.05]) and len(run.failures) == 1
+    summary = summarize(run, auc_rule="trapezoid", dataset="ecd")
+    # Over three images, the third a miss: x = 0.05, 0.2, 0.25, 0.25; y = ⅓, ⅔, 1, 1 → 0.15·½ + 0.05·⅚.
+    assert summary["auc"]["0.25"] == pytest.approx((0.15 * 0.5 + 0.05 * 5 / 6) / 0.25 * 100)
+    assert summary["auc_ran"]["0.25"] == pytest.approx(65.0)            # the two that ran, beside it
+    assert summary["images"] == 2 and summary["failed"] == 1
+    # Image 3 is in the test subset: a miss there too (0.05 and a miss: 0.2·(½ + 1)/2 of 0.25).
+    assert summary["subsets"]["test"] == {"images": 2, "auc@0.25": pytest.approx(60.0)}
+    assert summary["subsets"]["train"] == {"images": 1, "auc@0.25": pytest.approx(20.0)}
+    # The CLI says so, and the step rule is there for SOFI's tables.
+    code = cli.main(["eval", "--dataset", "ecd", "--root", str(tmp_path), "--model", "classical",
+                     "--out", str(tmp_path / "out"), "--auc", "step"])
+    saved = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert code == 1 and saved["auc_rule"] == "step" and saved["failed"] == 1 and saved["images"] == 2
+    errors = [float(r["hl-err"]) for r in csv.DictReader(open(tmp_path / "out" / "per_image.csv"))]
+    assert saved["auc"]["0.25"] == pytest.approx(M.auc(np.array(errors + [math.inf]), 0.25))
+    assert saved["confidence"]["auc@0.25_all"] == pytest.approx(saved["auc"]["0.25"])
+    assert saved["confidence"]["large_errors"] >= 1                      # the miss, in the least confident
 
 
 def test_ecd_cli_with_the_classical_calibrator_finds_rendered_horizons(tmp_path):
@@ -111,7 +139,7 @@ def test_ecd_cli_with_the_classical_calibrator_finds_rendered_horizons(tmp_path)
     assert max(errors) < 0.02, errors                     # the rendered GT horizon, found from the pixels
     assert all(0.0 <= float(r["confidence"]) <= 1.0 and r["reliable"] in ("0", "1") for r in rows)
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["confidence"]["auc@0.25_all"] == pytest.approx(M.auc(np.array(errors), 0.25))
+    assert summary["confidence"]["auc@0.25_all"] == pytest.approx(M.auc_trapezoid(np.array(errors), 0.25))
     assert set(summary["subsets"]) == {"train", "test"}
 
 
@@ -380,6 +408,15 @@ def test_yud_reader_names_what_is_wrong(tmp_path):
     with pytest.raises(DatasetError, match=r"'vp' has shape \(2, 2\)"):
         read_dataset("yud", root)
     gt = root / "P1" / "P1GroundTruthVP_CamParams.mat"
+    # A matrix stored flat (MATLAB's vp(:), by column) is not read in the wrong order; a frame skewed
+    # beyond 10° is no Manhattan frame (the distributed ones are within 1°).
+    skewed = np.eye(3)
+    skewed[:, 2] = [0.0, math.sin(math.radians(20)), math.cos(math.radians(20))]
+    for vp, cause in ((np.eye(3).reshape(9, 1), r"'vp' has shape \(9, 1\), expected \(3, 3\)"),
+                      (skewed, "columns 2 and 3 of 'vp' are 70.0° apart")):
+        savemat(gt, {"vp": vp})
+        with pytest.raises(DatasetError, match=cause):
+            read_dataset("yud", root)
     # What a file holds is checked before it is used: text, complex numbers, a zero direction.
     for vp, cause in (("abcdefghi", "'vp' holds text, not real numbers"),
                       (np.eye(3) * 1j, "is refused: 'vp' holds complex numbers"),

@@ -88,6 +88,24 @@ def test_auc_is_the_official_aa():
     assert M.auc([0.5, 0.6], 0.25) == 0.0
 
 
+def test_auc_trapezoid_is_lezamas_calc_auc():
+    # calc_auc.m: x = [sorted errors clipped at T; T], y = [1..n, n]/n, trapezoid rule, over T.
+    # [0.05, 0.2] at 0.25: (0.2 − 0.05)·(½ + 1)/2 + (0.25 − 0.2)·1 = 0.1625 of 0.25 (the step rule: 50).
+    assert M.auc_trapezoid([0.2, 0.05], 0.25) == pytest.approx(65.0)
+    assert M.auc([0.2, 0.05], 0.25) == pytest.approx(50.0)
+    # An error beyond T is clipped to T, where the polyline rises to its last point: [0.05, 0.5] →
+    # 0.2·(½ + 1)/2 = 0.15 of 0.25; NaN is such a miss too; inf the same as any error beyond T.
+    assert M.auc_trapezoid([0.05, 0.5], 0.25) == pytest.approx(60.0)
+    assert M.auc_trapezoid([0.05, float("nan")], 0.25) == M.auc_trapezoid([0.05, float("inf")], 0.25) \
+        == pytest.approx(60.0)
+    errors = [0.3, 0.05, 0.2, 0.1]
+    # x = 0.05, 0.1, 0.2, 0.25, 0.25; y = ¼, ½, ¾, 1, 1: 0.05·⅜ + 0.1·⅝ + 0.05·⅞ = 0.125 of 0.25.
+    assert M.auc_trapezoid(errors, 0.25) == pytest.approx(50.0)
+    assert M.auc_trapezoid(np.zeros(7), 0.1) == pytest.approx(100.0)
+    assert M.auc_trapezoid([0.5, 0.6], 0.25) == 0.0 and math.isnan(M.auc_trapezoid([], 0.25))
+    assert M.AUC_RULES == {"step": M.auc, "trapezoid": M.auc_trapezoid}
+
+
 def test_statistics():
     s = M.statistics(np.array([1.0, 2.0, 3.0, 10.0]))
     assert s == pytest.approx({"mean": 4.0, "std": math.sqrt(50 / 3), "median": 2.5, "max": 10.0})
