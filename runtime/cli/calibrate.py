@@ -63,7 +63,7 @@ class DrawWriter:
 
 def run(args: argparse.Namespace) -> int:
     from runtime.pipeline.calibrator import Calibrator
-    from runtime.pipeline.image import OPENCV_PIXELS_ENV, load_bgr
+    from runtime.pipeline.image import load_bgr
     from runtime.pipeline.limits import check_max_pixels, check_threads
 
     prog = "sofi-edge calibrate"
@@ -77,9 +77,6 @@ def run(args: argparse.Namespace) -> int:
     try:
         threads = check_threads(args.threads)
         max_pixels = check_max_pixels(args.max_pixels)
-        # Nothing is decoded yet, so OpenCV still takes its limit from the environment: make it
-        # the flag's (the header probe cannot read every format).
-        os.environ[OPENCV_PIXELS_ENV] = str(max_pixels or 2**62)
         if args.model in (None, "classical"):
             from runtime.classical.calibrator import ClassicalCalibrator
             # Per image, "no reliable vanishing points" is then reported and skipped like any failure.

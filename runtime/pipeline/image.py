@@ -14,10 +14,10 @@ ImageNet mean/std, CHW float32.
 
 Pixel limit: an input larger than ``max_pixels`` (default ``MAX_PIXELS``, 100 MP,
 more than any camera sensor in use) is refused before it is decoded, from the size
-its header declares (``runtime.pipeline.image_header``). OpenCV's own limit,
-``OPENCV_IO_MAX_IMAGE_PIXELS``, is set to the same default at import unless the
-environment sets it, so formats the header probe does not read are bounded too;
-raising ``max_pixels`` above it needs that variable raised before the process starts.
+its header declares (``runtime.pipeline.image_header``, which reads every format
+OpenCV's wheel decodes); a file whose size its header does not tell is refused too.
+OpenCV's own limit (``OPENCV_IO_MAX_IMAGE_PIXELS``, 2^30 unless set before OpenCV is
+loaded: it is read once, then) is all that holds with ``max_pixels=None``.
 """
 from __future__ import annotations
 
@@ -41,8 +41,8 @@ HEADER_BYTES: int = 65536        # the head the size probes read first; a TIFF's
 # 16 MiB of metadata. A 1.2 GB file of junk was read in full before "not a readable image".
 FILE_BYTES_PER_PIXEL: int = 16
 FILE_SLACK_BYTES: int = 1 << 24
-# OpenCV reads the variable once, at its first decode, which this import precedes in the runtime.
-os.environ.setdefault(OPENCV_PIXELS_ENV, str(MAX_PIXELS))
+PROBED_FORMATS = ("JPEG, PNG, TIFF, WebP, BMP, GIF, PNM/PAM/PFM, Sun raster, Radiance HDR, JPEG 2000 "
+                  "or AVIF")
 
 
 def check_pixels(width: int, height: int, max_pixels: int | None, what: str) -> None:
@@ -69,14 +69,17 @@ def decode_image(data: np.ndarray, what: str, max_pixels: int | None = MAX_PIXEL
                                  "its size cannot be checked before decoding.") from None
     if size is not None:
         check_pixels(size[0], size[1], max_pixels, f"{what}: the image")
+    elif probe:                                   # OpenCV would decode it unchecked (its own limit is 2^30)
+        raise ImageReadError(
+            f"{what}: not a readable image: its header is not that of a {PROBED_FORMATS} file whose pixel "
+            "size can be checked before decoding (or it is cut short).")
     try:
         bgr = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
     except cv2.error as exc:
         if "CV_IO_MAX_IMAGE_PIXELS" in str(exc):
             raise InputTooLargeError(
-                f"{what}: the image has more pixels than OpenCV's limit {OPENCV_PIXELS_ENV}="
-                f"{os.environ.get(OPENCV_PIXELS_ENV)}; raise that variable before starting if it is a real "
-                "photo.") from None
+                f"{what}: the image has more pixels than OpenCV's own limit ({OPENCV_PIXELS_ENV}, 2^30 unless "
+                "set before the process starts); raise that variable if it is a real photo.") from None
         raise ImageReadError(f"{what}: OpenCV cannot decode it ({' '.join(str(exc).split())[-200:]}).") from None
     if bgr is None:
         raise ImageReadError(

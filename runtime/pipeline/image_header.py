@@ -1,12 +1,15 @@
 """The pixel size an image file declares, read from its header without decoding it.
 
 A few hundred bytes of a crafted file can declare 20000×20000 pixels; decoding it
-would allocate gigabytes. ``declared_size`` reads the header of the formats OpenCV
-decodes most often (PNG, JPEG, BMP, GIF, WebP, PNM, TIFF) so the caller can refuse
-the file first; ``late_size`` reads the whole file where a head does not say (a TIFF's
-IFD after the image data, where libtiff writes it; a JPEG's frame header after large
-metadata segments; a PNM's size after long comments). For other formats it returns None and OpenCV's own limit
-(``OPENCV_IO_MAX_IMAGE_PIXELS``, set by ``runtime.pipeline.image``) applies.
+would allocate gigabytes. ``declared_size`` reads the header of every format OpenCV's
+wheel decodes (PNG, JPEG, BMP, GIF, WebP, PNM, PAM, PFM, TIFF, Sun raster, Radiance
+HDR, JPEG 2000, AVIF) so the caller can refuse the file first; ``late_size`` reads the
+whole file where a head does not say (a TIFF's IFD after the image data, where libtiff
+writes it; a JPEG's frame header after large metadata segments; a PNM's size after long
+comments; a JPEG 2000 codestream or AVIF's properties after other boxes). None means the
+size cannot be known before decoding, and the caller refuses the file: OpenCV's own
+limit (``OPENCV_IO_MAX_IMAGE_PIXELS``) is read once, when OpenCV is loaded, so setting it
+later does nothing.
 
 A JPEG's segments are walked as libjpeg walks them (bytes between segments skipped),
 so a file cannot hide its frame header from the probe and not from the decoder.
@@ -25,7 +28,7 @@ _JPEG_SOF = frozenset({0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xC
 def declared_size(data: bytes) -> tuple[int, int] | None:
     """``(width, height)`` from the header of ``data``, or None when the format is not probed here
     or the header is too short to say (the decoder then rejects the file itself)."""
-    for probe in (_png, _jpeg, _bmp, _gif, _webp, _pnm, tiff_size):
+    for probe in (_png, _jpeg, _bmp, _gif, _webp, _pnm, tiff_size, _pam, _pfm, _sun, _hdr, _jpeg2000, _avif):
         try:
             size = probe(data)
         except (struct.error, IndexError, ValueError):
@@ -164,8 +167,10 @@ def late_size(d: bytes | memoryview) -> tuple[int, int] | None:
     ``MAX_JPEG_MARKERS`` markers before its scan raises ``JpegMarkersError`` (the decoder would still read
     it; the limit could not be held)."""
     try:
-        return tiff_size(d) or _jpeg(d) or _pnm(d)
-    except struct.error:                          # the file ends inside the frame header
+        return tiff_size(d) or _jpeg(d) or _pnm(d) or _pam(d) or _pfm(d) or _hdr(d) or _jpeg2000(d) or _avif(d)
+    except JpegMarkersError:
+        raise
+    except (struct.error, ValueError):            # the file ends inside the frame header, too many boxes
         return None
 
 
@@ -197,3 +202,125 @@ def tiff_size(d: bytes | np.ndarray | memoryview) -> tuple[int, int] | None:
     if 256 in found and 257 in found:
         return found[256], found[257]
     return None
+
+
+_PAM_FIELD = re.compile(rb"^[ \t]*(WIDTH|HEIGHT)[ \t]+(\d{1,12})", re.MULTILINE)
+_HEADER_LINES = 1 << 16          # PAM and HDR text headers: bytes looked at (real ones are ~100)
+
+
+def _pam(d) -> tuple[int, int] | None:
+    """PAM (``P7``): the largest WIDTH and HEIGHT before ENDHDR (a repeated field cannot hide a size)."""
+    if bytes(d[:3]) != b"P7\n":
+        return None
+    head = bytes(d[:_HEADER_LINES])
+    end = head.find(b"ENDHDR")
+    fields: dict[bytes, int] = {}
+    for name, value in _PAM_FIELD.findall(head[:end] if end >= 0 else head):
+        fields[name] = max(fields.get(name, 0), int(value))
+    return (fields[b"WIDTH"], fields[b"HEIGHT"]) if len(fields) == 2 else None
+
+
+def _pfm(d) -> tuple[int, int] | None:
+    """PFM (``PF`` colour, ``Pf`` gray): width and height as in a PNM header."""
+    head = bytes(d[:3])
+    if len(head) < 3 or head[:2] not in (b"PF", b"Pf") or not head[2:3].isspace():
+        return None
+    at, fields = 2, []
+    while len(fields) < 2:
+        found = _PNM_NUMBER.match(d, at)
+        if found is None:
+            return None
+        token = found.group(1).lstrip(b"0") or b"0"
+        fields.append(int(token) if len(token) <= _PNM_DIGITS else 10 ** _PNM_DIGITS)
+        at = found.end()
+    return fields[0], fields[1]
+
+
+def _sun(d) -> tuple[int, int] | None:
+    """Sun raster: magic, then width and height, 32-bit big-endian."""
+    if bytes(d[:4]) != b"\x59\xa6\x6a\x95":
+        return None
+    return struct.unpack(">II", bytes(d[4:12]))
+
+
+_HDR_SIZE = re.compile(rb"\n\n([-+][XY]) (\d{1,12}) ([-+][XY]) (\d{1,12})")
+
+
+def _hdr(d) -> tuple[int, int] | None:
+    """Radiance HDR (``#?RADIANCE``, ``#?RGBE``): the resolution line after the header's blank line."""
+    if bytes(d[:2]) != b"#?":
+        return None
+    head = bytes(d[:_HEADER_LINES])
+    found = _HDR_SIZE.match(head, head.find(b"\n\n")) if b"\n\n" in head else None
+    if found is None:
+        return None
+    first, second = int(found.group(2)), int(found.group(4))
+    return (second, first) if found.group(1)[1:] == b"Y" else (first, second)
+
+
+_JP2_SIGNATURE = b"\x00\x00\x00\x0cjP  \r\n\x87\n"
+MAX_BOXES = 1 << 12              # boxes walked in a JPEG 2000 or AVIF file before giving up (real ones: ~10)
+
+
+def _boxes(d, start: int, end: int) -> Iterator[tuple[bytes, int, int]]:
+    """``(type, content start, content end)`` of the ISO/JPEG 2000 boxes in ``d[start:end]``; a box that
+    runs past ``end`` is cut to it (its reader then finds what it needs, or not)."""
+    at = start
+    for _ in range(MAX_BOXES):
+        if at + 8 > end:
+            return
+        size, kind = struct.unpack(">I4s", bytes(d[at:at + 8]))
+        body = at + 8
+        if size == 1:                             # a 64-bit size follows the type
+            size = struct.unpack(">Q", bytes(d[at + 8:at + 16]))[0]
+            body = at + 16
+        elif size == 0:                           # to the end of the enclosing box
+            size = end - at
+        if size < body - at:
+            return
+        yield kind, body, min(at + size, end)
+        at += size
+    raise ValueError("too many boxes")
+
+
+def _jpeg2000(d) -> tuple[int, int] | None:
+    """JPEG 2000, a bare codestream or a JP2 file's ``jp2c`` box: the SIZ marker's image area (what
+    OpenJPEG allocates), not the JP2 header box, which a crafted file may set apart from it."""
+    if bytes(d[:4]) == b"\xff\x4f\xff\x51":
+        at = 0
+    elif bytes(d[:12]) == _JP2_SIGNATURE:
+        at = next((body for kind, body, _ in _boxes(d, 0, len(d)) if kind == b"jp2c"), None)
+        if at is None or bytes(d[at:at + 4]) != b"\xff\x4f\xff\x51":
+            return None
+    else:
+        return None
+    xsiz, ysiz, xo, yo = struct.unpack(">IIII", bytes(d[at + 8:at + 24]))
+    if xsiz <= xo or ysiz <= yo:
+        return None
+    return xsiz - xo, ysiz - yo
+
+
+def _avif(d) -> tuple[int, int] | None:
+    """AVIF (an ISO-BMFF ``ftyp`` of brand avif/avis): the largest ``ispe`` (image spatial extent)
+    property in ``meta/iprp/ipco``; every image item, a grid's too, must carry one."""
+    if bytes(d[4:8]) != b"ftyp":
+        return None
+    brands = {bytes(d[k:k + 4]) for k in range(8, min(struct.unpack(">I", bytes(d[:4]))[0], 1024), 4)}
+    if not {b"avif", b"avis"} & brands:
+        return None
+    best = None
+    for kind, body, end in _boxes(d, 0, len(d)):
+        if kind != b"meta":
+            continue
+        for k2, b2, e2 in _boxes(d, body + 4, end):          # meta is a full box: version and flags first
+            if k2 != b"iprp":
+                continue
+            for k3, b3, e3 in _boxes(d, b2, e2):
+                if k3 != b"ipco":
+                    continue
+                for k4, b4, e4 in _boxes(d, b3, e3):
+                    if k4 == b"ispe" and e4 - b4 >= 12:
+                        w, h = struct.unpack(">II", bytes(d[b4 + 4:b4 + 12]))
+                        if best is None or w * h > best[0] * best[1]:
+                            best = (w, h)
+    return best

@@ -271,15 +271,70 @@ def test_image_bytes_get_the_same_limit_and_messages_as_files(tmp_path):
     assert ok and np.array_equal(decode_bytes("r.png", encoded.tobytes()), photo("rocket"))
 
 
-def test_opencv_limit_backs_up_formats_the_probe_does_not_read(tmp_path):
-    # The CLI sets OPENCV_IO_MAX_IMAGE_PIXELS from --max-pixels: a PNG the probe is told nothing
-    # about (its header cut after the size) still cannot decode past it.
-    code = ("import cv2, numpy as np, sys; from runtime.pipeline.image import load_bgr\n"
+def test_opencv_limit_holds_only_without_ours_and_only_if_set_before_opencv_loads(tmp_path):
+    # OpenCV reads OPENCV_IO_MAX_IMAGE_PIXELS once, when it is loaded: set before the process starts it
+    # holds (max_pixels=None turns ours off); set after `import cv2` it does nothing — so no limit of
+    # ours may rest on it (a 9 MB Radiance file named .jpg decoded to 144 MP under --max-pixels 1e6).
+    code = ("import cv2, numpy as np, os, sys; from runtime.pipeline.image import load_bgr\n"
             "cv2.imwrite(sys.argv[1], np.zeros((300, 400, 3), np.uint8))\n"
-            "try:\n    load_bgr(sys.argv[1], max_pixels=None)\nexcept Exception as e:\n    print(type(e).__name__, e)\n")
-    res = subprocess.run([sys.executable, "-c", code, str(tmp_path / "a.tif")], capture_output=True, text=True,
-                         cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO), "OPENCV_IO_MAX_IMAGE_PIXELS": "1000"})
-    assert res.stdout.startswith("InputTooLargeError") and "OPENCV_IO_MAX_IMAGE_PIXELS=1000" in res.stdout
+            "os.environ['OPENCV_IO_MAX_IMAGE_PIXELS'] = '1000'\n"
+            "try:\n    print(load_bgr(sys.argv[1], max_pixels=None).shape)\nexcept Exception as e:\n"
+            "    print(type(e).__name__, e)\n")
+    for env, out in (({"OPENCV_IO_MAX_IMAGE_PIXELS": "1000"}, "InputTooLargeError"), ({}, "(300, 400, 3)")):
+        res = subprocess.run([sys.executable, "-c", code, str(tmp_path / "a.pam")], capture_output=True, text=True,
+                             cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO), **env})
+        assert res.stdout.startswith(out), res.stdout + res.stderr
+    assert "more pixels than OpenCV's own limit (OPENCV_IO_MAX_IMAGE_PIXELS" in subprocess.run(
+        [sys.executable, "-c", code, str(tmp_path / "a.pam")], capture_output=True, text=True, cwd=REPO,
+        env={**os.environ, "PYTHONPATH": str(REPO), "OPENCV_IO_MAX_IMAGE_PIXELS": "1000"}).stdout
+
+
+@pytest.mark.parametrize("ext", [".pam", ".pfm", ".hdr", ".ras", ".jp2", ".avif", ".gif"])
+def test_header_probe_reads_every_other_format_opencv_decodes(ext, tmp_path):
+    path = tmp_path / f"a{ext}"
+    image = np.full((123, 457, 3), 100, np.uint8)
+    assert cv2.imwrite(str(path), image.astype(np.float32) / 255 if ext in (".pfm", ".hdr") else image)
+    assert declared_size(path.read_bytes()) == (457, 123)
+    assert load_bgr(path).shape == (123, 457, 3)
+    # ... so each is held to the limit before it is decoded.
+    with pytest.raises(InputTooLargeError, match=r"is 457x123 = 0.1 MP, over the limit of 0.05 MP"):
+        load_bgr(path, max_pixels=50_000)
+
+
+@pytest.mark.parametrize("data", [
+    b"P7\nWIDTH 20\nHEIGHT 20\nWIDTH 60000\nHEIGHT 60000\nDEPTH 3\nMAXVAL 255\nTUPLTYPE RGB\nENDHDR\n",
+    b"PF\n60000 60000\n-1.0\n",
+    b"#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y 60000 +X 60000\n",
+    b"\x59\xa6\x6a\x95" + struct.pack(">IIIIIII", 60000, 60000, 24, 0, 1, 0, 0),
+    b"\xff\x4f\xff\x51\x00\x2f\x00\x00" + struct.pack(">IIII", 60000, 60000, 0, 0),
+    # A JP2 whose header box says 10x10 while its codestream (what OpenJPEG allocates) says 60000².
+    b"\x00\x00\x00\x0cjP  \r\n\x87\n" + struct.pack(">I4s", 20, b"ftyp") + b"jp2 " + bytes(4) + b"jp2 "
+    + struct.pack(">I4sI4s", 30, b"jp2h", 22, b"ihdr") + struct.pack(">IIHBBBB", 10, 10, 3, 7, 7, 0, 0)
+    + struct.pack(">I4s", 0, b"jp2c") + b"\xff\x4f\xff\x51\x00\x2f\x00\x00" + struct.pack(">IIII", 60000, 60000, 0, 0),
+    # An AVIF with a small ispe and a huge one: the largest is the bound.
+    struct.pack(">I4s4sI4s", 20, b"ftyp", b"avif", 0, b"mif1")
+    + struct.pack(">I4sI", 12 + 8 + 8 + 20 + 20, b"meta", 0) + struct.pack(">I4s", 8 + 8 + 40, b"iprp")
+    + struct.pack(">I4s", 8 + 40, b"ipco") + struct.pack(">I4sIII", 20, b"ispe", 0, 10, 10)
+    + struct.pack(">I4sIII", 20, b"ispe", 0, 60000, 60000),
+])
+def test_crafted_headers_of_the_other_formats_declaring_huge_sizes_are_refused(data, tmp_path):
+    w, h = declared_size(data)
+    assert w * h == 60000 * 60000
+    path = tmp_path / "crafted.jpg"                        # the name says nothing: the bytes do
+    path.write_bytes(data + bytes(64))
+    with pytest.raises(InputTooLargeError, match="over the limit of 100 MP"):
+        load_bgr(path)
+
+
+def test_a_file_whose_size_cannot_be_read_before_decoding_is_refused(tmp_path):
+    # A PNG cut inside its header, an HDR without a resolution line, a JP2 without a codestream: OpenCV
+    # might decode what it can; under a pixel limit such a file is not decoded at all.
+    ok, png = cv2.imencode(".png", np.zeros((8, 8, 3), np.uint8))
+    for data in (png.tobytes()[:20], b"#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n", b"\x00\x00\x00\x0cjP  \r\n\x87\n"):
+        (tmp_path / "x.jpg").write_bytes(data)
+        with pytest.raises(ImageReadError, match="x.jpg: not a readable image: its header is not that of a JPEG, "
+                                                 "PNG, .* file whose pixel size can be checked before decoding"):
+            load_bgr(tmp_path / "x.jpg")
 
 
 @pytest.mark.parametrize("ext", [".png", ".jpg", ".bmp", ".webp", ".tif", ".ppm", ".pgm"])
