@@ -12,7 +12,9 @@ would need full unpickling, which can run code from the file: that requires ``tr
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
+import os
 import pickle
 import zipfile
 from pathlib import Path
@@ -24,6 +26,8 @@ from torch import nn
 from runtime.archs import ARCH_SPECS, guess_arch
 from runtime.errors import SofiEdgeError
 from runtime.provenance import file_sha256  # noqa: F401 - re-exported: onnx_export and callers use it here
+
+from .output_file import check_output_path, temporary_path
 
 STATE_DICT_KEYS = ("model", "state_dict", "model_state_dict")
 IGNORED_SUFFIXES = ("total_ops", "total_params")     # thop leftovers the official loader drops too
@@ -277,17 +281,26 @@ def load_state_dict_file(path: str | Path, trust_pickle: bool = False) -> dict[s
 
 
 def convert_checkpoint(src: str | Path, dst: str | Path, trust_pickle: bool = False) -> Path:
-    """Rewrite any accepted checkpoint as a pickle-free ``.npz`` of float32 arrays."""
+    """Rewrite any accepted checkpoint as a pickle-free ``.npz`` of float32 arrays, written under a
+    temporary name and renamed to ``dst`` when complete (a killed run leaves no partial file, a symlink
+    at ``dst`` is replaced, not written through)."""
     dst = Path(dst)
     if dst.suffix != ".npz":
         raise CheckpointError(f"convert writes .npz files; got {dst}")
+    check_output_path(dst, (src,), CheckpointError)
     sd = read_state_dict(src, trust_pickle)
     arrays = {k: v.detach().cpu().numpy() for k, v in sd.items()}
     arch = guess_arch(sd)
     if arch:
         arrays[NPZ_ARCH_KEY] = np.array(arch)
+    tmp = temporary_path(dst)
     try:
-        np.savez(dst, **arrays)
+        with open(tmp, "xb") as fh:
+            np.savez(fh, **arrays)
+        os.replace(tmp, dst)
     except OSError as exc:
-        raise CheckpointError(f"cannot write {dst}: {exc.strerror}") from None
+        raise CheckpointError(f"cannot write {dst}: {exc.strerror or exc}") from None
+    finally:
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
     return dst

@@ -4,7 +4,6 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
-import secrets
 import time
 import warnings
 from dataclasses import dataclass
@@ -26,6 +25,7 @@ from runtime.provenance import file_sha256, package_version
 from .build import build_model
 from .checkpoint import load_checkpoint
 from .models.msda import CORES, MSDeformAttn
+from .output_file import check_output_path, temporary_path
 from .sample_input import sample_inputs
 
 OPSET_RANGE = (18, 23)          # torch's exporter emits >= 18; ORT 1.32 runs up to 23
@@ -79,7 +79,8 @@ def _quiet_exporter():
             lg.setLevel(level)
 
 
-def _check_args(arch: str, checkpoint, random_init: bool, msda: str, opset: int, out: Path) -> ArchSpec:
+def _check_args(arch: str, checkpoint, random_init: bool, msda: str, opset: int, out: Path,
+                batch: int | None = None) -> ArchSpec:
     cfg = get_arch(arch)
     if checkpoint is None and not random_init:
         raise ExportError("no weights given: pass --checkpoint PATH, or --random-init to export random weights "
@@ -91,11 +92,9 @@ def _check_args(arch: str, checkpoint, random_init: bool, msda: str, opset: int,
     if not (OPSET_RANGE[0] <= opset <= OPSET_RANGE[1]):
         raise ExportError(f"opset {opset} is not supported: choose {OPSET_RANGE[0]}–{OPSET_RANGE[1]} "
                           f"(default {DEFAULT_OPSET}; GridSample needs >= 16 and torch's exporter emits >= 18).")
-    parent = out.resolve().parent
-    if not parent.is_dir():
-        raise ExportError(f"cannot write {out}: folder {parent} does not exist.")
-    if not os.access(parent, os.W_OK) or (out.exists() and not os.access(out, os.W_OK)):
-        raise ExportError(f"cannot write {out}: permission denied.")
+    if batch is not None and (isinstance(batch, bool) or not isinstance(batch, int) or not 1 <= batch <= MAX_BATCH):
+        raise ExportError(f"--batch must be 1 to {MAX_BATCH} (or left out for a dynamic batch), got {batch!r}.")
+    check_output_path(out, (checkpoint,), ExportError)
     return cfg
 
 
@@ -121,7 +120,7 @@ def export_onnx(arch: str, out_path: str | Path, *, checkpoint: str | Path | Non
     ``batch`` None gives a dynamic batch dimension; an int fixes it.
     """
     out = Path(out_path)
-    cfg = _check_args(arch, checkpoint, random_init, msda, opset, out)
+    cfg = _check_args(arch, checkpoint, random_init, msda, opset, out, batch)
     start = time.perf_counter()
     model = prepare_model(arch, checkpoint, trust_pickle, msda)
     wrapper = ExportWrapper(model, cfg, aux).eval()
@@ -153,19 +152,20 @@ def export_onnx(arch: str, out_path: str | Path, *, checkpoint: str | Path | Non
     _check_graph(proto, cfg)
     # Written under a temporary name beside ``out`` and renamed only once verified, so a failed
     # export never leaves an unverified file at ``out`` (nor clobbers a good one already there).
-    tmp = out.with_name(f".{out.name}.{secrets.token_hex(4)}.tmp")
+    tmp = temporary_path(out)
     try:
         try:
             onnx.save_model(proto, str(tmp))
         except OSError as exc:
             raise ExportError(f"cannot write {out}: {exc.strerror or exc}") from None
-        diff = verify_export(tmp, model, cfg, aux, label=out) if verify else None
+        diff = verify_export(tmp, model, cfg, aux, label=out, batch=batch or 1) if verify else None
         try:
             os.replace(tmp, out)
         except OSError as exc:
             raise ExportError(f"cannot write {out}: {exc.strerror or exc}") from None
     finally:
-        tmp.unlink(missing_ok=True)
+        with contextlib.suppress(OSError):       # never mask the error that brought us here
+            tmp.unlink(missing_ok=True)
     return ExportResult(out, spec, time.perf_counter() - start, diff)
 
 
@@ -180,13 +180,14 @@ def _check_graph(proto: onnx.ModelProto, cfg: ArchSpec) -> None:
 
 
 def verify_export(path: Path, model: nn.Module, cfg: ArchSpec, aux: bool, seed: int = 7,
-                  tol: float = VERIFY_TOL, label: str | Path | None = None) -> float:
-    """Run the file in onnxruntime and the torch model on a fresh input; fail beyond ``tol`` max abs
-    (or on NaN). ``label`` names the file in the error (default ``path``)."""
+                  tol: float = VERIFY_TOL, label: str | Path | None = None, batch: int = 1) -> float:
+    """Run the file in onnxruntime and the torch model on a fresh input of ``batch`` images (a fixed-
+    batch export takes only its own); fail beyond ``tol`` max abs (or on NaN). ``label`` names the file
+    in the error (default ``path``)."""
     # The runtime's own factory: the same providers, fusions and custom-op library as users' sessions,
     # so the graph verified is the graph that runs.
     sess = open_session(path, providers="cpu")
-    feeds = sample_inputs(cfg.input_names, batch=1, seed=seed)
+    feeds = sample_inputs(cfg.input_names, batch=batch, seed=seed)
     got = sess.run(None, feeds)
     for m in model.modules():              # torch reference always uses the grid_sample core
         if isinstance(m, MSDeformAttn):

@@ -121,6 +121,15 @@ def test_convert_to_npz_roundtrip_needs_no_pickle(tmp_path, ctrlc_weights):
         assert str(data["__sofi_edge_arch__"]) == "ctrlc"
         np.testing.assert_array_equal(data["query_embed.weight"], ctrlc_weights["query_embed.weight"].numpy())
     _assert_loaded(export.load_checkpoint(export.build_model("ctrlc"), dst), ctrlc_weights)
+    # Written beside the name and renamed: a symlink there is replaced, not written through; the input
+    # itself is refused as the output; nothing temporary is left.
+    (tmp_path / "target.txt").write_text("hello")
+    (tmp_path / "link.npz").symlink_to(tmp_path / "target.txt")
+    export.convert_checkpoint(src, tmp_path / "link.npz", trust_pickle=True)
+    assert (tmp_path / "target.txt").read_text() == "hello" and not (tmp_path / "link.npz").is_symlink()
+    with pytest.raises(CheckpointError, match="it is the input .*ctrlc.npz, which it would destroy"):
+        export.convert_checkpoint(dst, dst)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ctrlc.npz", "ctrlc.pth", "link.npz", "target.txt"]
 
 
 def test_mscc_loads_with_either_backbone_prefix_only(tmp_path):

@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import os
+import re
+from pathlib import Path
 
 import numpy as np
 import onnx
@@ -14,6 +16,7 @@ from custom_ops import msda as custom_ops  # noqa: E402
 from export import export_onnx  # noqa: E402
 from export.checkpoint import CheckpointError  # noqa: E402
 from export.onnx_export import ExportError  # noqa: E402
+from export.output_file import temporary_path  # noqa: E402
 from tests.support.official_fixtures import (ARCHS, CASES, expected_outputs, load_case, model_inputs,  # noqa: E402
                                              save_official_checkpoint, state_dict)
 from runtime.cli import main as cli  # noqa: E402
@@ -96,10 +99,11 @@ def test_one_thread_and_two_threads_agree_in_custom_mode(exported):
 
 
 def test_verify_compares_with_torch_on_a_fresh_input(tmp_path):
-    result = export_onnx("ctrlc", tmp_path / "r.onnx", random_init=True, batch=1)
+    # A fixed batch of 2: verified on two images (on one, onnxruntime refused the feed's shape).
+    result = export_onnx("ctrlc", tmp_path / "r.onnx", random_init=True, batch=2)
     assert result.max_abs_diff is not None and result.max_abs_diff <= TOL
     model = onnx.load(str(result.path), load_external_data=False)
-    assert model.graph.input[0].type.tensor_type.shape.dim[0].dim_value == 1
+    assert model.graph.input[0].type.tensor_type.shape.dim[0].dim_value == 2
     spec = ModelSpec.from_props({p.key: p.value for p in model.metadata_props})
     assert spec.random_weights is True and spec.checkpoint_sha256 == "" and spec.aux_layers == 0
     assert [o.name for o in model.graph.output] == list(spec.outputs) == [
@@ -128,6 +132,24 @@ def test_unwritable_output(tmp_path):
     (tmp_path / "dir.onnx").mkdir()
     with pytest.raises(ExportError, match="cannot write"):
         export_onnx("ctrlc", tmp_path / "dir.onnx", random_init=True, verify=False)
+
+
+def test_outputs_that_cannot_be_written_are_refused_before_any_work(tmp_path, monkeypatch):
+    ckpt = tmp_path / "ctrlc.pth"
+    ckpt.write_bytes(b"the user's checkpoint")
+    for out, cause in ((ckpt, f"it is the input {ckpt}, which it would destroy"),
+                       (tmp_path / ".", "it is a folder"), (Path("/"), "give a file name, not a folder")):
+        with pytest.raises(ExportError, match=re.escape(cause)):
+            export_onnx("ctrlc", out, checkpoint=ckpt)
+    assert ckpt.read_bytes() == b"the user's checkpoint"
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(ExportError, match="give a file name, not a folder"):
+        export_onnx("ctrlc", Path("."), random_init=True)
+    for batch in (0, -1, 1025, True):
+        with pytest.raises(ExportError, match=r"--batch must be 1 to 1024 \(or left out for a dynamic batch\)"):
+            export_onnx("ctrlc", tmp_path / "x.onnx", random_init=True, batch=batch)
+    # The temporary name beside the output is short, whatever the output's (255 bytes is a legal name).
+    assert len(temporary_path(tmp_path / ("a" * 250 + ".onnx")).name) == 31
 
 
 @pytest.mark.parametrize("opset", [12, 17, 99])
