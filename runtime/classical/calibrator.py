@@ -56,7 +56,7 @@ from runtime.pipeline.calibration import Calibration, per_image
 from runtime.pipeline.decode import decode_outputs, horizon_border_points
 from runtime.errors import InvalidOptionError, NoVanishingPointsError, SofiEdgeError
 from runtime.pipeline.exif import ExifError, ExifFocal, exif_reading
-from runtime.pipeline.image import load_bgr
+from runtime.pipeline.image import load_bgr, out_of_memory_is_this_inputs
 from runtime.pipeline.limits import finite_float
 from runtime.pipeline.lines import detect_segments, filter_segments, resolve_backend
 from runtime.classical.horizon import KNOWN_FOCAL_SIGMA, KNOWN_PP_SIGMA, HorizonParams, fit_horizon
@@ -250,7 +250,12 @@ class ClassicalCalibrator:
                   exif: ExifFocal | ExifError | None | object = NOT_READ) -> ClassicalCalibration:
         """Calibrate one image (uint8 BGR array or path); ``segments`` ``[N, 4]`` px skip the detector;
         ``exif``: the file's EXIF as ``exif_reading`` gives it (None: the file has none), for an image
-        passed as an array; by default a path's own is read, and an array has none read."""
+        passed as an array; by default a path's own is read, and an array has none read. Running out of
+        memory on it is its InputTooLargeError (a batch goes on)."""
+        with out_of_memory_is_this_inputs(image):
+            return self._calibrate(image, segments, exif)
+
+    def _calibrate(self, image, segments, exif) -> ClassicalCalibration:
         bgr = load_bgr(image)
         h, w = bgr.shape[:2]
         where = f" ({image})" if isinstance(image, (str, Path)) else ""

@@ -12,9 +12,9 @@ import numpy as np
 from runtime.archs import IMAGE
 from runtime.pipeline.calibration import Calibration, per_image
 from runtime.pipeline.decode import decode_outputs
-from runtime.errors import (InputTooLargeError, InvalidOptionError, ModelRunError, NoSegmentsError, OutputValueError,
+from runtime.errors import (InvalidOptionError, ModelRunError, NoSegmentsError, OutputValueError,
                             SofiEdgeError)
-from runtime.pipeline.image import MAX_PIXELS, PROTOCOLS, load_bgr, network_input
+from runtime.pipeline.image import MAX_PIXELS, PROTOCOLS, load_bgr, network_input, out_of_memory_is_this_inputs
 from runtime.pipeline.lines import detect_segments, filter_segments, resolve_backend
 from runtime.pipeline.queries import SELECTIONS, LineQueries, build_queries, stack_queries
 from runtime.pipeline.engines import Engine, open_engine
@@ -63,13 +63,8 @@ class Calibrator:
     def _prepare(self, image, segments) -> tuple[np.ndarray, np.ndarray, LineQueries, str | None, tuple[int, int]]:
         """One image's network input ``[3, S, S]``, its selected segments ``[K, 4]`` px, queries,
         the detector used (None for given segments) and its size (W, H)."""
-        try:
+        with out_of_memory_is_this_inputs(image):   # this input is too large for this machine, not the batch
             return self._prepare_image(image, segments)
-        except MemoryError:
-            # numpy's _ArrayMemoryError included: this input is too large for this machine, not the batch.
-            where = f"{image}: " if isinstance(image, (str, Path)) else ""
-            raise InputTooLargeError(f"{where}out of memory while preparing this image; downscale it or lower "
-                                     "the pixel limit (max_pixels / --max-pixels)") from None
 
     def _prepare_image(self, image, segments):
         bgr = load_bgr(image, self.max_pixels)

@@ -22,7 +22,9 @@ loaded: it is read once, then) is all that holds with ``max_pixels=None``.
 from __future__ import annotations
 
 import os
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Iterator
 
 import cv2
 import numpy as np
@@ -80,6 +82,8 @@ def decode_image(data: np.ndarray, what: str, max_pixels: int | None = MAX_PIXEL
             raise InputTooLargeError(
                 f"{what}: the image has more pixels than OpenCV's own limit ({OPENCV_PIXELS_ENV}, 2^30 unless "
                 "set before the process starts); raise that variable if it is a real photo.") from None
+        if "Insufficient memory" in str(exc):
+            raise _too_large(what) from None
         raise ImageReadError(f"{what}: OpenCV cannot decode it ({' '.join(str(exc).split())[-200:]}).") from None
     if bgr is None:
         raise ImageReadError(
@@ -93,13 +97,29 @@ def load_bgr(image: np.ndarray | str | Path, max_pixels: int | None = MAX_PIXELS
     A file that declares more than ``max_pixels`` pixels raises InputTooLargeError before it
     is decoded (None: no limit); arrays are already decoded and pass as they are.
     """
-    if isinstance(image, (str, Path)):
+    if isinstance(image, (bytes, bytearray, memoryview)):
+        raise ImageReadError("the image is given as bytes: pass a path as str or Path, or an encoded file's bytes "
+                             "through decode_image(np.frombuffer(data, np.uint8), name).")
+    if isinstance(image, (str, os.PathLike)):
         path = Path(image)
-        if not path.is_file():
-            raise ImageReadError(f"{path}: no such file; check the path.")
-        # Reading the bytes and decoding them, unlike imread, also handles non-ASCII paths.
-        return decode_image(_read_file(path, max_pixels), str(path), max_pixels)
+        try:
+            if not path.is_file():
+                raise ImageReadError(f"{path}: {'a folder, not an image file' if path.is_dir() else 'no such file'}; "
+                                     "check the path.")
+            # Reading the bytes and decoding them, unlike imread, also handles non-ASCII paths.
+            data = _read_file(path, max_pixels)
+        except OSError as exc:                     # a name too long, EIO, EACCES: this input's, not the batch's
+            raise ImageReadError(f"{path}: cannot read it ({exc.strerror or exc}).") from None
+        return decode_image(data, str(path), max_pixels)
+    if image is None:
+        raise ImageReadError("the image is None; pass a path or a uint8 BGR array (cv2.imread returns None for a "
+                             "file it cannot read).")
     arr = np.asarray(image)
+    if arr.ndim == 3 and arr.shape[2] == 1:          # [H, W, 1]: gray with its channel axis kept
+        arr = arr[:, :, 0]
+    # OpenCV's binding dereferences NULL when it cannot copy a strided view (under a memory limit); a
+    # copy of ours fails as a MemoryError instead, which the calibrators report for this input.
+    arr = np.ascontiguousarray(arr)
     if arr.size == 0:
         raise ImageReadError(f"image array has shape {arr.shape}: it holds no pixels.")
     if arr.dtype != np.uint8:
@@ -111,6 +131,26 @@ def load_bgr(image: np.ndarray | str | Path, max_pixels: int | None = MAX_PIXELS
     if arr.ndim == 3 and arr.shape[2] == 4:
         return cv2.cvtColor(arr, cv2.COLOR_BGRA2BGR)
     raise ImageReadError(f"image array has shape {arr.shape}; pass [H, W, 3] BGR, [H, W, 4] BGRA or [H, W] gray.")
+
+
+@contextmanager
+def out_of_memory_is_this_inputs(image) -> Iterator[None]:
+    """Turn running out of memory on one input (numpy's MemoryError, OpenCV's "Insufficient memory")
+    into that input's InputTooLargeError, so a batch goes on with the others."""
+    try:
+        yield
+    except MemoryError:
+        raise _too_large(image) from None
+    except cv2.error as exc:
+        if "Insufficient memory" not in str(exc):
+            raise
+        raise _too_large(image) from None
+
+
+def _too_large(image) -> InputTooLargeError:
+    where = f"{image}: " if isinstance(image, (str, os.PathLike)) else ""
+    return InputTooLargeError(f"{where}out of memory while calibrating this image; downscale it or lower the pixel "
+                              "limit (max_pixels / --max-pixels)")
 
 
 def max_file_bytes(max_pixels: int | None) -> int | None:

@@ -18,8 +18,10 @@ import numpy as np
 
 from runtime.errors import ImageReadError
 
-IMAGE_EXTS = frozenset({".jpg", ".jpeg", ".jpe", ".png", ".bmp", ".tif", ".tiff", ".webp", ".jp2",
-                        ".pgm", ".ppm", ".pbm", ".pnm"})
+# Every format OpenCV's wheel decodes and image_header probes, so a folder walk takes what a file argument does.
+IMAGE_EXTS = frozenset({".jpg", ".jpeg", ".jpe", ".png", ".bmp", ".dib", ".tif", ".tiff", ".webp", ".jp2", ".j2k",
+                        ".pgm", ".ppm", ".pbm", ".pnm", ".pam", ".pfm", ".gif", ".avif", ".hdr", ".pic", ".ras",
+                        ".sr"})
 VIDEO_EXTS = frozenset({".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv", ".flv"})
 # Containers whose frame count is an index (exact); others (MKV, WebM, ...) estimate it from
 # the duration, so a shortfall within VIDEO_COUNT_SLACK of the count is not called truncation.

@@ -916,8 +916,9 @@ def test_out_of_memory_in_one_input_is_that_inputs_error(headroom_mb, tmp_path):
                          env={**os.environ, "PYTHONPATH": str(REPO)})
     assert res.returncode == 0, res.stderr[-2000:]
     kind, message, rest = res.stdout.strip().split(" | ")
-    assert (kind, "Insufficient memory" in message or "out of memory while preparing" in message) in {
-        ("ImageReadError", True), ("InputTooLargeError", True)}, res.stdout
+    assert kind == "InputTooLargeError" and message.endswith(
+        "big.png: out of memory while calibrating this image; downscale it or lower the pixel limit "
+        "(max_pixels / --max-pixels)"), res.stdout
     assert rest == "Calibration (640, 427)"                  # the next image of the batch is calibrated
 
 
@@ -933,3 +934,45 @@ def test_crafted_level_table_is_refused_by_the_openvino_engine_too(name, batch, 
         Calibrator(path, threads=1, engine="openvino")
     good = crafted_msda_model(tmp_path / "good.onnx", [(4, 4)], [0], 16)
     assert Calibrator(good, threads=1, engine="openvino").calibrate(files["rocket"]).raw["msda_out"].shape == (8, 1)
+
+
+def test_what_the_api_is_given_instead_of_an_image_is_named(tmp_path):
+    class Where(os.PathLike):
+        def __fspath__(self):
+            return str(tmp_path / "p.png")
+
+    gray = photo("rocket")[:, :, 1]
+    assert cv2.imwrite(str(tmp_path / "p.png"), gray)
+    assert load_bgr(Where()).shape == gray.shape + (3,)                  # any os.PathLike is a path
+    assert np.array_equal(load_bgr(gray[:, :, None]), load_bgr(gray))    # [H, W, 1] is gray
+    for given, cause in ((str(tmp_path / "p.png").encode(), "the image is given as bytes: pass a path as str or Path"),
+                         (None, "the image is None; pass a path or a uint8 BGR array"),
+                         (tmp_path, f"{tmp_path}: a folder, not an image file; check the path"),
+                         (tmp_path / ("x" * 300 + ".jpg"), r"x\.jpg: (cannot read it \(File name too long\)|no such file)")):
+        with pytest.raises(ImageReadError, match=cause if "(" in cause else re.escape(cause)):
+            load_bgr(given)
+
+
+def test_running_out_of_memory_on_one_input_loses_no_other_result():
+    # A zero-stride view of 2.7 GB: OpenCV's binding segfaulted copying it under a memory limit; the copy is
+    # ours now, and running out of memory is that input's InputTooLargeError, in the classical calibrator too.
+    code = """
+import resource
+import numpy as np
+from runtime.classical.calibrator import ClassicalCalibrator
+from tests.support.photos import photo
+good = photo("rocket")
+cal = ClassicalCalibrator()
+cal.calibrate(good)
+vm = next(int(line.split()[1]) for line in open("/proc/self/status") if line.startswith("VmSize:")) * 1024
+resource.setrlimit(resource.RLIMIT_AS, (vm + 800_000_000, vm + 800_000_000))
+huge = np.broadcast_to(good[:1, :1], (30000, 30000, 3))
+out = cal.calibrate_batch([huge, good], errors="return")
+print(type(out[0]).__name__, "|", out[0], "|", type(out[1]).__name__, round(out[1].vfov, 6) == round(cal.calibrate(good).vfov, 6))
+"""
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO,
+                         env={**os.environ, "PYTHONPATH": str(REPO)}, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert res.stdout.split(" | ") == ["InputTooLargeError", "out of memory while calibrating this image; downscale "
+                                       "it or lower the pixel limit (max_pixels / --max-pixels)",
+                                       "ClassicalCalibration True\n"]
