@@ -150,6 +150,11 @@ def _pnm(d) -> tuple[int, int] | None:
     head = bytes(d[:3])
     if len(head) < 3 or head[0:1] != b"P" or head[1:2] not in b"123456" or not head[2:3].isspace():
         return None
+    return _width_height(d)
+
+
+def _width_height(d) -> tuple[int, int] | None:
+    """The first two numbers after a PNM or PFM magic, as OpenCV's reader finds them."""
     at, fields = 2, []
     while len(fields) < 2:
         found = _PNM_NUMBER.match(d, at)
@@ -225,15 +230,7 @@ def _pfm(d) -> tuple[int, int] | None:
     head = bytes(d[:3])
     if len(head) < 3 or head[:2] not in (b"PF", b"Pf") or not head[2:3].isspace():
         return None
-    at, fields = 2, []
-    while len(fields) < 2:
-        found = _PNM_NUMBER.match(d, at)
-        if found is None:
-            return None
-        token = found.group(1).lstrip(b"0") or b"0"
-        fields.append(int(token) if len(token) <= _PNM_DIGITS else 10 ** _PNM_DIGITS)
-        at = found.end()
-    return fields[0], fields[1]
+    return _width_height(d)
 
 
 def _sun(d) -> tuple[int, int] | None:
