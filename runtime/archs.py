@@ -46,9 +46,32 @@ VERTICAL_HORIZONTAL_LINES: tuple[TensorSpec, ...] = (TensorSpec("pred_vline_logi
                                                       TensorSpec("pred_hline_logits", (BATCH, NUM_LINES, 1)))
 
 
+LINE_HEAD_KINDS: tuple[tuple[TensorSpec, ...], ...] = (SCORE_CLASS_LINES, VERTICAL_HORIZONTAL_LINES)
+# Every input a graph may take, in graph order: what the runtime can feed.
+GRAPH_INPUTS: tuple[TensorSpec, ...] = (IMAGE, LINES, LINE_MASK, SEGS)
+
+
 def line_logits_kind(heads: tuple[TensorSpec, ...]) -> str:
     """The ``line_logits`` semantics string of a pair of line heads (their comma-joined names)."""
     return ",".join(t.name for t in heads)
+
+
+# The values each output-semantics key may take: the metadata schema accepts these, decode reads them.
+HOMOGENEOUS_KINDS: tuple[str, ...] = ("raw_homogeneous", "unit_homogeneous")
+FOVY_KINDS: tuple[str, ...] = ("radians", "radians_sigmoid_pi")      # both radians at the graph output
+SEMANTICS_CHOICES: dict[str, tuple[str, ...]] = {
+    "zvp": HOMOGENEOUS_KINDS, "hl": HOMOGENEOUS_KINDS, "fovy": FOVY_KINDS,
+    "line_logits": tuple(line_logits_kind(kind) for kind in LINE_HEAD_KINDS)}
+
+
+def head_tails(line_logits: str, num_lines: int) -> dict[str, tuple[int, ...]]:
+    """The shape after the batch axis of each head the decoder reads — the camera heads and the line
+    heads that ``line_logits`` names — with ``num_lines`` line slots (the model's own count)."""
+    tails = {t.name: tuple(t.shape[1:]) for t in CAMERA_OUTPUTS}
+    for kind in LINE_HEAD_KINDS:
+        if line_logits_kind(kind) == line_logits:
+            tails.update({t.name: (num_lines, *t.shape[2:]) for t in kind})
+    return tails
 
 
 def aux_name(key: str, layer: int) -> str:

@@ -32,15 +32,14 @@ import math
 
 import numpy as np
 
-from runtime.archs import (FOVY, HL, OUTPUT_SEMANTICS, SCORE_CLASS_LINES, VERTICAL_HORIZONTAL_LINES, ZVP, aux_name,
-                           line_logits_kind)
+from runtime.archs import (FOVY, FOVY_KINDS, HL, HOMOGENEOUS_KINDS, OUTPUT_SEMANTICS, SCORE_CLASS_LINES,
+                           VERTICAL_HORIZONTAL_LINES, ZVP, aux_name, line_logits_kind)
 from runtime.errors import InvalidOptionError, ModelOutputError, OutputValueError, UnknownArchError
 from runtime.geometry import focal_from_fov, fov_from_focal, intrinsics, pixel_points
 from runtime.pipeline.calibration import Calibration
 from runtime.pipeline.image import PROTOCOLS
 
-_HOMOGENEOUS = ("raw_homogeneous", "unit_homogeneous")
-_FOVY = ("radians", "radians_sigmoid_pi")       # both are radians at the graph output
+_HOMOGENEOUS, _FOVY = HOMOGENEOUS_KINDS, FOVY_KINDS
 _SOFI_LINES = line_logits_kind(SCORE_CLASS_LINES)
 _CTRLC_LINES = line_logits_kind(VERTICAL_HORIZONTAL_LINES)
 _FOVY_MIN = 1e-4                                 # rad; keeps tan(fovy/2) finite and positive

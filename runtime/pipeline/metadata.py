@@ -11,7 +11,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from runtime import constants as C
-from runtime.archs import ARCHS, IMAGE, LINE_MASK, LINES, MAX_BATCH, OUTPUT_SEMANTICS, SEGS  # noqa: F401 - OUTPUT_SEMANTICS: declared per arch there
+from runtime.archs import (CAMERA_OUTPUTS, IMAGE, LINE_MASK, LINES, MAX_BATCH, OUTPUT_SEMANTICS, SEGS, aux_name,
+                           head_tails)
 from runtime.errors import ModelMetadataError
 from runtime.pipeline.model_props import read_metadata_props
 from runtime.pipeline.metadata_schema import PREFIX, SCHEMA_VERSION, parse_props  # noqa: F401 - PREFIX, SCHEMA_VERSION: read from here
@@ -77,9 +78,9 @@ class ModelSpec:
         if unknown:
             raise ModelLoadError(f"{source}: the graph has inputs {unknown} its metadata does not declare "
                                  f"({list(self.inputs)}); the file is not a consistent sofi-edge export.")
-        heads = ("pred_zvp", "pred_fovy", "pred_hl", *self.line_outputs())
+        heads = (*(t.name for t in CAMERA_OUTPUTS), *self.line_outputs())
         needed = list(self.outputs) + [h for h in heads if h not in self.outputs]
-        needed += [f"{h}_aux{i}" for i in range(self.aux_layers) for h in heads]
+        needed += [aux_name(h, i) for i in range(self.aux_layers) for h in heads]
         missing = [n for n in dict.fromkeys(needed) if n not in outputs]
         if missing:
             raise ModelLoadError(f"{source}: its {self.arch} metadata needs outputs {missing[:6]} that the graph "
@@ -130,10 +131,8 @@ class ModelSpec:
 
         from runtime.errors import ModelRunError
 
-        tails = {"pred_zvp": (3,), "pred_fovy": (1,), "pred_hl": (3,)}
-        for name in self.line_outputs():
-            tails[name] = (self.num_lines, 3 if name == "pred_line_class_logits" else 1)
-        for layer in [""] + [f"_aux{i}" for i in range(self.aux_layers)]:
+        tails = head_tails(",".join(self.line_outputs()), self.num_lines)
+        for layer in [""] + [aux_name("", i) for i in range(self.aux_layers)]:
             for head, tail in tails.items():
                 arr = outputs.get(head + layer)
                 want = (batch, *tail)

@@ -14,20 +14,14 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from runtime.archs import ARCHS
+from runtime.archs import ARCHS, GRAPH_INPUTS as _INPUT_SPECS, SEMANTICS_CHOICES
 from runtime.errors import ModelMetadataError
 
 PREFIX = "sofi_edge."
 SCHEMA_VERSION = 1
 MAX_RAW_CHARS = 65536            # no real value comes near; bounds the JSON parse of a crafted file
 MSDA_MODES: tuple[str, ...] = ("grid_sample", "custom", "none")
-SEMANTICS_CHOICES: dict[str, tuple[str, ...]] = {
-    "zvp": ("raw_homogeneous", "unit_homogeneous"),
-    "hl": ("raw_homogeneous", "unit_homogeneous"),
-    "fovy": ("radians", "radians_sigmoid_pi"),
-    "line_logits": ("pred_line_score_logits,pred_line_class_logits", "pred_vline_logits,pred_hline_logits"),
-}
-GRAPH_INPUTS: tuple[str, ...] = ("image", "lines", "line_mask", "segs")   # what the runtime feeds
+GRAPH_INPUTS: tuple[str, ...] = tuple(t.name for t in _INPUT_SPECS)   # what the runtime feeds
 
 
 class _Bad(Exception):
