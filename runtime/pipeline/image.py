@@ -76,7 +76,7 @@ def decode_image(data: np.ndarray, what: str, max_pixels: int | None = MAX_PIXEL
             f"{what}: not a readable image: its header is not that of a {PROBED_FORMATS} file whose pixel "
             "size can be checked before decoding (or it is cut short).")
     try:
-        bgr = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
+        bgr = cv2.imdecode(data, cv2.IMREAD_COLOR | cv2.IMREAD_ANYDEPTH) if data.size else None
     except cv2.error as exc:
         if "CV_IO_MAX_IMAGE_PIXELS" in str(exc):
             raise InputTooLargeError(
@@ -88,7 +88,30 @@ def decode_image(data: np.ndarray, what: str, max_pixels: int | None = MAX_PIXEL
     if bgr is None:
         raise ImageReadError(
             f"{what}: not a readable image (OpenCV cannot decode it); pass a JPEG, PNG, BMP, TIFF or WebP file.")
-    return bgr
+    return to_8bit(bgr, what)
+
+
+def to_8bit(image: np.ndarray, what: str = "the image") -> np.ndarray:
+    """8 bits from a decoded image of any depth, using the range its data fill: a 16-bit image is shifted
+    right by (bits in use − 8) — 8 for a full-range one, exactly what IMREAD_COLOR does, but 4 for 12-bit
+    data stored in 16 bits, which that made nearly black (a maximum of 15, no segments). A float image
+    (PFM, HDR, float TIFF) is scaled so that [0, max(1, its maximum)] spans 0–255."""
+    if image.dtype == np.uint8:
+        return image
+    if image.dtype == np.uint16:
+        top = int(image.max())
+        return (image >> max(top.bit_length() - 8, 0)).astype(np.uint8)
+    if image.dtype.kind == "f":
+        finite = np.isfinite(image)
+        if not finite.all():
+            raise ImageReadError(f"{what}: the image holds NaN or infinite values; not a photo to calibrate.")
+        top = max(float(image.max()), 1.0)
+        return np.clip(np.rint(image * (255.0 / top)), 0, 255).astype(np.uint8)
+    if image.dtype.kind in "iu":                 # signed 16-bit, 32-bit TIFFs: by their own range
+        low, top = int(image.min()), int(image.max())
+        span = max(top - low, 1)
+        return ((image.astype(np.float64) - low) * (255.0 / span)).round().astype(np.uint8)
+    raise ImageReadError(f"{what}: decoded to {image.dtype} pixels, which sofi-edge does not read.")
 
 
 def load_bgr(image: np.ndarray | str | Path, max_pixels: int | None = MAX_PIXELS) -> np.ndarray:

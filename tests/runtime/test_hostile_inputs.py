@@ -976,3 +976,22 @@ print(type(out[0]).__name__, "|", out[0], "|", type(out[1]).__name__, round(out[
     assert res.stdout.split(" | ") == ["InputTooLargeError", "out of memory while calibrating this image; downscale "
                                        "it or lower the pixel limit (max_pixels / --max-pixels)",
                                        "ClassicalCalibration True\n"]
+
+
+def test_images_of_more_than_8_bits_use_the_range_their_data_fill(tmp_path):
+    # IMREAD_COLOR drops a 16-bit image's low byte: 12-bit data stored in 16 bits decoded to a maximum
+    # of 15 and gave no segments. A full-range one decodes exactly as before; floats span their range.
+    rocket = photo("rocket")
+    gray = cv2.cvtColor(rocket, cv2.COLOR_BGR2GRAY)
+    cv2.imwrite(str(tmp_path / "full.png"), gray.astype(np.uint16) * 257)
+    cv2.imwrite(str(tmp_path / "twelve.png"), gray.astype(np.uint16) * 16)
+    cv2.imwrite(str(tmp_path / "unit.pfm"), rocket.astype(np.float32) / 255)
+    before = cv2.imdecode(np.fromfile(tmp_path / "full.png", np.uint8), cv2.IMREAD_COLOR)
+    assert np.array_equal(load_bgr(tmp_path / "full.png"), before)
+    assert np.array_equal(load_bgr(tmp_path / "twelve.png")[:, :, 0], gray)
+    assert np.abs(load_bgr(tmp_path / "unit.pfm").astype(int) - rocket).max() <= 1
+    assert cv2.imdecode(np.fromfile(tmp_path / "twelve.png", np.uint8), cv2.IMREAD_COLOR).max() == 15
+    nan = np.full((20, 30, 3), np.nan, np.float32)
+    cv2.imwrite(str(tmp_path / "nan.pfm"), nan)
+    with pytest.raises(ImageReadError, match="nan.pfm: the image holds NaN or infinite values"):
+        load_bgr(tmp_path / "nan.pfm")
