@@ -12,8 +12,15 @@ from runtime.errors import SofiEdgeError
 def check_output_path(out: Path, sources: tuple, error: type[SofiEdgeError]) -> None:
     """Refuse, before any work, an output that cannot be a file written beside its name: no file name
     ('.', '/'), a folder, one of ``sources`` itself (writing would destroy it), a missing or read-only
-    folder. The folder is the name's own, not a symlink's target: the file is renamed into it, and a
-    link at ``out`` is replaced, never written through."""
+    folder, a name the system refuses (too long). The folder is the name's own, not a symlink's target:
+    the file is renamed into it, and a link at ``out`` is replaced, never written through."""
+    try:
+        _check(out, sources, error)
+    except OSError as exc:
+        raise error(f"cannot write {out}: {exc.strerror or exc}.") from None
+
+
+def _check(out: Path, sources: tuple, error: type[SofiEdgeError]) -> None:
     if out.name in ("", ".", ".."):
         raise error(f"cannot write the output to {out}: give a file name, not a folder.")
     if out.is_dir():

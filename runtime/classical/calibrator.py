@@ -45,6 +45,7 @@ hold all the errors above 0.1 of the height (docs/classical.md).
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
@@ -258,11 +259,11 @@ class ClassicalCalibrator:
     def _calibrate(self, image, segments, exif) -> ClassicalCalibration:
         bgr = load_bgr(image)
         h, w = bgr.shape[:2]
-        where = f" ({image})" if isinstance(image, (str, Path)) else ""
+        where = f" ({image})" if isinstance(image, (str, os.PathLike)) else ""
         shift, known = self._shift(w, h, where), self._known_focal(w, h, where)
         sigma, source, exif_note = self.focal_sigma, ("prior" if self.focal_sigma is not None else "given"), ""
         if self.reads_exif:
-            if exif is NOT_READ and isinstance(image, (str, Path)):
+            if exif is NOT_READ and isinstance(image, (str, os.PathLike)):
                 exif = exif_reading(image)
             if exif is not NOT_READ:
                 known, exif_note = _exif_focal(exif, w, h)

@@ -5,6 +5,7 @@
 """
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -75,7 +76,7 @@ class Calibrator:
         else:
             segs_px, backend = filter_segments(segments, self.spec.min_line_length), None
         if len(segs_px) == 0:
-            where = f" ({image})" if isinstance(image, (str, Path)) else ""
+            where = f" ({image})" if isinstance(image, (str, os.PathLike)) else ""
             found = f"the {backend} line detector found" if backend else "the given segments have"
             raise NoSegmentsError(
                 f"{found} no segment longer than {self.spec.min_line_length:g} px in the {w}x{h} image{where}; "

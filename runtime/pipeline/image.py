@@ -88,7 +88,12 @@ def decode_image(data: np.ndarray, what: str, max_pixels: int | None = MAX_PIXEL
     if bgr is None:
         raise ImageReadError(
             f"{what}: not a readable image (OpenCV cannot decode it); pass a JPEG, PNG, BMP, TIFF or WebP file.")
-    return to_8bit(bgr, what)
+    bgr = to_8bit(bgr, what)
+    if bgr.ndim == 2:                            # IMREAD_COLOR still gives one channel for a gray PFM
+        return cv2.cvtColor(bgr, cv2.COLOR_GRAY2BGR)
+    if bgr.shape[2] == 4:
+        return cv2.cvtColor(bgr, cv2.COLOR_BGRA2BGR)
+    return bgr
 
 
 def to_8bit(image: np.ndarray, what: str = "the image") -> np.ndarray:

@@ -180,28 +180,34 @@ def late_size(d: bytes | memoryview) -> tuple[int, int] | None:
 
 
 def tiff_size(d: bytes | np.ndarray | memoryview) -> tuple[int, int] | None:
-    """``(width, height)`` from a TIFF's first IFD, or None. ``d`` is the head or the whole file (bytes, or
-    a uint8 array, of which only the IFD is read): libtiff writes the IFD after the image data, beyond any
-    head."""
-    head = bytes(d[:8])
-    if head[:4] == b"II*\x00":
-        end = "<"
-    elif head[:4] == b"MM\x00*":
-        end = ">"
+    """``(width, height)`` from a TIFF's (or BigTIFF's) first IFD, or None. ``d`` is the head or the whole
+    file (bytes, or a uint8 array, of which only the IFD is read): libtiff writes the IFD after the image
+    data, beyond any head."""
+    head = bytes(d[:16])
+    if head[:4] in (b"II*\x00", b"MM\x00*"):
+        big = False
+    elif head[:4] in (b"II+\x00", b"MM\x00+") and len(head) == 16:
+        big = True                                # BigTIFF: 64-bit offsets and counts, 20-byte entries
     else:
         return None
+    end = "<" if head[:2] == b"II" else ">"
+    offset_kind, count_kind, entry, value_at = ("Q", "Q", 20, 12) if big else ("I", "H", 12, 8)
     try:
-        offset = struct.unpack(end + "I", head[4:8])[0]
-        count = struct.unpack(end + "H", bytes(d[offset:offset + 2]))[0]
-        table = bytes(d[offset + 2:offset + 2 + 12 * count])      # one read of the entries
+        offset = struct.unpack(end + offset_kind, head[8:16] if big else head[4:8])[0]
+        count_size = struct.calcsize(count_kind)
+        count = struct.unpack(end + count_kind, bytes(d[offset:offset + count_size]))[0]
+        count = min(count, 1 << 16)               # an IFD of more entries is no image's (libtiff's own cap)
+        table = bytes(d[offset + count_size:offset + count_size + entry * count])     # one read of the entries
     except struct.error:                          # the file ends before its IFD
         return None
     found: dict[int, int] = {}
-    for k in range(min(count, len(table) // 12)):  # first IFD: ImageWidth (256), ImageLength (257)
-        entry = table[12 * k:12 * k + 12]
-        tag, kind = struct.unpack(end + "HH", entry[:4])
-        if tag in (256, 257):
-            found[tag] = struct.unpack(end + ("H" if kind == 3 else "I"), entry[8:10 if kind == 3 else 12])[0]
+    sizes = {3: "H", 4: "I", 16: "Q"}             # SHORT, LONG, LONG8
+    for k in range(min(count, len(table) // entry)):  # first IFD: ImageWidth (256), ImageLength (257)
+        item = table[entry * k:entry * k + entry]
+        tag, kind = struct.unpack(end + "HH", item[:4])
+        if tag in (256, 257) and kind in sizes:
+            size = struct.calcsize(sizes[kind])
+            found[tag] = struct.unpack(end + sizes[kind], item[value_at:value_at + size])[0]
             if len(found) == 2:
                 break
     if 256 in found and 257 in found:
@@ -209,28 +215,51 @@ def tiff_size(d: bytes | np.ndarray | memoryview) -> tuple[int, int] | None:
     return None
 
 
-_PAM_FIELD = re.compile(rb"^[ \t]*(WIDTH|HEIGHT)[ \t]+(\d{1,12})", re.MULTILINE)
-_HEADER_LINES = 1 << 16          # PAM and HDR text headers: bytes looked at (real ones are ~100)
+# PAM: OpenCV compares field names without case; every WIDTH/HEIGHT before ENDHDR counts (the largest wins,
+# so neither a repeated field nor leading zeros nor a suffix on the name can hide a size).
+_PAM_FIELD = re.compile(rb"(?i)(WIDTH|HEIGHT)\S*[ \t]+\+?0*(\d+)")
+_PAM_END = re.compile(rb"(?i)ENDHDR")
+_HEADER_LINES = 1 << 16          # PAM and HDR text headers must end within this (real ones are ~100 bytes)
+
+
+def _digits(token: bytes) -> int:
+    """A decimal token as a size, capped where no real size is (OpenCV refuses it anyway)."""
+    token = token.lstrip(b"0") or b"0"
+    return int(token) if len(token) <= _PNM_DIGITS else 10 ** _PNM_DIGITS
 
 
 def _pam(d) -> tuple[int, int] | None:
-    """PAM (``P7``): the largest WIDTH and HEIGHT before ENDHDR (a repeated field cannot hide a size)."""
-    if bytes(d[:3]) != b"P7\n":
+    """PAM (``P7``): the largest WIDTH and HEIGHT before ENDHDR, which must come within the head."""
+    if bytes(d[:2]) != b"P7" or not bytes(d[2:3]).isspace():
         return None
     head = bytes(d[:_HEADER_LINES])
-    end = head.find(b"ENDHDR")
+    end = _PAM_END.search(head)
+    if end is None:
+        return None
     fields: dict[bytes, int] = {}
-    for name, value in _PAM_FIELD.findall(head[:end] if end >= 0 else head):
-        fields[name] = max(fields.get(name, 0), int(value))
+    for name, value in _PAM_FIELD.findall(head[:end.start()]):
+        name = name.upper()
+        fields[name] = max(fields.get(name, 0), _digits(value))
     return (fields[b"WIDTH"], fields[b"HEIGHT"]) if len(fields) == 2 else None
 
 
+_PFM_SIZE = re.compile(rb"\s*(\S+)\s+(\S+)")
+_ATOI = re.compile(rb"\+?(\d+)")
+
+
 def _pfm(d) -> tuple[int, int] | None:
-    """PFM (``PF`` colour, ``Pf`` gray): width and height as in a PNM header."""
-    head = bytes(d[:3])
+    """PFM (``PF`` colour, ``Pf`` gray): OpenCV reads the two tokens after the magic up to whitespace as
+    ``atoi`` does (``2500x1`` is 2500; no comments), so the probe does too."""
+    head = bytes(d[:_HEADER_LINES])
     if len(head) < 3 or head[:2] not in (b"PF", b"Pf") or not head[2:3].isspace():
         return None
-    return _width_height(d)
+    found = _PFM_SIZE.match(head, 2)
+    if found is None:
+        return None
+    sizes = [_ATOI.match(token) for token in found.groups()]
+    if not all(sizes):
+        return None                               # atoi gives 0 or less: OpenCV refuses it, and so do we
+    return _digits(sizes[0].group(1)), _digits(sizes[1].group(1))
 
 
 def _sun(d) -> tuple[int, int] | None:
@@ -256,16 +285,27 @@ def _hdr(d) -> tuple[int, int] | None:
 
 
 _JP2_SIGNATURE = b"\x00\x00\x00\x0cjP  \r\n\x87\n"
-MAX_BOXES = 1 << 12              # boxes walked in a JPEG 2000 or AVIF file before giving up (real ones: ~10)
+MAX_BOXES = 1 << 12              # boxes walked in all of a JPEG 2000 or AVIF file before giving up (real: ~30)
 
 
-def _boxes(d, start: int, end: int) -> Iterator[tuple[bytes, int, int]]:
+class _Budget:
+    """Boxes left to walk in one file, across every level (a crafted nest of empty boxes stops early)."""
+
+    def __init__(self) -> None:
+        self.left = MAX_BOXES
+
+    def spend(self) -> None:
+        self.left -= 1
+        if self.left < 0:
+            raise ValueError("too many boxes")
+
+
+def _boxes(d, start: int, end: int, budget: _Budget) -> Iterator[tuple[bytes, int, int]]:
     """``(type, content start, content end)`` of the ISO/JPEG 2000 boxes in ``d[start:end]``; a box that
     runs past ``end`` is cut to it (its reader then finds what it needs, or not)."""
     at = start
-    for _ in range(MAX_BOXES):
-        if at + 8 > end:
-            return
+    while at + 8 <= end:
+        budget.spend()
         size, kind = struct.unpack(">I4s", bytes(d[at:at + 8]))
         body = at + 8
         if size == 1:                             # a 64-bit size follows the type
@@ -277,7 +317,6 @@ def _boxes(d, start: int, end: int) -> Iterator[tuple[bytes, int, int]]:
             return
         yield kind, body, min(at + size, end)
         at += size
-    raise ValueError("too many boxes")
 
 
 def _jpeg2000(d) -> tuple[int, int] | None:
@@ -286,7 +325,7 @@ def _jpeg2000(d) -> tuple[int, int] | None:
     if bytes(d[:4]) == b"\xff\x4f\xff\x51":
         at = 0
     elif bytes(d[:12]) == _JP2_SIGNATURE:
-        at = next((body for kind, body, _ in _boxes(d, 0, len(d)) if kind == b"jp2c"), None)
+        at = next((body for kind, body, _ in _boxes(d, 0, len(d), _Budget()) if kind == b"jp2c"), None)
         if at is None or bytes(d[at:at + 4]) != b"\xff\x4f\xff\x51":
             return None
     else:
@@ -297,27 +336,38 @@ def _jpeg2000(d) -> tuple[int, int] | None:
     return xsiz - xo, ysiz - yo
 
 
+# Where an AVIF declares a size libavif may decode at: each image item's ispe (meta/iprp/ipco), and for
+# an image sequence each track's header (tkhd, 16.16 fixed point) and AV1 sample entry (stsd/av01).
+_AVIF_PATHS = ((b"meta", b"iprp", b"ipco", b"ispe"), (b"moov", b"trak", b"tkhd"),
+               (b"moov", b"trak", b"mdia", b"minf", b"stbl", b"stsd", b"av01"))
+
+
+def _avif_sizes(d, start: int, end: int, path: tuple[bytes, ...], budget: _Budget) -> Iterator[tuple[int, int]]:
+    for kind, body, stop in _boxes(d, start, end, budget):
+        if kind != path[0]:
+            continue
+        if len(path) > 1:
+            skip = {b"meta": 4, b"stsd": 8}.get(kind, 0)
+            yield from _avif_sizes(d, body + skip, stop, path[1:], budget)
+        elif kind == b"ispe" and stop - body >= 12:
+            yield struct.unpack(">II", bytes(d[body + 4:body + 12]))
+        elif kind == b"tkhd":
+            at = body + (88 if bytes(d[body:body + 1]) == b"\x01" else 76)     # version 1: 64-bit times
+            if at + 8 <= stop:
+                w, h = struct.unpack(">II", bytes(d[at:at + 8]))
+                yield -(-w // 65536), -(-h // 65536)
+        elif kind == b"av01" and stop - body >= 28:
+            yield struct.unpack(">HH", bytes(d[body + 24:body + 28]))
+
+
 def _avif(d) -> tuple[int, int] | None:
-    """AVIF (an ISO-BMFF ``ftyp`` of brand avif/avis): the largest ``ispe`` (image spatial extent)
-    property in ``meta/iprp/ipco``; every image item, a grid's too, must carry one."""
+    """AVIF (an ISO-BMFF ``ftyp`` of brand avif/avis): the largest size it declares anywhere libavif
+    may take one from (``_AVIF_PATHS``); None when it declares none."""
     if bytes(d[4:8]) != b"ftyp":
         return None
     brands = {bytes(d[k:k + 4]) for k in range(8, min(struct.unpack(">I", bytes(d[:4]))[0], 1024), 4)}
     if not {b"avif", b"avis"} & brands:
         return None
-    best = None
-    for kind, body, end in _boxes(d, 0, len(d)):
-        if kind != b"meta":
-            continue
-        for k2, b2, e2 in _boxes(d, body + 4, end):          # meta is a full box: version and flags first
-            if k2 != b"iprp":
-                continue
-            for k3, b3, e3 in _boxes(d, b2, e2):
-                if k3 != b"ipco":
-                    continue
-                for k4, b4, e4 in _boxes(d, b3, e3):
-                    if k4 == b"ispe" and e4 - b4 >= 12:
-                        w, h = struct.unpack(">II", bytes(d[b4 + 4:b4 + 12]))
-                        if best is None or w * h > best[0] * best[1]:
-                            best = (w, h)
-    return best
+    budget = _Budget()
+    sizes = [size for path in _AVIF_PATHS for size in _avif_sizes(d, 0, len(d), path, budget)]
+    return max(sizes, key=lambda s: s[0] * s[1]) if sizes else None

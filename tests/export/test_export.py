@@ -148,8 +148,11 @@ def test_outputs_that_cannot_be_written_are_refused_before_any_work(tmp_path, mo
     for batch in (0, -1, 1025, True):
         with pytest.raises(ExportError, match=r"--batch must be 1 to 1024 \(or left out for a dynamic batch\)"):
             export_onnx("ctrlc", tmp_path / "x.onnx", random_init=True, batch=batch)
-    # The temporary name beside the output is short, whatever the output's (255 bytes is a legal name).
+    # The temporary name beside the output is short, whatever the output's (255 bytes is a legal name);
+    # one the system refuses is named, not a traceback.
     assert len(temporary_path(tmp_path / ("a" * 250 + ".onnx")).name) == 31
+    with pytest.raises(ExportError, match="cannot write .*a.onnx: File name too long"):
+        export_onnx("ctrlc", tmp_path / ("a" * 300 + ".onnx"), random_init=True)
 
 
 @pytest.mark.parametrize("opset", [12, 17, 99])

@@ -208,6 +208,12 @@ def test_a_tiff_whose_ifds_follow_the_image_data_and_a_png_exif_after_it_are_rea
     cal = ClassicalCalibrator().calibrate(path)
     focal = 35 * 500 / FRAME_35MM_DIAGONAL
     assert cal.focal_source == "exif" and cal.exif == f"EXIF FocalLengthIn35mmFilm 35 mm: {focal:.1f} px, a prior of σ 0.1"
+
+    class Where:                                   # any os.PathLike is a path, its EXIF read as a str's
+        def __fspath__(self):
+            return str(path)
+
+    assert ClassicalCalibrator().calibrate(Where()).exif == cal.exif
     # TIFF/EP writes the lens tags in IFD0 itself, the sensor density under its own numbers (0x920E, 0x9210);
     # the recorded size is then the file's ImageWidth × ImageLength.
     tiff_ep = [(FOCAL_MM, 11, 1, struct.pack("<f", 5.8)), (0x920E, 11, 1, struct.pack("<f", 3000.0)),

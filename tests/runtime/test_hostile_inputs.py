@@ -26,7 +26,7 @@ from runtime import constants as C
 from runtime.archs import ARCHS
 from runtime.errors import (InvalidOptionError, ImageReadError, InputTooLargeError, InvalidSegmentsError, ModelLoadError,
                             ModelMetadataError, ModelRunError)
-from runtime.pipeline.image import load_bgr, max_file_bytes
+from runtime.pipeline.image import decode_image, load_bgr, max_file_bytes
 from runtime.pipeline.image_header import declared_size
 from runtime.pipeline.limits import check_max_pixels, check_threads, max_threads
 from runtime.pipeline.metadata import ModelSpec
@@ -995,3 +995,65 @@ def test_images_of_more_than_8_bits_use_the_range_their_data_fill(tmp_path):
     cv2.imwrite(str(tmp_path / "nan.pfm"), nan)
     with pytest.raises(ImageReadError, match="nan.pfm: the image holds NaN or infinite values"):
         load_bgr(tmp_path / "nan.pfm")
+
+
+
+def _animated_avif_declaring(tmp_path, width: int, height: int) -> Path:
+    """An animated AVIF (cv2.imwritemulti: meta and moov) whose track header and AV1 sample entry say
+    ``width`` × ``height`` while its ispe keeps the frames' 96×64 (libavif sizes a sequence by its track)."""
+    path = tmp_path / "seq.avif"
+    assert cv2.imwritemulti(str(path), [np.full((64, 96, 3), 40 * i, np.uint8) for i in range(3)])
+    d = bytearray(path.read_bytes())
+    i = d.find(b"tkhd")
+    at = i + 8 + (32 if d[i + 4] == 1 else 20) + 16 + 36
+    d[at:at + 8] = struct.pack(">II", width << 16, height << 16)
+    j = d.find(b"av01", d.find(b"stsd"))
+    d[j + 28:j + 32] = struct.pack(">HH", width, height)
+    path.write_bytes(bytes(d))
+    return path
+
+
+def _bigtiff(width: int, height: int) -> bytes:
+    """A BigTIFF (64-bit offsets, 20-byte IFD entries) of ``width`` × ``height`` 8-bit gray pixels."""
+    entries = [(256, 3, width), (257, 3, height), (258, 3, 8), (259, 3, 1), (262, 3, 1), (273, 16, 0),
+               (277, 3, 1), (278, 3, height), (279, 16, width * height)]
+    data_at = 16 + 8 + 20 * len(entries) + 8
+    ifd = struct.pack("<Q", len(entries))
+    for tag, kind, value in entries:
+        value = data_at if tag == 273 else value
+        ifd += struct.pack("<HHQ", tag, kind, 1) + (struct.pack("<H", value) + bytes(6) if kind == 3 else
+                                                      struct.pack("<Q", value))
+    return b"II+\x00" + struct.pack("<HHQ", 8, 0, 16) + ifd + bytes(8) + bytes(range(256)) * (width * height // 256)
+
+
+def test_the_other_formats_cannot_hide_a_size_from_the_probe(tmp_path):
+    # Each file is decoded by OpenCV at the size on the right; the probe must read at least that.
+    cases = {
+        "zeros.pam": (b"P7\nWIDTH 0000000000004000\nHEIGHT 0000000000004000\nDEPTH 3\nMAXVAL 255\nENDHDR\n",
+                      (4000, 4000)),
+        "case.pam": (b"P7\nwidth 4000\nheight 4000\ndepth 3\nmaxval 255\nendhdr\n", (4000, 4000)),
+        "token.pfm": (b"Pf\n2500x1 2500\n-1.0\n", (2500, 2500)),          # OpenCV's atoi reads 2500x1 as 2500
+    }
+    for name, (header, size) in cases.items():
+        assert declared_size(header) == size, name
+        (tmp_path / name).write_bytes(header + bytes(64))
+        with pytest.raises(InputTooLargeError, match=f"{name}: the image is {size[0]}x{size[1]}"):
+            load_bgr(tmp_path / name, max_pixels=1_000_000)
+    # An animated AVIF is sized by its track (a 1 KB file decoded to 8000x8000, 366 MB, under 1 MP).
+    seq = _animated_avif_declaring(tmp_path, 8000, 8000)
+    assert declared_size(seq.read_bytes()) == (8000, 8000)
+    with pytest.raises(InputTooLargeError, match="seq.avif: the image is 8000x8000"):
+        load_bgr(seq, max_pixels=1_000_000)
+    # A nest of empty boxes is given up early, whatever the file's length (3 s for 32 MB before).
+    nest = struct.pack(">I4s4sI4s", 20, b"ftyp", b"avif", 0, b"mif1") + struct.pack(">I4s", 8, b"free") * 500_000
+    with pytest.raises(ImageReadError, match="not a readable image: its header is not that of"):
+        decode_image(np.frombuffer(nest, np.uint8), "nest.avif")
+
+
+def test_bigtiff_and_gray_pfm_decode_as_before(tmp_path):
+    # BigTIFF is read by the probe (it was refused under any limit once unknown sizes were), and a gray
+    # PFM, which OpenCV decodes to one channel even for IMREAD_COLOR, becomes BGR like every image.
+    big = _bigtiff(32, 16)
+    assert declared_size(big) == (32, 16) and decode_image(np.frombuffer(big, np.uint8), "b.tif").shape == (16, 32, 3)
+    assert cv2.imwrite(str(tmp_path / "g.pfm"), np.random.default_rng(0).random((20, 30), np.float32))
+    assert load_bgr(tmp_path / "g.pfm").shape == (20, 30, 3)
