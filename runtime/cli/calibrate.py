@@ -12,6 +12,7 @@ import cv2
 from runtime.cli.common import (Progress, add_camera_flags, add_lines_flags, add_progress_flag, add_session_flags,
                                 check_camera, check_ensemble, classical_options, error_exit)
 from runtime.errors import ImageReadError, InputTooLargeError, InvalidOptionError, ModelRunError, SofiEdgeError
+from runtime.collection.inputs import input_key
 from runtime.pipeline.image import save_image
 from runtime.pipeline.sources import (IMAGE_EXTS, VIDEO_EXTS, Source, expand_inputs, frames,  # noqa: F401 - also read
                                       printable)                                                # from here
@@ -26,6 +27,24 @@ def _row(name: str, d: dict) -> str:
 
 
 TABLE_HEADER = f"{'pitch':>8} {'roll':>8} {'vfov':>7} {'hfov':>7} {'focal_px':>9} {'lines':>5} {'vert':>4} {'hor':>4}  input"
+
+
+NAME_BYTES = 200             # a drawing's stem, in bytes: room for "_f000000_NNN.jpg" within NAME_MAX (255)
+
+
+def _short_stem(stem: str) -> str:
+    """``stem`` cut to ``NAME_BYTES`` bytes, at a character boundary when it is UTF-8."""
+    raw = os.fsencode(stem)
+    if len(raw) <= NAME_BYTES:
+        return stem
+    try:
+        return raw[:NAME_BYTES].decode("utf-8", "ignore")
+    except UnicodeDecodeError:
+        return os.fsdecode(raw[:NAME_BYTES])
+
+
+class StdoutError(Exception):
+    """stdout cannot take the results (a full disk, an I/O error): the run stops (exit 2)."""
 
 
 class DrawWriter:
@@ -44,7 +63,8 @@ class DrawWriter:
     def write(self, source: Source, frame: int | None, image, cal) -> None:
         if not self.folder:
             return
-        stem = source.path.stem if frame is None else f"{source.path.stem}_f{frame:06d}"
+        stem = _short_stem(source.path.stem)
+        stem = stem if frame is None else f"{stem}_f{frame:06d}"
         name, n = f"{stem}.jpg", 1
         # A file already there is never replaced: "a.jpg" drawn into the folder that holds it (or holds
         # another a.jpg) becomes "a_2.jpg"; a rerun into the same folder adds "_2", "_3", ...
@@ -63,7 +83,6 @@ class DrawWriter:
 
 def run(args: argparse.Namespace) -> int:
     from runtime.pipeline.calibrator import Calibrator
-    from runtime.pipeline.image import load_bgr
     from runtime.pipeline.limits import check_max_pixels, check_threads
 
     prog = "sofi-edge calibrate"
@@ -88,9 +107,6 @@ def run(args: argparse.Namespace) -> int:
             print(f"{prog}: engine {calibrator.engine} ({calibrator.engine_reason})", file=sys.stderr)
     except SofiEdgeError as exc:
         return error_exit(prog, exc)
-    reads_exif = getattr(calibrator, "reads_exif", False)
-    if reads_exif:
-        from runtime.pipeline.exif import exif_reading
     sources, bad = expand_inputs(args.paths)
     try:
         drawer = DrawWriter(args.draw)
@@ -100,59 +116,101 @@ def run(args: argparse.Namespace) -> int:
         print(f"{prog}: {printable(path)}: {why}; skipped", file=sys.stderr)
     total = sum(s.count(args.every) for s in sources)
     show = args.progress if args.progress is not None else (sys.stderr.isatty() and total >= PROGRESS_MIN_ITEMS)
-    progress = Progress(total, show)
-    failed, done = len(bad), 0
-    if not args.json:
-        print(TABLE_HEADER, flush=True)
+    batch = _Batch(prog, args, calibrator, max_pixels, drawer, Progress(total, show), failed=len(bad))
+    try:
+        if not args.json:
+            batch.out(TABLE_HEADER)
+        for source in sources:
+            batch.calibrate_source(source)
+    except StdoutError as exc:
+        batch.progress.clear()
+        return error_exit(prog, exc)
+    except ModelRunError as exc:               # the model, not an input, is broken: every input would fail alike
+        batch.progress.clear()
+        return error_exit(prog, exc)
+    except KeyboardInterrupt:
+        batch.progress.clear()
+        print(f"{prog}: interrupted: {batch.done} calibrated, {batch.failed} failed before it", file=sys.stderr)
+        return 130
+    batch.progress.clear()
+    if batch.failed or batch.undrawn:
+        drawings = f", {batch.undrawn} drawing(s) not written" if batch.undrawn else ""
+        print(f"{prog}: {batch.failed} input(s) failed, {batch.done} calibrated{drawings}", file=sys.stderr)
+    return 1 if batch.failed or batch.undrawn else 0
 
-    def emit(text: str) -> None:
-        progress.clear()
-        print(text, flush=True)
-        progress.draw()
 
-    def report(name: str, exc: Exception) -> None:
-        progress.clear()
-        text = str(exc) if str(exc).startswith((name, printable(name))) else f"{name}: {exc}"
-        print(f"{prog}: {printable(text).rstrip('.')}; skipped", file=sys.stderr, flush=True)
-        progress.draw()
+class _Batch:
+    """One calibrate run's inputs, in order: each one's row on stdout or its failure on stderr, and the counts."""
 
-    for source in sources:
+    def __init__(self, prog: str, args: argparse.Namespace, calibrator, max_pixels: int | None,
+                 drawer: DrawWriter, progress: Progress, failed: int) -> None:
+        self.prog, self.args, self.calibrator, self.max_pixels = prog, args, calibrator, max_pixels
+        self.drawer, self.progress = drawer, progress
+        self.failed, self.done, self.undrawn = failed, 0, 0
+        self.reads_exif = getattr(calibrator, "reads_exif", False)
+
+    def out(self, text: str) -> None:
         try:
-            for frame, image in frames(source, args.every, max_pixels):
-                name = str(source.path) if frame is None else f"{source.path}#{frame}"
-                try:
-                    bgr = load_bgr(image, max_pixels)
-                    # The classical calibrator takes a photo file's EXIF focal as a prior (not a video's frames).
-                    cal = calibrator.calibrate(bgr, exif=exif_reading(image)) if reads_exif and frame is None \
-                        else calibrator.calibrate(bgr)
-                    drawer.write(source, frame, bgr, cal)
-                except ModelRunError as exc:
-                    # The model, not this input, is broken: every further input would fail alike.
-                    progress.clear()
-                    return error_exit(prog, exc)
-                except MemoryError:
-                    failed += 1
-                    report(name, InputTooLargeError("out of memory while calibrating this input; downscale it or "
-                                                    "lower --max-pixels"))
-                except (SofiEdgeError, cv2.error, OSError, ValueError) as exc:
-                    failed += 1
-                    report(name, exc)
-                else:
-                    done += 1
-                    d = cal.to_dict(include_lines=args.include_lines)
-                    if args.json:
-                        head = {"input": str(source.path)} | ({} if frame is None else {"frame": frame})
-                        emit(json.dumps(head | d))
-                    else:
-                        emit(_row(name, d))
-                progress.step(printable(name))
-        except SofiEdgeError as exc:
-            failed += 1
-            report(str(source.path), exc)
-    progress.clear()
-    if failed:
-        print(f"{prog}: {failed} input(s) failed, {done} calibrated", file=sys.stderr)
-    return 1 if failed else 0
+            print(text, flush=True)
+        except BrokenPipeError:                   # the reader left (`| head`): main() stops quietly
+            raise
+        except OSError as exc:
+            raise StdoutError(f"cannot write the results to stdout ({exc.strerror or exc})") from None
+
+    def emit(self, text: str) -> None:
+        self.progress.clear()
+        self.out(text)
+        self.progress.draw()
+
+    def report(self, name: str, exc: Exception) -> None:
+        self.progress.clear()
+        text = str(exc) if str(exc).startswith((name, printable(name))) else f"{name}: {exc}"
+        print(f"{self.prog}: {printable(text).rstrip('.')}; skipped", file=sys.stderr, flush=True)
+        self.progress.draw()
+
+    def calibrate_source(self, source: Source) -> None:
+        try:
+            for frame, image in frames(source, self.args.every, self.max_pixels):
+                self.calibrate_one(source, frame, image)
+        except SofiEdgeError as exc:              # the video itself (it cannot be opened, its frames too large)
+            self.failed += 1
+            self.report(str(source.path), exc)
+
+    def calibrate_one(self, source: Source, frame: int | None, image) -> None:
+        from runtime.pipeline.image import load_bgr
+
+        name = str(source.path) if frame is None else f"{source.path}#{frame}"
+        try:
+            bgr = load_bgr(image, self.max_pixels)
+            # The classical calibrator takes a photo file's EXIF focal as a prior (not a video's frames).
+            if self.reads_exif and frame is None:
+                from runtime.pipeline.exif import exif_reading
+                cal = self.calibrator.calibrate(bgr, exif=exif_reading(image))
+            else:
+                cal = self.calibrator.calibrate(bgr)
+        except ModelRunError:
+            raise
+        except MemoryError:
+            self.failed += 1
+            self.report(name, InputTooLargeError("out of memory while calibrating this input; downscale it or "
+                                                 "lower --max-pixels"))
+        except (SofiEdgeError, cv2.error, OSError, ValueError) as exc:
+            self.failed += 1
+            self.report(name, exc)
+        else:
+            self.done += 1
+            d = cal.to_dict(include_lines=self.args.include_lines)
+            if self.args.json:
+                head = {"input": input_key(str(source.path))} | ({} if frame is None else {"frame": frame})
+                self.emit(json.dumps(head | d))
+            else:
+                self.emit(_row(name, d))
+            try:                                   # the row is out: a drawing that fails is reported on its own
+                self.drawer.write(source, frame, bgr, cal)
+            except SofiEdgeError as exc:
+                self.undrawn += 1
+                self.report(name, exc)
+        self.progress.step(printable(name))
 
 
 def register(subparsers) -> None:

@@ -41,6 +41,21 @@ def add_engine_flag(p: argparse.ArgumentParser, help: str | None = None) -> None
                                 "extra)")
 
 
+MAX_SEED = 2**32 - 1          # numpy's generators take 0 … 2^32 - 1 (the ensemble adds N - 1 to it)
+
+
+def seed_type(text: str) -> int:
+    """``--seed``: an integer numpy's generators take, refused at the command line (exit 2) rather than by
+    numpy on each input."""
+    try:
+        seed = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if not 0 <= seed <= MAX_SEED - 1024:
+        raise argparse.ArgumentTypeError(f"must be 0 to 2^32 - 1025 (the ensemble adds up to 1023), got {seed}")
+    return seed
+
+
 def add_lines_flags(p: argparse.ArgumentParser) -> None:
     """``--lines``, ``--selection``, ``--seed`` and ``--ensemble``: which segments the network gets, and the
     classical calibrator's seeds."""
@@ -51,8 +66,8 @@ def add_lines_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--selection", choices=SELECTIONS, default="longest",
                    help="longest: the 512 longest segments (default, deterministic); official: 512 drawn by "
                         "length from --seed")
-    p.add_argument("--seed", type=int, default=0,
-                   help="seed of --selection official; with the classical calibrator, of its RANSAC")
+    p.add_argument("--seed", type=seed_type, default=0,
+                   help="seed of --selection official; with the classical calibrator, of its RANSAC (0 to 2^32-1)")
     p.add_argument("--ensemble", type=int, default=1, metavar="N",
                    help="classical calibrator only: fit the vanishing points with N seeds (--seed, --seed+1, ...) "
                         "and report the fit with the median horizon; steadier on real photos, N times the time "

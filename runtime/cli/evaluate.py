@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from runtime.cli.common import (Progress, add_camera_flags, add_lines_flags, add_progress_flag, add_session_flags,
-                                check_camera, check_ensemble, classical_options, error_exit)
+                                check_camera, check_ensemble, classical_options, error_exit, seed_type)
 from runtime.errors import SofiEdgeError
 
 
@@ -53,6 +53,8 @@ def parse_seeds(spec: str) -> list[int]:
         raise argparse.ArgumentTypeError(f"expected A-B (A ≤ B) or A,B,C with integers, got {spec!r}") from None
     if not seeds or min(seeds) < 0 or len(set(seeds)) != len(seeds) or len(seeds) > MAX_SEEDS:
         raise argparse.ArgumentTypeError(f"expected 1 to {MAX_SEEDS} distinct seeds ≥ 0, got {spec!r}")
+    for seed in (seeds[0], max(seeds)):
+        seed_type(str(seed))                      # within what numpy's generators take
     return seeds
 
 

@@ -4,8 +4,10 @@ from __future__ import annotations
 import argparse
 import sys
 
-from runtime.cli.common import Progress, add_progress_flag, error_exit
+from runtime.cli.common import Progress, add_progress_flag, error_exit, seed_type
 from runtime.errors import SofiEdgeError
+
+MAX_SIDE = 8192          # a render holds ~60 bytes a pixel while drawn: 8192² is ~4 GB (JPEG's own limit: 65500)
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -16,6 +18,8 @@ def parse_size(text: str) -> tuple[int, int]:
         raise argparse.ArgumentTypeError(f"size {text!r} is not WxH (e.g. 640x640)") from None
     if w < 16 or h < 16:
         raise argparse.ArgumentTypeError(f"size {text!r} is too small: both sides must be >= 16 px")
+    if w > MAX_SIDE or h > MAX_SIDE:
+        raise argparse.ArgumentTypeError(f"size {text!r} is too large: both sides must be <= {MAX_SIDE} px")
     return w, h
 
 
@@ -51,9 +55,17 @@ def run(args: argparse.Namespace) -> int:
     except (SofiEdgeError, OSError) as exc:
         progress.clear()
         return error_exit(prog, exc)
+    except KeyboardInterrupt:
+        progress.clear()
+        print(f"{prog}: interrupted; {args.out} holds no ground truth (synthetic.csv) until a run completes",
+              file=sys.stderr)
+        return 130
     progress.clear()
     print(f"wrote {stats['n']} images ({width}x{height}) to {args.out} in {stats['seconds']:.1f} s "
           f"({stats['images_per_s']:.2f} images/s, LSD included); ground truth in {stats['csv']}")
+    if stats["few_segments"]:
+        print(f"{prog}: {stats['few_segments']} of them have fewer than 12 segments after 20 cameras (bare views "
+              "at these ranges and size); synthetic.json lists each image's count", file=sys.stderr)
     return 0
 
 
@@ -68,9 +80,11 @@ def register(subparsers) -> None:
                     "under random pitch, roll, FoV, yaw and camera height, written in the Google Street View "
                     "layout: images/, lines/ (LSD segments), synthetic.csv (FoV, pitch, roll, focal, two "
                     "horizontal VPs) and synthetic.json. Evaluate with `sofi-edge eval --dataset synthetic`.")
-    p.add_argument("--out", required=True, metavar="DIR", help="output folder (created)")
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="output folder (created; an earlier run's synth_* files and ground truth there are replaced)")
     p.add_argument("--n", type=int, required=True, metavar="N", help="number of images")
-    p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (image i depends on S and i only)")
+    p.add_argument("--seed", type=seed_type, default=0, metavar="S",
+                   help="random seed (image i depends on S and i only)")
     p.add_argument("--size", type=parse_size, default=(640, 640), metavar="WxH", help="image size (default 640x640)")
     p.add_argument("--scene", choices=SCENES, default="street",
                    help="street (facades, road; the default) or room (rooms and corridors seen from inside: "

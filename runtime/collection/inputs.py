@@ -61,6 +61,11 @@ def list_work(paths: Iterable[str]) -> tuple[list[WorkItem], list[dict[str, Any]
     return items, failed
 
 
+def input_key(name: str) -> str:
+    """An input's name as a key and in JSON: itself when it is UTF-8, else ``_odd_key``."""
+    return name if is_utf8(name) else _odd_key(name)
+
+
 def _odd_key(name: str) -> str:
     """The key of a name that is not UTF-8: its bytes as ``\\xNN`` and its backslashes doubled (so that two
     names never share one), marked so that a real name which reads the same is another key."""

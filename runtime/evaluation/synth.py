@@ -28,6 +28,8 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import re
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -696,7 +698,12 @@ def write_dataset(out: str | Path, n: int, seed: int = 0, width: int = 640, heig
     root = Path(out)
     (root / "images").mkdir(parents=True, exist_ok=True)
     (root / "lines").mkdir(exist_ok=True)
-    rows, extras = [], []
+    # A run into an earlier one's folder: its ground truth goes first, so that an interrupted run leaves
+    # images without a CSV (eval refuses it) rather than new images under the old run's truth; its files
+    # beyond this run's n go at the end (ours only: synth_NNNNNN names).
+    for name in (CSV_NAME, META_NAME):
+        (root / name).unlink(missing_ok=True)
+    rows, extras, bare = [], [], 0
     start = time.perf_counter()
     render_s = 0.0
     for i in range(n):
@@ -711,6 +718,8 @@ def write_dataset(out: str | Path, n: int, seed: int = 0, width: int = 640, heig
             segs, backend = detect_segments(decoded, lines, return_backend=True)
             if len(segs) >= MIN_SEGMENTS:
                 break
+        else:
+            bare += 1                    # 20 cameras all facing bare walls: the last is kept, and counted
         render_s += time.perf_counter() - t0
         name = f"synth_{i:06d}"
         image_rel, lines_rel = f"images/{name}.jpg", f"lines/{name}_line.csv"
@@ -722,10 +731,20 @@ def write_dataset(out: str | Path, n: int, seed: int = 0, width: int = 640, heig
                        "hfov": s.camera.hfov, "vfov": s.camera.vfov, "segments": int(len(segs)), "retries": attempt})
         if progress is not None:
             progress(name)
-    (root / CSV_NAME).write_text("\n".join(rows) + ("\n" if rows else ""))
+    for folder, pattern in (("images", r"synth_(\d{6})\.jpg"), ("lines", r"synth_(\d{6})_line\.csv")):
+        for old in (root / folder).iterdir():
+            if (found := re.fullmatch(pattern, old.name)) and int(found.group(1)) >= n:
+                old.unlink()
     elapsed = time.perf_counter() - start
     meta = {"n": n, "seed": seed, "size": [width, height], "scene": scene, "ranges": asdict(ranges),
-            "lines_backend": backend if n else None, "images": extras}
-    (root / META_NAME).write_text(json.dumps(meta, indent=1))
+            "lines_backend": backend if n else None, "few_segments": bare, "images": extras}
+    _write_atomically(root / META_NAME, json.dumps(meta, indent=1))
+    _write_atomically(root / CSV_NAME, "\n".join(rows) + ("\n" if rows else ""))   # last: the run is complete
     return {"n": n, "seconds": elapsed, "images_per_s": n / elapsed if elapsed > 0 else float("inf"),
-            "render_and_lsd_s": render_s, "csv": str(root / CSV_NAME)}
+            "render_and_lsd_s": render_s, "csv": str(root / CSV_NAME), "few_segments": bare}
+
+
+def _write_atomically(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)

@@ -73,8 +73,8 @@ def decode_image(data: np.ndarray, what: str, max_pixels: int | None = MAX_PIXEL
         check_pixels(size[0], size[1], max_pixels, f"{what}: the image")
     elif probe:                                   # OpenCV would decode it unchecked (its own limit is 2^30)
         raise ImageReadError(
-            f"{what}: not a readable image: its header is not that of a {PROBED_FORMATS} file whose pixel "
-            "size can be checked before decoding (or it is cut short).")
+            f"{what}: not a readable image (its header is not that of a {PROBED_FORMATS} file whose pixel size "
+            "can be checked before decoding, or it is cut short); pass a JPEG, PNG, TIFF or WebP file.")
     try:
         bgr = cv2.imdecode(data, cv2.IMREAD_COLOR | cv2.IMREAD_ANYDEPTH) if data.size else None
     except cv2.error as exc:
@@ -209,7 +209,11 @@ def save_image(path: str | Path, image: np.ndarray, params: list[int] | None = N
     ok, data = cv2.imencode(Path(path).suffix or ".png", image, params or [])
     if ok:
         with open(path, "xb" if exclusive else "wb") as f:
-            f.write(data.tobytes())
+            try:
+                f.write(data.tobytes())
+            except OSError:                       # a full disk: no half-written image is left under the name
+                os.unlink(path)
+                raise
     return bool(ok)
 
 

@@ -60,6 +60,13 @@ def opencv_name(path: Path) -> str:
     return name
 
 
+def open_video(path: Path) -> cv2.VideoCapture:
+    """``path`` opened as a local video file by FFmpeg: its absolute name (FFmpeg reads a relative name such
+    as ``cache:a.avi`` or ``2024-05-01T12:30:00.mp4`` as a URL of a protocol, which opened another file or
+    none), and FFmpeg only (OpenCV's image-sequence reader takes ``j%d.avi`` as a pattern of other files)."""
+    return cv2.VideoCapture(opencv_name(path.absolute()), cv2.CAP_FFMPEG)
+
+
 @dataclass(frozen=True)
 class Source:
     """One input: an image file, or a video of which every ``every``-th frame is used."""
@@ -71,10 +78,9 @@ class Source:
         if not self.video:
             return 1
         try:
-            name = opencv_name(self.path)
+            cap = open_video(self.path)
         except ImageReadError:                      # frames() says so
             return 1
-        cap = cv2.VideoCapture(name)
         frames = _count(cap, cv2.CAP_PROP_FRAME_COUNT) if cap.isOpened() else 0
         cap.release()
         return max(1, -(-frames // every))
@@ -159,7 +165,7 @@ def frames(source: Source, every: int,
         return
     from runtime.pipeline.image import check_pixels
 
-    cap = cv2.VideoCapture(opencv_name(source.path))
+    cap = open_video(source.path)
     if not cap.isOpened():
         raise ImageReadError(f"{source.path}: OpenCV cannot open this video; check the file or convert it to MP4.")
     try:

@@ -332,7 +332,7 @@ def test_a_file_whose_size_cannot_be_read_before_decoding_is_refused(tmp_path):
     ok, png = cv2.imencode(".png", np.zeros((8, 8, 3), np.uint8))
     for data in (png.tobytes()[:20], b"#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n", b"\x00\x00\x00\x0cjP  \r\n\x87\n"):
         (tmp_path / "x.jpg").write_bytes(data)
-        with pytest.raises(ImageReadError, match="x.jpg: not a readable image: its header is not that of a JPEG, "
+        with pytest.raises(ImageReadError, match=r"x.jpg: not a readable image \(its header is not that of a JPEG, "
                                                  "PNG, .* file whose pixel size can be checked before decoding"):
             load_bgr(tmp_path / "x.jpg")
 
@@ -1046,7 +1046,7 @@ def test_the_other_formats_cannot_hide_a_size_from_the_probe(tmp_path):
         load_bgr(seq, max_pixels=1_000_000)
     # A nest of empty boxes is given up early, whatever the file's length (3 s for 32 MB before).
     nest = struct.pack(">I4s4sI4s", 20, b"ftyp", b"avif", 0, b"mif1") + struct.pack(">I4s", 8, b"free") * 500_000
-    with pytest.raises(ImageReadError, match="not a readable image: its header is not that of"):
+    with pytest.raises(ImageReadError, match=r"not a readable image \(its header is not that of"):
         decode_image(np.frombuffer(nest, np.uint8), "nest.avif")
 
 

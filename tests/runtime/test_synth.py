@@ -282,3 +282,36 @@ def test_synth_draws_the_camera_from_the_ranges_given_and_refuses_others(tmp_pat
         synth.SynthRanges(pitch=(float("nan"), 1.0))
     with pytest.raises(InvalidOptionError, match=r"SynthRanges.pitch must be two numbers .* got '19'"):
         synth.SynthRanges(pitch="19")
+
+
+def test_a_rerun_into_a_folder_leaves_only_its_own_files_and_truth(tmp_path, capsys):
+    from runtime.cli.main import main
+
+    out = tmp_path / "set"
+    synth.write_dataset(out, 3, seed=5, width=64, height=48)
+    # Interrupted after its first image: the earlier run's ground truth is gone, not left describing
+    # the new images (eval would have scored seed 7's renders against seed 5's cameras).
+    def stop(name):
+        raise KeyboardInterrupt
+    with pytest.raises(KeyboardInterrupt):
+        synth.write_dataset(out, 3, seed=7, width=64, height=48, progress=stop)
+    assert not (out / synth.CSV_NAME).exists() and not (out / synth.META_NAME).exists()
+    # A complete run of fewer images: the earlier run's extra images and line files are removed, and a
+    # file that is not one of ours stays.
+    (out / "images" / "mine.jpg").write_bytes(b"the user's")
+    stats = synth.write_dataset(out, 1, seed=7, width=64, height=48)
+    assert sorted(p.name for p in (out / "images").iterdir()) == ["mine.jpg", "synth_000000.jpg"]
+    assert [p.name for p in (out / "lines").iterdir()] == ["synth_000000_line.csv"]
+    assert len(read_dataset("synthetic", out)[0]) == 1
+    # At 16x16 nearly every view is bare: the images are kept, and their count is said.
+    assert stats["few_segments"] == json.loads((out / synth.META_NAME).read_text())["few_segments"]
+    assert main(["synth", "--out", str(tmp_path / "tiny"), "--n", "2", "--size", "16x16", "--no-progress"]) == 0
+    assert "2 of them have fewer than 12 segments after 20 cameras" in capsys.readouterr().err
+    assert json.loads((tmp_path / "tiny" / synth.META_NAME).read_text())["few_segments"] == 2
+    # A seed numpy refuses and a size beyond what a render can hold are refused before anything is written.
+    for flags, cause in ((["--seed", "-1"], "argument --seed: must be 0 to 2^32 - 1025"),
+                         (["--size", "9000x16"], "is too large: both sides must be <= 8192 px")):
+        with pytest.raises(SystemExit):
+            main(["synth", "--out", str(tmp_path / "bad"), "--n", "1", *flags])
+        assert cause in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()

@@ -1,0 +1,105 @@
+"""`sofi-edge calibrate` over a batch: what a video's name means, a drawing or stdout that cannot be
+written, an interrupt, options refused before any input is read, names that are not UTF-8 in JSON."""
+from __future__ import annotations
+
+import json
+import os
+import resource
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+
+from tests.support import REPO
+from tests.support.photos import photo, write_clip
+
+PROG = "sofi-edge calibrate"
+
+
+def calibrate(args: list, cwd: Path = REPO, **run) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "runtime.cli", "calibrate", *map(str, args)], capture_output=True,
+                          text=True, cwd=cwd, timeout=300, env={**os.environ, "PYTHONPATH": str(REPO)}, **run)
+
+
+def test_a_video_is_opened_as_the_local_file_its_name_says(tmp_path):
+    # FFmpeg read "2024-05-01T12:30:00.avi" as a URL of protocol "2024-05-01T12" (the clip could not be
+    # opened) and "cache:real.avi" as real.avi through its cache protocol; OpenCV's image-sequence reader
+    # read "j%d.avi" as j0.avi, j1.avi, ... Each name is now that file, opened by FFmpeg.
+    write_clip(tmp_path / "2024-05-01T12:30:00.avi", photo("rocket"), 3, shift=4)
+    write_clip(tmp_path / "real.avi", photo("rocket"), 12, shift=4)
+    (tmp_path / "cache:real.avi").write_bytes(cv2.imencode(".jpg", photo("brick"))[1].tobytes())   # not a video
+    write_clip(tmp_path / "j0.avi", photo("rocket"), 2)
+    (tmp_path / "j%d.avi").write_bytes(b"not a video")
+    res = calibrate(["2024-05-01T12:30:00.avi", "cache:real.avi", "j%d.avi", "--json"], cwd=tmp_path)
+    rows = [json.loads(line) for line in res.stdout.splitlines()]
+    stamped = [r["frame"] for r in rows if r["input"] == "2024-05-01T12:30:00.avi"]
+    assert stamped and "2024-05-01T12:30:00.avi: OpenCV cannot open" not in res.stderr, res.stderr
+    assert len([r for r in rows if r["input"] == "cache:real.avi"]) <= 1      # its own single frame, at most
+    assert not [r for r in rows if r["input"] == "j%d.avi"]
+    assert "j%d.avi: OpenCV cannot open this video" in res.stderr and res.returncode == 1
+
+
+def _limit_files_to_8_kib() -> None:
+    resource.setrlimit(resource.RLIMIT_FSIZE, (8192, 8192))     # Python ignores SIGXFSZ: writes fail EFBIG
+
+
+def test_a_drawing_that_cannot_be_written_loses_no_result_and_leaves_no_part(tmp_path):
+    # A full disk (here a file-size limit): the row was computed, so it is printed; the drawing's failure is
+    # its own line, the run exits 1, and no truncated JPEG is left to block the name on a rerun.
+    assert cv2.imwrite(str(tmp_path / "rocket.jpg"), photo("rocket"))
+    res = calibrate([tmp_path / "rocket.jpg", "--draw", tmp_path / "drawn"], preexec_fn=_limit_files_to_8_kib)
+    assert res.returncode == 1, res.stderr
+    assert res.stdout.splitlines()[1].endswith("rocket.jpg")
+    assert "rocket.jpg: cannot write" in res.stderr and "(File too large)" in res.stderr
+    assert res.stderr.strip().endswith("0 input(s) failed, 1 calibrated, 1 drawing(s) not written")
+    assert list((tmp_path / "drawn").iterdir()) == []
+
+
+def test_a_long_name_is_drawn_under_a_shortened_one(tmp_path):
+    name = tmp_path / ("r" * 250 + ".jpg")
+    assert cv2.imwrite(str(name), photo("rocket"))
+    res = calibrate([name, "--draw", tmp_path / "drawn"])
+    assert res.returncode == 0, res.stderr
+    assert [p.name for p in (tmp_path / "drawn").iterdir()] == ["r" * 200 + ".jpg"]
+
+
+def test_options_numpy_would_refuse_per_input_are_refused_at_once(tmp_path):
+    for seed in ("-1", str(2**32), "x"):
+        res = calibrate([photo("rocket"), "--seed", seed])
+        assert res.returncode == 2 and "argument --seed:" in res.stderr and res.stdout == "", res.stderr
+
+
+def test_stdout_that_cannot_take_the_results_stops_the_run_with_one_line(tmp_path):
+    assert cv2.imwrite(str(tmp_path / "rocket.jpg"), photo("rocket"))
+    with open("/dev/full", "w") as full:
+        res = subprocess.run([sys.executable, "-m", "runtime.cli", "calibrate", str(tmp_path / "rocket.jpg"),
+                              "--json"], stdout=full, stderr=subprocess.PIPE, text=True, cwd=REPO, timeout=300,
+                             env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert res.returncode == 2
+    assert res.stderr.strip() == (f"{PROG}: error: cannot write the results to stdout (No space left on device)")
+
+
+def test_an_interrupt_says_how_far_the_run_got_without_a_traceback(tmp_path):
+    assert cv2.imwrite(str(tmp_path / "rocket.jpg"), photo("rocket"))
+    proc = subprocess.Popen([sys.executable, "-m", "runtime.cli", "calibrate", *[str(tmp_path / "rocket.jpg")] * 200],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
+                            env={**os.environ, "PYTHONPATH": str(REPO)})
+    header, first = proc.stdout.readline(), proc.stdout.readline()   # one image done: interrupt the rest
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130 and header.split()[0] == "pitch" and first.strip().endswith("rocket.jpg")
+    assert "Traceback" not in err and f"{PROG}: interrupted: " in err and " calibrated, 0 failed before it" in err
+
+
+def test_json_names_that_are_not_utf8_stay_apart(tmp_path):
+    # A lone surrogate in JSON decodes to U+FFFD in jq or node: two such names became one. They are now
+    # written as the --ray results keys are: the bytes as \xNN, backslashes doubled, marked.
+    folder = os.fsencode(tmp_path)
+    for raw in (b"bad\xffname.jpg", b"bad\xfename.jpg"):
+        with open(folder + b"/" + raw, "wb") as fh:
+            fh.write(cv2.imencode(".jpg", photo("rocket"))[1].tobytes())
+    res = calibrate([tmp_path, "--json"])
+    names = sorted(Path(json.loads(line)["input"]).name for line in res.stdout.splitlines())
+    assert names == ["bad\\xfename.jpg (name not UTF-8)", "bad\\xffname.jpg (name not UTF-8)"], res.stderr
