@@ -133,7 +133,8 @@ def main(argv: list[str] | None = None) -> int:
     worst, ecd_median = 0.0, None
     for label, images in sets.items():
         if not images:
-            print(f"{label:22s} (skipped: scikit-image is not installed)")
+            why = "scikit-image is not installed" if label.startswith("photos") else "no images (--n 0)"
+            print(f"{label:22s} (skipped: {why})")
             continue
         rows = []
         for name, image in images:

@@ -71,8 +71,13 @@ def time_cli(folder: Path, model: Path | None) -> float:
         args += ["--model", str(model), "--threads", "1", "--provider", "cpu"]
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     t0 = time.perf_counter()
-    subprocess.run(args, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=False)
-    return time.perf_counter() - t0
+    res = subprocess.run(args, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                         check=False)
+    seconds = time.perf_counter() - t0
+    if res.returncode not in (0, 1):   # it could not run (1: some inputs failed, which --ray reports alike)
+        raise SystemExit(f"bench_ray: `sofi-edge calibrate` failed (exit {res.returncode}): "
+                         f"{res.stderr.strip().splitlines()[-1] if res.stderr.strip() else 'no message'}")
+    return seconds
 
 
 def time_stages(paths: list[Path], model: Path | None) -> dict[str, float]:

@@ -73,6 +73,8 @@ def prepare_models(opts: Options, log) -> tuple[dict[str, dict[str, Path]], dict
     """arch → {backend: ONNX file}, and notes (weights, custom-op availability) for the JSON."""
     folder = cache_dir(opts.cache)
     custom_ok, why = custom_op_status()
+    if not custom_ok:                 # its rows and goals are absent from the report: say why, here
+        log(f"custom op not available, so no {CUSTOM} rows: {why}")
     ov_ok, ov_custom_ok, ov_why = openvino_status() if opts.engine != "onnxruntime" else (False, False, "--engine")
     if opts.engine == "openvino" and not ov_ok:
         raise BenchError(f"--engine openvino: {ov_why}")
@@ -197,13 +199,15 @@ def summarise_gemm(refs: list[dict]) -> dict:
     out: dict = {}
     for r in refs:
         out.setdefault(r["backend"], {}).setdefault(str(r["threads"]), []).append(r["gflops_per_s"])
-    return {probe: {t: {"median_gflops": round(sorted(v)[len(v) // 2], 2), "best_gflops": round(max(v), 2),
+    return {probe: {t: {"median_gflops": round(statistics.median(v), 2), "best_gflops": round(max(v), 2),
                         "groups": len(v)} for t, v in per.items()} for probe, per in out.items()}
 
 
 def _best_ort(rows: list[dict], arch: str, batch: int, threads: int) -> dict | None:
+    """The fastest onnxruntime row of a setting (OpenVINO's rows are the engine goals' business: counted here,
+    they let "onnxruntime is faster than PyTorch" pass where only OpenVINO was)."""
     cands = [r for r in rows if r["arch"] == arch and r["batch"] == batch and r["threads"] == threads
-             and r["backend"] != TORCH]
+             and r["backend"] in (DECOMPOSED, CUSTOM)]
     return min(cands, key=lambda r: r["median_ms"], default=None)
 
 

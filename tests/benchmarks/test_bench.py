@@ -262,3 +262,16 @@ def test_bench_without_torch_or_cache_says_how_to_fix(tmp_path):
                           env=env, capture_output=True, text=True, cwd=tmp_path)
     assert proc.returncode == 2
     assert "no cached export of mscc" in proc.stderr and "pip install 'sofi-edge[export]'" in proc.stderr
+
+
+def test_goal_ratios_and_gemm_medians_are_what_they_say():
+    from benchmarks.suite import _best_ort, summarise_gemm
+
+    # The median of two groups is their mean, not the better one (it read as "best" with two batches).
+    refs = [{"backend": "numpy", "threads": 1, "gflops_per_s": g} for g in (100.0, 200.0)]
+    assert summarise_gemm(refs)["numpy"]["1"] == {"median_gflops": 150.0, "best_gflops": 200.0, "groups": 2}
+    # "onnxruntime faster than PyTorch" compares onnxruntime's rows only: OpenVINO's faster row no longer
+    # stands in for it.
+    rows = [{"arch": "ctrlc", "batch": 1, "threads": 1, "backend": b, "median_ms": ms}
+            for b, ms in (("pytorch", 100.0), ("ort-decomposed", 120.0), ("ov-decomposed", 60.0))]
+    assert _best_ort(rows, "ctrlc", 1, 1)["backend"] == "ort-decomposed"
