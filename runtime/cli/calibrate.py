@@ -172,6 +172,8 @@ class _Batch:
         try:
             for frame, image in frames(source, self.args.every, self.max_pixels):
                 self.calibrate_one(source, frame, image)
+        except ModelRunError:                     # the model's failure stops the run (run() says so)
+            raise
         except SofiEdgeError as exc:              # the video itself (it cannot be opened, its frames too large)
             self.failed += 1
             self.report(str(source.path), exc)
