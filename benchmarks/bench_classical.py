@@ -133,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
     worst, ecd_median = 0.0, None
     for label, images in sets.items():
         if not images:
-            why = "scikit-image is not installed" if label.startswith("photos") else "no images (--n 0)"
+            why = "scikit-image is not installed" if label.startswith("photos") else "no images"
             print(f"{label:22s} (skipped: {why})")
             continue
         rows = []

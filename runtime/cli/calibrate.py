@@ -15,7 +15,7 @@ from runtime.errors import ImageReadError, InputTooLargeError, InvalidOptionErro
 from runtime.collection.inputs import input_key
 from runtime.pipeline.image import save_image
 from runtime.pipeline.sources import (IMAGE_EXTS, VIDEO_EXTS, Source, expand_inputs, frames,  # noqa: F401 - also read
-                                      printable)                                                # from here
+                                      is_utf8, printable)                                       # from here
 
 PROGRESS_MIN_ITEMS = 10      # below this, a progress bar is noise
 
@@ -33,14 +33,14 @@ NAME_BYTES = 200             # a drawing's stem, in bytes: room for "_f000000_NN
 
 
 def _short_stem(stem: str) -> str:
-    """``stem`` cut to ``NAME_BYTES`` bytes, at a character boundary when it is UTF-8."""
+    """``stem`` cut to ``NAME_BYTES`` bytes: at a character boundary when it is UTF-8, else byte for byte
+    (a name that is not UTF-8 keeps its bytes)."""
     raw = os.fsencode(stem)
     if len(raw) <= NAME_BYTES:
         return stem
-    try:
+    if is_utf8(stem):
         return raw[:NAME_BYTES].decode("utf-8", "ignore")
-    except UnicodeDecodeError:
-        return os.fsdecode(raw[:NAME_BYTES])
+    return os.fsdecode(raw[:NAME_BYTES])
 
 
 class StdoutError(Exception):
@@ -162,10 +162,10 @@ class _Batch:
         self.out(text)
         self.progress.draw()
 
-    def report(self, name: str, exc: Exception) -> None:
+    def report(self, name: str, exc: Exception, outcome: str = "skipped") -> None:
         self.progress.clear()
         text = str(exc) if str(exc).startswith((name, printable(name))) else f"{name}: {exc}"
-        print(f"{self.prog}: {printable(text).rstrip('.')}; skipped", file=sys.stderr, flush=True)
+        print(f"{self.prog}: {printable(text).rstrip('.')}; {outcome}", file=sys.stderr, flush=True)
         self.progress.draw()
 
     def calibrate_source(self, source: Source) -> None:
@@ -209,9 +209,12 @@ class _Batch:
                 self.emit(_row(name, d))
             try:                                   # the row is out: a drawing that fails is reported on its own
                 self.drawer.write(source, frame, bgr, cal)
-            except SofiEdgeError as exc:
+            except MemoryError:
                 self.undrawn += 1
-                self.report(name, exc)
+                self.report(name, InputTooLargeError("out of memory while drawing it"), "not drawn")
+            except (SofiEdgeError, cv2.error, OSError, ValueError) as exc:
+                self.undrawn += 1
+                self.report(name, exc, "not drawn")
         self.progress.step(printable(name))
 
 

@@ -41,7 +41,7 @@ def add_engine_flag(p: argparse.ArgumentParser, help: str | None = None) -> None
                                 "extra)")
 
 
-MAX_SEED = 2**32 - 1          # numpy's generators take 0 … 2^32 - 1 (the ensemble adds N - 1 to it)
+MAX_SEED = 2**32 - 32         # numpy's RandomState takes 0 … 2^32 - 1, and the ensemble adds up to 31
 
 
 def seed_type(text: str) -> int:
@@ -51,9 +51,20 @@ def seed_type(text: str) -> int:
         seed = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if not 0 <= seed <= MAX_SEED - 1024:
-        raise argparse.ArgumentTypeError(f"must be 0 to 2^32 - 1025 (the ensemble adds up to 1023), got {seed}")
+    if not 0 <= seed <= MAX_SEED:
+        raise argparse.ArgumentTypeError(f"must be 0 to 2^32 - 32 (the ensemble adds up to 31), got {seed}")
     return seed
+
+
+def nonnegative_int(text: str) -> int:
+    """A seed that only ``default_rng`` takes (any integer >= 0)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
 
 
 def add_lines_flags(p: argparse.ArgumentParser) -> None:

@@ -64,6 +64,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(attach_pair_values(sys.argv[1:] if argv is None else list(argv)))
     try:
         return int(args.func(args) or 0)
+    except KeyboardInterrupt:                      # outside a batch's own handler (loading, walking folders)
+        print(f"sofi-edge {args.command}: interrupted", file=sys.stderr)
+        return 130
     except BrokenPipeError:
         # The reader went away (`sofi-edge calibrate … | head`): stop quietly, as Unix tools do.
         # stdout is pointed at /dev/null so the interpreter's final flush cannot raise again.

@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from runtime.cli.common import Progress, add_progress_flag, error_exit, seed_type
+from runtime.cli.common import Progress, add_progress_flag, error_exit, nonnegative_int
 from runtime.errors import SofiEdgeError
 
 MAX_SIDE = 8192          # a render holds ~60 bytes a pixel while drawn: 8192² is ~4 GB (JPEG's own limit: 65500)
@@ -83,7 +83,7 @@ def register(subparsers) -> None:
     p.add_argument("--out", required=True, metavar="DIR",
                    help="output folder (created; an earlier run's synth_* files and ground truth there are replaced)")
     p.add_argument("--n", type=int, required=True, metavar="N", help="number of images")
-    p.add_argument("--seed", type=seed_type, default=0, metavar="S",
+    p.add_argument("--seed", type=nonnegative_int, default=0, metavar="S",
                    help="random seed (image i depends on S and i only)")
     p.add_argument("--size", type=parse_size, default=(640, 640), metavar="WxH", help="image size (default 640x640)")
     p.add_argument("--scene", choices=SCENES, default="street",

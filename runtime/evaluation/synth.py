@@ -731,7 +731,7 @@ def write_dataset(out: str | Path, n: int, seed: int = 0, width: int = 640, heig
                        "hfov": s.camera.hfov, "vfov": s.camera.vfov, "segments": int(len(segs)), "retries": attempt})
         if progress is not None:
             progress(name)
-    for folder, pattern in (("images", r"synth_(\d{6})\.jpg"), ("lines", r"synth_(\d{6})_line\.csv")):
+    for folder, pattern in (("images", r"synth_(\d{6,})\.jpg"), ("lines", r"synth_(\d{6,})_line\.csv")):
         for old in (root / folder).iterdir():
             if (found := re.fullmatch(pattern, old.name)) and int(found.group(1)) >= n:
                 old.unlink()

@@ -21,6 +21,7 @@ loaded: it is read once, then) is all that holds with ``max_pixels=None``.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 from contextlib import contextmanager
 from pathlib import Path
@@ -43,8 +44,8 @@ HEADER_BYTES: int = 65536        # the head the size probes read first; a TIFF's
 # 16 MiB of metadata. A 1.2 GB file of junk was read in full before "not a readable image".
 FILE_BYTES_PER_PIXEL: int = 16
 FILE_SLACK_BYTES: int = 1 << 24
-PROBED_FORMATS = ("JPEG, PNG, TIFF, WebP, BMP, GIF, PNM/PAM/PFM, Sun raster, Radiance HDR, JPEG 2000 "
-                  "or AVIF")
+PROBED_FORMATS = "JPEG, PNG, TIFF, WebP, BMP, GIF, PNM/PAM/PFM, Sun raster, Radiance HDR or JPEG 2000"
+_AVIF_BRANDS = (b"avif", b"avis")
 
 
 def check_pixels(width: int, height: int, max_pixels: int | None, what: str) -> None:
@@ -71,6 +72,11 @@ def decode_image(data: np.ndarray, what: str, max_pixels: int | None = MAX_PIXEL
                                  "its size cannot be checked before decoding.") from None
     if size is not None:
         check_pixels(size[0], size[1], max_pixels, f"{what}: the image")
+    elif probe and bytes(data[4:8]) == b"ftyp" and bytes(data[8:12]) in _AVIF_BRANDS:
+        raise ImageReadError(
+            f"{what}: an AVIF, whose decoded size is set inside its AV1 stream and cannot be checked before "
+            "decoding (its boxes need not match it); convert it to PNG or JPEG, or turn the pixel limit off "
+            "(--max-pixels 0, max_pixels=None) for files you trust.")
     elif probe:                                   # OpenCV would decode it unchecked (its own limit is 2^30)
         raise ImageReadError(
             f"{what}: not a readable image (its header is not that of a {PROBED_FORMATS} file whose pixel size "
@@ -98,9 +104,10 @@ def decode_image(data: np.ndarray, what: str, max_pixels: int | None = MAX_PIXEL
 
 def to_8bit(image: np.ndarray, what: str = "the image") -> np.ndarray:
     """8 bits from a decoded image of any depth, using the range its data fill: a 16-bit image is shifted
-    right by (bits in use − 8) — 8 for a full-range one, exactly what IMREAD_COLOR does, but 4 for 12-bit
-    data stored in 16 bits, which that made nearly black (a maximum of 15, no segments). A float image
-    (PFM, HDR, float TIFF) is scaled so that [0, max(1, its maximum)] spans 0–255."""
+    right by (bits in use − 8) — 8 for a full-range one, as IMREAD_COLOR does (PNG bit for bit; for a TIFF,
+    which OpenCV rounds, within one level) — but 4 for 12-bit data stored in 16 bits, which that made
+    nearly black (a maximum of 15, no segments). A float image (PFM, HDR, a colour float TIFF) is scaled
+    so that [0, max(1, its maximum)] spans 0–255; a signed one by its own range."""
     if image.dtype == np.uint8:
         return image
     if image.dtype == np.uint16:
@@ -208,12 +215,14 @@ def save_image(path: str | Path, image: np.ndarray, params: list[int] | None = N
     when the file cannot be written (FileExistsError, with ``exclusive``, when it is there)."""
     ok, data = cv2.imencode(Path(path).suffix or ".png", image, params or [])
     if ok:
-        with open(path, "xb" if exclusive else "wb") as f:
-            try:
-                f.write(data.tobytes())
-            except OSError:                       # a full disk: no half-written image is left under the name
+        f = open(path, "xb" if exclusive else "wb")      # FileExistsError: that file is not ours to remove
+        try:
+            with f:
+                f.write(data.tobytes())           # a full disk may say so here or only at close
+        except OSError:                           # no half-written image is left under the name
+            with contextlib.suppress(OSError):
                 os.unlink(path)
-                raise
+            raise
     return bool(ok)
 
 

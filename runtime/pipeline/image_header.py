@@ -2,11 +2,13 @@
 
 A few hundred bytes of a crafted file can declare 20000×20000 pixels; decoding it
 would allocate gigabytes. ``declared_size`` reads the header of every format OpenCV's
-wheel decodes (PNG, JPEG, BMP, GIF, WebP, PNM, PAM, PFM, TIFF, Sun raster, Radiance
-HDR, JPEG 2000, AVIF) so the caller can refuse the file first; ``late_size`` reads the
+wheel decodes but AVIF (PNG, JPEG, BMP, GIF, WebP, PNM, PAM, PFM, TIFF, Sun raster,
+Radiance HDR, JPEG 2000) so the caller can refuse the file first — an AVIF's decoded size
+is set by the AV1 sequence header inside its stream, which its boxes need not match (a
+677-byte file whose boxes said 1×1 made dav1d allocate 219 MiB), so it is not probed; ``late_size`` reads the
 whole file where a head does not say (a TIFF's IFD after the image data, where libtiff
 writes it; a JPEG's frame header after large metadata segments; a PNM's size after long
-comments; a JPEG 2000 codestream or AVIF's properties after other boxes). None means the
+comments; a JPEG 2000 codestream after other boxes). None means the
 size cannot be known before decoding, and the caller refuses the file: OpenCV's own
 limit (``OPENCV_IO_MAX_IMAGE_PIXELS``) is read once, when OpenCV is loaded, so setting it
 later does nothing.
@@ -28,7 +30,7 @@ _JPEG_SOF = frozenset({0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xC
 def declared_size(data: bytes) -> tuple[int, int] | None:
     """``(width, height)`` from the header of ``data``, or None when the format is not probed here
     or the header is too short to say (the decoder then rejects the file itself)."""
-    for probe in (_png, _jpeg, _bmp, _gif, _webp, _pnm, tiff_size, _pam, _pfm, _sun, _hdr, _jpeg2000, _avif):
+    for probe in (_png, _jpeg, _bmp, _gif, _webp, _pnm, tiff_size, _pam, _pfm, _sun, _hdr, _jpeg2000):
         try:
             size = probe(data)
         except (struct.error, IndexError, ValueError):
@@ -172,7 +174,7 @@ def late_size(d: bytes | memoryview) -> tuple[int, int] | None:
     ``MAX_JPEG_MARKERS`` markers before its scan raises ``JpegMarkersError`` (the decoder would still read
     it; the limit could not be held)."""
     try:
-        return tiff_size(d) or _jpeg(d) or _pnm(d) or _pam(d) or _pfm(d) or _hdr(d) or _jpeg2000(d) or _avif(d)
+        return tiff_size(d) or _jpeg(d) or _pnm(d) or _pam(d) or _pfm(d) or _hdr(d) or _jpeg2000(d)
     except JpegMarkersError:
         raise
     except (struct.error, ValueError):            # the file ends inside the frame header, too many boxes
@@ -201,24 +203,27 @@ def tiff_size(d: bytes | np.ndarray | memoryview) -> tuple[int, int] | None:
     except struct.error:                          # the file ends before its IFD
         return None
     found: dict[int, int] = {}
-    sizes = {3: "H", 4: "I", 16: "Q"}             # SHORT, LONG, LONG8
+    sizes = {3: "H", 4: "I", 8: "h", 9: "i", 16: "Q", 17: "q"}   # (S)SHORT, (S)LONG, (S)LONG8
     for k in range(min(count, len(table) // entry)):  # first IFD: ImageWidth (256), ImageLength (257)
         item = table[entry * k:entry * k + entry]
         tag, kind = struct.unpack(end + "HH", item[:4])
-        if tag in (256, 257) and kind in sizes:
+        if tag in (256, 257):
+            if kind not in sizes:                 # a size in a type libtiff may read but we do not: refuse
+                return None
             size = struct.calcsize(sizes[kind])
-            found[tag] = struct.unpack(end + sizes[kind], item[value_at:value_at + size])[0]
-            if len(found) == 2:
-                break
+            value = abs(struct.unpack(end + sizes[kind], item[value_at:value_at + size])[0])
+            found[tag] = max(found.get(tag, 0), value)       # a repeated tag cannot hide the larger size
     if 256 in found and 257 in found:
         return found[256], found[257]
     return None
 
 
-# PAM: OpenCV compares field names without case; every WIDTH/HEIGHT before ENDHDR counts (the largest wins,
-# so neither a repeated field nor leading zeros nor a suffix on the name can hide a size).
-_PAM_FIELD = re.compile(rb"(?i)(WIDTH|HEIGHT)\S*[ \t]+\+?0*(\d+)")
-_PAM_END = re.compile(rb"(?i)ENDHDR")
+# PAM: every WIDTH/HEIGHT before the ENDHDR line counts, in any case, in comments too, with any whitespace
+# before its value (OpenCV takes \v, \f, a newline): the largest wins, so no repeated field, leading zeros,
+# comment or odd separator can hide a size. The header ends at the first line that starts with ENDHDR,
+# where OpenCV's reader (line by line, comments skipped) ends it too.
+_PAM_FIELD = re.compile(rb"(?i)(WIDTH|HEIGHT)\s+\+?0*(\d+)")
+_PAM_END = re.compile(rb"(?m)^[ \t]*ENDHDR(?=\s)")
 _HEADER_LINES = 1 << 16          # PAM and HDR text headers must end within this (real ones are ~100 bytes)
 
 
@@ -239,12 +244,13 @@ def _pam(d) -> tuple[int, int] | None:
     fields: dict[bytes, int] = {}
     for name, value in _PAM_FIELD.findall(head[:end.start()]):
         name = name.upper()
-        fields[name] = max(fields.get(name, 0), _digits(value))
+        fields[name] = max(fields.get(name, 0), _digits(value or b"0"))
     return (fields[b"WIDTH"], fields[b"HEIGHT"]) if len(fields) == 2 else None
 
 
 _PFM_SIZE = re.compile(rb"\s*(\S+)\s+(\S+)")
 _ATOI = re.compile(rb"\+?(\d+)")
+_PFM_TOKEN = 2048                 # OpenCV's read_number takes at most this many bytes, the rest is the next number
 
 
 def _pfm(d) -> tuple[int, int] | None:
@@ -256,10 +262,13 @@ def _pfm(d) -> tuple[int, int] | None:
     found = _PFM_SIZE.match(head, 2)
     if found is None:
         return None
-    sizes = [_ATOI.match(token) for token in found.groups()]
-    if not all(sizes):
+    first, second = found.groups()
+    # A first token longer than OpenCV's buffer: its rest is read as the height. Both readings bound it.
+    heights = [second] + ([first[_PFM_TOKEN:]] if len(first) > _PFM_TOKEN else [])
+    width, height = _ATOI.match(first[:_PFM_TOKEN]), [_ATOI.match(h[:_PFM_TOKEN]) for h in heights]
+    if width is None or not any(height):
         return None                               # atoi gives 0 or less: OpenCV refuses it, and so do we
-    return _digits(sizes[0].group(1)), _digits(sizes[1].group(1))
+    return _digits(width.group(1)), max(_digits(h.group(1)) for h in height if h)
 
 
 def _sun(d) -> tuple[int, int] | None:
@@ -331,43 +340,7 @@ def _jpeg2000(d) -> tuple[int, int] | None:
     else:
         return None
     xsiz, ysiz, xo, yo = struct.unpack(">IIII", bytes(d[at + 8:at + 24]))
-    if xsiz <= xo or ysiz <= yo:
-        return None
+    components = struct.unpack(">H", bytes(d[at + 40:at + 42]))[0]
+    if xsiz <= xo or ysiz <= yo or not 1 <= components <= 4:
+        return None                               # OpenJPEG holds every component (up to 16384) at full size
     return xsiz - xo, ysiz - yo
-
-
-# Where an AVIF declares a size libavif may decode at: each image item's ispe (meta/iprp/ipco), and for
-# an image sequence each track's header (tkhd, 16.16 fixed point) and AV1 sample entry (stsd/av01).
-_AVIF_PATHS = ((b"meta", b"iprp", b"ipco", b"ispe"), (b"moov", b"trak", b"tkhd"),
-               (b"moov", b"trak", b"mdia", b"minf", b"stbl", b"stsd", b"av01"))
-
-
-def _avif_sizes(d, start: int, end: int, path: tuple[bytes, ...], budget: _Budget) -> Iterator[tuple[int, int]]:
-    for kind, body, stop in _boxes(d, start, end, budget):
-        if kind != path[0]:
-            continue
-        if len(path) > 1:
-            skip = {b"meta": 4, b"stsd": 8}.get(kind, 0)
-            yield from _avif_sizes(d, body + skip, stop, path[1:], budget)
-        elif kind == b"ispe" and stop - body >= 12:
-            yield struct.unpack(">II", bytes(d[body + 4:body + 12]))
-        elif kind == b"tkhd":
-            at = body + (88 if bytes(d[body:body + 1]) == b"\x01" else 76)     # version 1: 64-bit times
-            if at + 8 <= stop:
-                w, h = struct.unpack(">II", bytes(d[at:at + 8]))
-                yield -(-w // 65536), -(-h // 65536)
-        elif kind == b"av01" and stop - body >= 28:
-            yield struct.unpack(">HH", bytes(d[body + 24:body + 28]))
-
-
-def _avif(d) -> tuple[int, int] | None:
-    """AVIF (an ISO-BMFF ``ftyp`` of brand avif/avis): the largest size it declares anywhere libavif
-    may take one from (``_AVIF_PATHS``); None when it declares none."""
-    if bytes(d[4:8]) != b"ftyp":
-        return None
-    brands = {bytes(d[k:k + 4]) for k in range(8, min(struct.unpack(">I", bytes(d[:4]))[0], 1024), 4)}
-    if not {b"avif", b"avis"} & brands:
-        return None
-    budget = _Budget()
-    sizes = [size for path in _AVIF_PATHS for size in _avif_sizes(d, 0, len(d), path, budget)]
-    return max(sizes, key=lambda s: s[0] * s[1]) if sizes else None

@@ -61,10 +61,12 @@ def opencv_name(path: Path) -> str:
 
 
 def open_video(path: Path) -> cv2.VideoCapture:
-    """``path`` opened as a local video file by FFmpeg: its absolute name (FFmpeg reads a relative name such
-    as ``cache:a.avi`` or ``2024-05-01T12:30:00.mp4`` as a URL of a protocol, which opened another file or
-    none), and FFmpeg only (OpenCV's image-sequence reader takes ``j%d.avi`` as a pattern of other files)."""
-    return cv2.VideoCapture(opencv_name(path.absolute()), cv2.CAP_FFMPEG)
+    """``path`` opened as a local video file by FFmpeg: a relative name gets "./" in front (FFmpeg reads
+    ``cache:a.avi`` or ``2024-05-01T12:30:00.mp4`` as a URL of a protocol, which opened another file or
+    none; a name that starts with "./" or "/" is a file), and FFmpeg only (OpenCV's image-sequence reader
+    takes ``j%d.avi`` as a pattern of other files)."""
+    name = opencv_name(path)
+    return cv2.VideoCapture(name if path.is_absolute() else os.path.join(".", name), cv2.CAP_FFMPEG)
 
 
 @dataclass(frozen=True)

@@ -103,3 +103,51 @@ def test_json_names_that_are_not_utf8_stay_apart(tmp_path):
     res = calibrate([tmp_path, "--json"])
     names = sorted(Path(json.loads(line)["input"]).name for line in res.stdout.splitlines())
     assert names == ["bad\\xfename.jpg (name not UTF-8)", "bad\\xffname.jpg (name not UTF-8)"], res.stderr
+
+
+def test_a_relative_video_under_a_folder_whose_name_is_not_utf8_opens(tmp_path):
+    folder = os.fsencode(tmp_path) + b"/\xe9dir"
+    os.mkdir(folder)
+    write_clip(tmp_path / "v.avi", photo("rocket"), 2)             # OpenCV's writer would crash on the name
+    os.rename(tmp_path / "v.avi", folder + b"/v.avi")
+    res = calibrate(["v.avi", "--json"], cwd=Path(os.fsdecode(folder)))
+    assert [json.loads(line)["frame"] for line in res.stdout.splitlines()] == [0, 1], res.stderr
+
+
+def test_a_drawing_that_fails_any_way_keeps_the_run_going(tmp_path, monkeypatch, capsys):
+    from runtime.cli import calibrate as calibrate_cli
+    from runtime.cli.main import main
+
+    def broken(*args, **kwargs):
+        raise cv2.error("Insufficient memory")
+
+    monkeypatch.setattr(calibrate_cli, "save_image", broken)
+    assert cv2.imwrite(str(tmp_path / "rocket.jpg"), photo("rocket"))
+    assert main(["calibrate", str(tmp_path / "rocket.jpg"), str(tmp_path / "rocket.jpg"), "--draw",
+                 str(tmp_path / "drawn"), "--no-progress"]) == 1
+    out, err = capsys.readouterr()
+    assert len(out.splitlines()) == 3 and err.count("Insufficient memory; not drawn") == 2
+    assert err.strip().endswith("0 input(s) failed, 2 calibrated, 2 drawing(s) not written")
+
+
+def test_shortened_drawing_names_keep_a_names_bytes():
+    from runtime.cli.calibrate import NAME_BYTES, _short_stem
+
+    latin = os.fsdecode(b"caf\xe9_" * 60)
+    assert os.fsencode(_short_stem(latin)) == (b"caf\xe9_" * 60)[:NAME_BYTES]
+    assert _short_stem("é" * 150) == "é" * 100 and _short_stem("short") == "short"
+
+
+def _limit_files_to_500_bytes() -> None:
+    resource.setrlimit(resource.RLIMIT_FSIZE, (500, 500))
+
+
+def test_an_image_whose_write_fails_at_close_leaves_no_file(tmp_path):
+    # A small image fits the write buffer: the error comes at close (and NFS reports quotas there).
+    code = ("import numpy as np, sys\nfrom runtime.pipeline.image import save_image\n"
+            "try:\n    save_image(sys.argv[1], np.random.default_rng(0).integers(0, 255, (20, 20, 3), np.uint8))\n"
+            "except OSError as e:\n    print('OSError', e.strerror)\n")
+    res = subprocess.run([sys.executable, "-c", code, str(tmp_path / "small.png")], capture_output=True, text=True,
+                         cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, preexec_fn=_limit_files_to_500_bytes)
+    assert res.stdout.strip() == "OSError File too large", res.stderr
+    assert not (tmp_path / "small.png").exists()

@@ -12,6 +12,7 @@ import re
 import struct
 import subprocess
 import sys
+import time
 import zlib
 from pathlib import Path
 
@@ -289,7 +290,7 @@ def test_opencv_limit_holds_only_without_ours_and_only_if_set_before_opencv_load
         env={**os.environ, "PYTHONPATH": str(REPO), "OPENCV_IO_MAX_IMAGE_PIXELS": "1000"}).stdout
 
 
-@pytest.mark.parametrize("ext", [".pam", ".pfm", ".hdr", ".ras", ".jp2", ".avif", ".gif"])
+@pytest.mark.parametrize("ext", [".pam", ".pfm", ".hdr", ".ras", ".jp2", ".gif"])
 def test_header_probe_reads_every_other_format_opencv_decodes(ext, tmp_path):
     path = tmp_path / f"a{ext}"
     image = np.full((123, 457, 3), 100, np.uint8)
@@ -306,16 +307,12 @@ def test_header_probe_reads_every_other_format_opencv_decodes(ext, tmp_path):
     b"PF\n60000 60000\n-1.0\n",
     b"#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y 60000 +X 60000\n",
     b"\x59\xa6\x6a\x95" + struct.pack(">IIIIIII", 60000, 60000, 24, 0, 1, 0, 0),
-    b"\xff\x4f\xff\x51\x00\x2f\x00\x00" + struct.pack(">IIII", 60000, 60000, 0, 0),
+    b"\xff\x4f\xff\x51\x00\x2f\x00\x00" + struct.pack(">IIIIIIIIH", 60000, 60000, 0, 0, 60000, 60000, 0, 0, 3),
     # A JP2 whose header box says 10x10 while its codestream (what OpenJPEG allocates) says 60000².
     b"\x00\x00\x00\x0cjP  \r\n\x87\n" + struct.pack(">I4s", 20, b"ftyp") + b"jp2 " + bytes(4) + b"jp2 "
     + struct.pack(">I4sI4s", 30, b"jp2h", 22, b"ihdr") + struct.pack(">IIHBBBB", 10, 10, 3, 7, 7, 0, 0)
-    + struct.pack(">I4s", 0, b"jp2c") + b"\xff\x4f\xff\x51\x00\x2f\x00\x00" + struct.pack(">IIII", 60000, 60000, 0, 0),
-    # An AVIF with a small ispe and a huge one: the largest is the bound.
-    struct.pack(">I4s4sI4s", 20, b"ftyp", b"avif", 0, b"mif1")
-    + struct.pack(">I4sI", 12 + 8 + 8 + 20 + 20, b"meta", 0) + struct.pack(">I4s", 8 + 8 + 40, b"iprp")
-    + struct.pack(">I4s", 8 + 40, b"ipco") + struct.pack(">I4sIII", 20, b"ispe", 0, 10, 10)
-    + struct.pack(">I4sIII", 20, b"ispe", 0, 60000, 60000),
+    + struct.pack(">I4s", 0, b"jp2c") + b"\xff\x4f\xff\x51\x00\x2f\x00\x00"
+    + struct.pack(">IIIIIIIIH", 60000, 60000, 0, 0, 60000, 60000, 0, 0, 3),
 ])
 def test_crafted_headers_of_the_other_formats_declaring_huge_sizes_are_refused(data, tmp_path):
     w, h = declared_size(data)
@@ -998,6 +995,9 @@ def test_images_of_more_than_8_bits_use_the_range_their_data_fill(tmp_path):
 
 
 
+_JP2 = b"\x00\x00\x00\x0cjP  \r\n\x87\n"
+
+
 def _animated_avif_declaring(tmp_path, width: int, height: int) -> Path:
     """An animated AVIF (cv2.imwritemulti: meta and moov) whose track header and AV1 sample entry say
     ``width`` × ``height`` while its ispe keeps the frames' 96×64 (libavif sizes a sequence by its track)."""
@@ -1031,23 +1031,47 @@ def test_the_other_formats_cannot_hide_a_size_from_the_probe(tmp_path):
     cases = {
         "zeros.pam": (b"P7\nWIDTH 0000000000004000\nHEIGHT 0000000000004000\nDEPTH 3\nMAXVAL 255\nENDHDR\n",
                       (4000, 4000)),
-        "case.pam": (b"P7\nwidth 4000\nheight 4000\ndepth 3\nmaxval 255\nendhdr\n", (4000, 4000)),
         "token.pfm": (b"Pf\n2500x1 2500\n-1.0\n", (2500, 2500)),          # OpenCV's atoi reads 2500x1 as 2500
+        # OpenCV takes any whitespace before a PAM value and skips comments; it reads 2048 bytes of a
+        # PFM token and the rest as the next number.
+        "vtab.pam": (b"P7\n# WIDTH 1\n# HEIGHT 1\nWIDTH\x0b3000\nHEIGHT\x0c3000\nDEPTH 3\nMAXVAL 255\nENDHDR\n",
+                     (3000, 3000)),
+        "comment.pam": (b"P7\n# WIDTH 1 HEIGHT 1 ENDHDR\nWIDTH 3000\nHEIGHT 3000\nDEPTH 3\nMAXVAL 255\nENDHDR\n",
+                        (3000, 3000)),
+        "long.pfm": (b"Pf\n3000" + b"x" * 2044 + b"3000 1\n-1.0\n", (3000, 3000)),
     }
     for name, (header, size) in cases.items():
         assert declared_size(header) == size, name
         (tmp_path / name).write_bytes(header + bytes(64))
         with pytest.raises(InputTooLargeError, match=f"{name}: the image is {size[0]}x{size[1]}"):
             load_bgr(tmp_path / name, max_pixels=1_000_000)
-    # An animated AVIF is sized by its track (a 1 KB file decoded to 8000x8000, 366 MB, under 1 MP).
+    # libtiff keeps the first of a repeated tag: the probe takes the largest, and a size in a type it does
+    # not read (here FLOAT) makes the file refused rather than read small.
+    def tiff(entries):
+        ifd = struct.pack("<H", len(entries)) + b"".join(struct.pack("<HHII", *e) for e in entries) + bytes(4)
+        return b"II*\x00" + struct.pack("<I", 8) + ifd
+    assert declared_size(tiff([(256, 4, 1, 3000), (256, 4, 1, 1), (257, 4, 1, 3000)])) == (3000, 3000)
+    assert declared_size(tiff([(256, 9, 1, 3000), (257, 4, 1, 3000)])) == (3000, 3000)      # SLONG
+    assert declared_size(tiff([(256, 11, 1, 3000), (257, 4, 1, 3000)])) is None
+    # An AVIF's decoded size is its AV1 stream's, which its boxes need not match (an animated one sized by
+    # its track decoded to 8000x8000 from 1 KB under 1 MP; a 1x1 ispe let dav1d allocate 219 MiB): refused
+    # under a limit, decoded without one.
     seq = _animated_avif_declaring(tmp_path, 8000, 8000)
-    assert declared_size(seq.read_bytes()) == (8000, 8000)
-    with pytest.raises(InputTooLargeError, match="seq.avif: the image is 8000x8000"):
-        load_bgr(seq, max_pixels=1_000_000)
-    # A nest of empty boxes is given up early, whatever the file's length (3 s for 32 MB before).
-    nest = struct.pack(">I4s4sI4s", 20, b"ftyp", b"avif", 0, b"mif1") + struct.pack(">I4s", 8, b"free") * 500_000
+    with pytest.raises(ImageReadError, match="seq.avif: an AVIF, whose decoded size is set inside its AV1 stream"):
+        load_bgr(seq)
+    assert cv2.imwrite(str(tmp_path / "a.avif"), np.full((64, 96, 3), 90, np.uint8))
+    assert load_bgr(tmp_path / "a.avif", max_pixels=None).shape == (64, 96, 3)
+    # A JPEG 2000 of more components than an image has: OpenJPEG would hold each at full size.
+    j2k = b"\xff\x4f\xff\x51\x00\x2f\x00\x00" + struct.pack(">IIIIIIIIH", 100, 100, 0, 0, 100, 100, 0, 0, 16384)
+    assert declared_size(j2k) is None
+    # A nest of empty boxes is given up early, whatever the file's length.
+    nest = _JP2 + struct.pack(">I4s", 8, b"free") * 500_000
     with pytest.raises(ImageReadError, match=r"not a readable image \(its header is not that of"):
-        decode_image(np.frombuffer(nest, np.uint8), "nest.avif")
+        decode_image(np.frombuffer(nest, np.uint8), "nest.jp2")
+    # A PAM header of repeated names is read in linear time (it took seconds per 64 KiB).
+    slow = b"P7\n" + b"WIDTH" * 13000 + b"\nENDHDR\n"
+    start = time.perf_counter()
+    assert declared_size(slow) is None and time.perf_counter() - start < 0.5
 
 
 def test_bigtiff_and_gray_pfm_decode_as_before(tmp_path):

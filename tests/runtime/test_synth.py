@@ -309,7 +309,7 @@ def test_a_rerun_into_a_folder_leaves_only_its_own_files_and_truth(tmp_path, cap
     assert "2 of them have fewer than 12 segments after 20 cameras" in capsys.readouterr().err
     assert json.loads((tmp_path / "tiny" / synth.META_NAME).read_text())["few_segments"] == 2
     # A seed numpy refuses and a size beyond what a render can hold are refused before anything is written.
-    for flags, cause in ((["--seed", "-1"], "argument --seed: must be 0 to 2^32 - 1025"),
+    for flags, cause in ((["--seed", "-1"], "argument --seed: must be >= 0"),
                          (["--size", "9000x16"], "is too large: both sides must be <= 8192 px")):
         with pytest.raises(SystemExit):
             main(["synth", "--out", str(tmp_path / "bad"), "--n", "1", *flags])
