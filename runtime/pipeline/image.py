@@ -45,7 +45,6 @@ HEADER_BYTES: int = 65536        # the head the size probes read first; a TIFF's
 FILE_BYTES_PER_PIXEL: int = 16
 FILE_SLACK_BYTES: int = 1 << 24
 PROBED_FORMATS = "JPEG, PNG, TIFF, WebP, BMP, GIF, PNM/PAM/PFM, Sun raster, Radiance HDR or JPEG 2000"
-_AVIF_BRANDS = (b"avif", b"avis")
 
 
 def check_pixels(width: int, height: int, max_pixels: int | None, what: str) -> None:
@@ -63,6 +62,13 @@ def decode_image(data: np.ndarray, what: str, max_pixels: int | None = MAX_PIXEL
     The size the header declares is checked against ``max_pixels`` before anything is decoded.
     """
     probe = max_pixels is not None and data.size > 0
+    if probe and bytes(data[4:8]) == b"ftyp":
+        # ISO-BMFF: AVIF (or HEIF). OpenCV's AVIF reader claims any file with "ftyp" there before its
+        # HDR, JPEG or TIFF readers look, so a header of theirs in front must not vouch for it.
+        raise ImageReadError(
+            f"{what}: an AVIF, whose decoded size is set inside its AV1 stream and cannot be checked before "
+            "decoding (its boxes need not match it); convert it to PNG or JPEG, or turn the pixel limit off "
+            "(--max-pixels 0, max_pixels=None) for files you trust.")
     size = declared_size(data[:HEADER_BYTES].tobytes()) if probe else None
     if size is None and probe:                    # a TIFF's IFD after the image data, a JPEG's after big metadata
         try:
@@ -72,11 +78,6 @@ def decode_image(data: np.ndarray, what: str, max_pixels: int | None = MAX_PIXEL
                                  "its size cannot be checked before decoding.") from None
     if size is not None:
         check_pixels(size[0], size[1], max_pixels, f"{what}: the image")
-    elif probe and bytes(data[4:8]) == b"ftyp" and bytes(data[8:12]) in _AVIF_BRANDS:
-        raise ImageReadError(
-            f"{what}: an AVIF, whose decoded size is set inside its AV1 stream and cannot be checked before "
-            "decoding (its boxes need not match it); convert it to PNG or JPEG, or turn the pixel limit off "
-            "(--max-pixels 0, max_pixels=None) for files you trust.")
     elif probe:                                   # OpenCV would decode it unchecked (its own limit is 2^30)
         raise ImageReadError(
             f"{what}: not a readable image (its header is not that of a {PROBED_FORMATS} file whose pixel size "
@@ -215,10 +216,11 @@ def save_image(path: str | Path, image: np.ndarray, params: list[int] | None = N
     when the file cannot be written (FileExistsError, with ``exclusive``, when it is there)."""
     ok, data = cv2.imencode(Path(path).suffix or ".png", image, params or [])
     if ok:
+        encoded = data.tobytes()                  # before the file exists: a MemoryError leaves nothing behind
         f = open(path, "xb" if exclusive else "wb")      # FileExistsError: that file is not ours to remove
         try:
             with f:
-                f.write(data.tobytes())           # a full disk may say so here or only at close
+                f.write(encoded)           # a full disk may say so here or only at close
         except OSError:                           # no half-written image is left under the name
             with contextlib.suppress(OSError):
                 os.unlink(path)

@@ -218,11 +218,13 @@ def tiff_size(d: bytes | np.ndarray | memoryview) -> tuple[int, int] | None:
     return None
 
 
-# PAM: every WIDTH/HEIGHT before the ENDHDR line counts, in any case, in comments too, with any whitespace
-# before its value (OpenCV takes \v, \f, a newline): the largest wins, so no repeated field, leading zeros,
-# comment or odd separator can hide a size. The header ends at the first line that starts with ENDHDR,
-# where OpenCV's reader (line by line, comments skipped) ends it too.
-_PAM_FIELD = re.compile(rb"(?i)(WIDTH|HEIGHT)\s+\+?0*(\d+)")
+# PAM: every whitespace-separated token before the ENDHDR line that starts with WIDTH or HEIGHT counts, in
+# any case and in comments too, with its value read both from the token's own rest and from the next token
+# (OpenCV compares names with strncmp, so "WIDTH\0" is WIDTH, and takes \v, \f or a newline before the
+# value): the largest wins, so no repeated field, suffix, comment or separator can hide a size. The header
+# ends at the first line that starts with ENDHDR, where OpenCV's reader (line by line) ends it too.
+_PAM_NAMES = (b"WIDTH", b"HEIGHT")
+_FIRST_NUMBER = re.compile(rb"\d+")
 _PAM_END = re.compile(rb"(?m)^[ \t]*ENDHDR(?=\s)")
 _HEADER_LINES = 1 << 16          # PAM and HDR text headers must end within this (real ones are ~100 bytes)
 
@@ -242,9 +244,15 @@ def _pam(d) -> tuple[int, int] | None:
     if end is None:
         return None
     fields: dict[bytes, int] = {}
-    for name, value in _PAM_FIELD.findall(head[:end.start()]):
-        name = name.upper()
-        fields[name] = max(fields.get(name, 0), _digits(value or b"0"))
+    tokens = head[:end.start()].split()
+    for k, token in enumerate(tokens):
+        name = next((n for n in _PAM_NAMES if token[:len(n)].upper() == n), None)
+        if name is None:
+            continue
+        values = [token[len(name):]] + tokens[k + 1:k + 2]
+        for value in values:
+            if found := _FIRST_NUMBER.search(value):
+                fields[name] = max(fields.get(name, 0), _digits(found.group()))
     return (fields[b"WIDTH"], fields[b"HEIGHT"]) if len(fields) == 2 else None
 
 
@@ -328,13 +336,27 @@ def _boxes(d, start: int, end: int, budget: _Budget) -> Iterator[tuple[bytes, in
         at += size
 
 
+def _palette_channels(d, start: int, end: int, budget: _Budget) -> int:
+    """The channels a JP2 header box's palette (``pclr``: entries u16, channels u8) creates, 0 without one."""
+    for kind, body, stop in _boxes(d, start, end, budget):
+        if kind == b"pclr" and stop - body >= 3:
+            return bytes(d[body + 2:body + 3])[0]
+    return 0
+
+
 def _jpeg2000(d) -> tuple[int, int] | None:
     """JPEG 2000, a bare codestream or a JP2 file's ``jp2c`` box: the SIZ marker's image area (what
     OpenJPEG allocates), not the JP2 header box, which a crafted file may set apart from it."""
     if bytes(d[:4]) == b"\xff\x4f\xff\x51":
         at = 0
     elif bytes(d[:12]) == _JP2_SIGNATURE:
-        at = next((body for kind, body, _ in _boxes(d, 0, len(d), _Budget()) if kind == b"jp2c"), None)
+        budget, at = _Budget(), None
+        for kind, body, stop in _boxes(d, 0, len(d), budget):
+            if kind == b"jp2h" and _palette_channels(d, body, stop, budget) > 4:
+                return None                       # a palette makes every channel a full-size component
+            if kind == b"jp2c":
+                at = body
+                break
         if at is None or bytes(d[at:at + 4]) != b"\xff\x4f\xff\x51":
             return None
     else:

@@ -1081,3 +1081,22 @@ def test_bigtiff_and_gray_pfm_decode_as_before(tmp_path):
     assert declared_size(big) == (32, 16) and decode_image(np.frombuffer(big, np.uint8), "b.tif").shape == (16, 32, 3)
     assert cv2.imwrite(str(tmp_path / "g.pfm"), np.random.default_rng(0).random((20, 30), np.float32))
     assert load_bgr(tmp_path / "g.pfm").shape == (20, 30, 3)
+
+
+def test_polyglots_and_palettes_cannot_slip_past_the_probe(tmp_path):
+    # A PAM field name followed by NUL is that field to OpenCV (strncmp): it must not leave a comment's 1x1.
+    pam = b"P7\n# WIDTH 1 HEIGHT 1\nWIDTH\x00 2000\nHEIGHT\x00 2000\nDEPTH 3\nMAXVAL 255\nENDHDR\n"
+    assert declared_size(pam) == (2000, 2000)
+    # "ftyp" at bytes 4..8 is OpenCV's AVIF reader's, checked before its HDR, JPEG and TIFF readers: a
+    # Radiance header in front (an ftyp box of 0x233F0000 bytes starts with "#?") must not vouch for it.
+    polyglot = struct.pack(">I4s4s", 0x233F0000, b"ftyp", b"avif") + b"\n\n-Y 1 +X 1\n" + bytes(64)
+    assert declared_size(polyglot) == (1, 1)
+    with pytest.raises(ImageReadError, match="poly.hdr: an AVIF, whose decoded size is set inside its AV1 stream"):
+        decode_image(np.frombuffer(polyglot, np.uint8), "poly.hdr")
+    # A JP2 palette of 255 channels: OpenJPEG holds each at full size (485 MiB for 0.5 MP).
+    siz = b"\xff\x4f\xff\x51\x00\x2f\x00\x00" + struct.pack(">IIIIIIIIH", 1000, 500, 0, 0, 1000, 500, 0, 0, 1)
+    pclr = struct.pack(">I4sHB", 11, b"pclr", 2, 255)
+    ihdr = struct.pack(">I4sIIHBBBB", 22, b"ihdr", 500, 1000, 1, 7, 7, 0, 0)
+    jp2 = _JP2 + struct.pack(">I4s", 8 + len(ihdr) + len(pclr), b"jp2h") + ihdr + pclr + struct.pack(">I4s", 0, b"jp2c") + siz
+    assert declared_size(jp2) is None
+    assert declared_size(jp2.replace(pclr, struct.pack(">I4sHB", 11, b"pclr", 2, 3))) == (1000, 500)
