@@ -28,7 +28,7 @@ from pylsd import lsd as pylsd_lsd  # noqa: E402
 from skimage import data  # noqa: E402
 
 
-from custom_ops.build import LSD_DIR, build_library  # noqa: E402
+from custom_ops.build import LSD_DIR, CustomOpBuildError, build_library  # noqa: E402
 from custom_ops.paths import BUILD_COMMAND  # noqa: E402
 from runtime import constants as C  # noqa: E402
 from custom_ops import lsd as lsd_native  # noqa: E402
@@ -79,7 +79,12 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=15, help="timed calls of each detector per photo")
     args = parser.parse_args(argv)
-    build_library("lsd", sorted(LSD_DIR.glob("*.cc")), ort_headers=False)
+    try:
+        build_library("lsd", sorted(LSD_DIR.glob("*.cc")), ort_headers=False)
+    except CustomOpBuildError as exc:
+        print(f"error: the native LSD library cannot be built ({exc}); run `{BUILD_COMMAND}` to see why",
+              file=sys.stderr)
+        return 1
     if not lsd_native.available():
         print(f"error: the native LSD library did not load; run `{BUILD_COMMAND}`", file=sys.stderr)
         return 1

@@ -21,7 +21,7 @@ import onnxruntime as ort
 
 
 from custom_ops import msda as custom_ops  # noqa: E402
-from custom_ops.build import build_msda  # noqa: E402
+from custom_ops.build import CustomOpBuildError, build_msda  # noqa: E402
 from custom_ops.msda.graphs import grid_sample_model, level_table, msda_model  # noqa: E402
 from runtime.pipeline.session import open_session  # noqa: E402
 
@@ -116,7 +116,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     args = parser.parse_args(argv)
     load = Path("/proc/loadavg").read_text().split()[0] if Path("/proc/loadavg").exists() else "?"
-    print(f"library {build_msda()}  onnxruntime {ort.__version__}  pattern {args.pattern}  load {load}")
+    try:
+        library = build_msda()
+    except CustomOpBuildError as exc:
+        print(f"error: the MSDeformAttn library cannot be built ({exc}); the kernel cannot be timed",
+              file=sys.stderr)
+        return 1
+    print(f"library {library}  onnxruntime {ort.__version__}  pattern {args.pattern}  load {load}")
     print("times per call in ms, median (min) over all timed calls; speed-up of the medians (of the minima)")
     print(f"{'size':8} {'threads':>7} {'kernel ms':>16} {'GridSample ms':>16} {'speed-up':>15} {'max |diff|':>11}")
     ok = True

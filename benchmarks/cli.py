@@ -69,6 +69,11 @@ def run(args: argparse.Namespace) -> int:
 
         if min(args.threads) < 1 or min(args.batches) < 1 or args.runs < 1 or args.warmup < 0:
             raise SofiEdgeError("--threads, --batches and --runs must be >= 1 and --warmup >= 0.")
+        import importlib.util
+
+        if importlib.util.find_spec("onnx") is None:   # FLOPs and GEMM limits read the graphs, even cached ones
+            raise SofiEdgeError("bench reads the models' graphs with the onnx package, which is not installed: "
+                                "pip install 'sofi-edge[export]' (or onnx==1.23.2 alone, to time cached exports).")
         opts = suite.Options(
             archs=tuple(args.arch), threads=tuple(args.threads), batches=tuple(args.batches),
             budget=Budget(args.warmup, args.runs, args.min_time, max(args.max_runs, args.runs)),

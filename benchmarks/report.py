@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -289,12 +290,16 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     res = json.loads(Path(args.json).read_text())
     text = markdown(res)
+    if args.png and not save_image(args.png, chart(res)):     # first: a reader that leaves early loses nothing
+        raise OSError(f"could not write {args.png}")
     if args.md:
         Path(args.md).write_text(text)
     else:
-        print(text)
-    if args.png and not save_image(args.png, chart(res)):
-        raise OSError(f"could not write {args.png}")
+        try:
+            print(text)
+        except BrokenPipeError:                    # `... | head`: stop quietly, as Unix tools do
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+            return 141
     return 0
 
 

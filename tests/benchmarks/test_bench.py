@@ -275,3 +275,15 @@ def test_goal_ratios_and_gemm_medians_are_what_they_say():
     rows = [{"arch": "ctrlc", "batch": 1, "threads": 1, "backend": b, "median_ms": ms}
             for b, ms in (("pytorch", 100.0), ("ort-decomposed", 120.0), ("ov-decomposed", 60.0))]
     assert _best_ort(rows, "ctrlc", 1, 1)["backend"] == "ort-decomposed"
+
+
+@pytest.mark.parametrize("script, cause", [("bench_lsd", "the native LSD library cannot be built"),
+                                           ("bench_msda", "the MSDeformAttn library cannot be built")])
+def test_a_benchmark_without_its_native_library_says_so(script, cause, tmp_path):
+    # No compiler and an empty build cache: one line naming the cause, not a CustomOpBuildError traceback.
+    res = subprocess.run([sys.executable, "-m", f"benchmarks.{script}", "--repeats", "1"], capture_output=True,
+                         text=True, cwd=REPO, timeout=300,
+                         env={**os.environ, "PYTHONPATH": str(REPO), "CXX": "/nonexistent",
+                              "SOFI_EDGE_CACHE": str(tmp_path)})
+    assert res.returncode == 1 and "Traceback" not in res.stderr, res.stderr
+    assert res.stderr.startswith(f"error: {cause} (C++ compiler `/nonexistent` not found")
