@@ -13,7 +13,7 @@ from runtime.cli.common import (Progress, add_camera_flags, add_lines_flags, add
                                 check_camera, check_ensemble, classical_options, error_exit)
 from runtime.errors import ImageReadError, InputTooLargeError, InvalidOptionError, ModelRunError, SofiEdgeError
 from runtime.collection.inputs import input_key
-from runtime.pipeline.image import save_image
+from runtime.pipeline.image import load_bgr, save_image
 from runtime.pipeline.sources import (IMAGE_EXTS, VIDEO_EXTS, Source, expand_inputs, frames,  # noqa: F401 - also read
                                       is_utf8, printable)                                       # from here
 
@@ -147,7 +147,10 @@ class _Batch:
         self.prog, self.args, self.calibrator, self.max_pixels = prog, args, calibrator, max_pixels
         self.drawer, self.progress = drawer, progress
         self.failed, self.done, self.undrawn = failed, 0, 0
-        self.reads_exif = getattr(calibrator, "reads_exif", False)
+        self.exif_reading = None                  # the classical calibrator takes a photo's EXIF focal
+        if getattr(calibrator, "reads_exif", False):
+            from runtime.pipeline.exif import exif_reading
+            self.exif_reading = exif_reading
 
     def out(self, text: str) -> None:
         try:
@@ -179,15 +182,12 @@ class _Batch:
             self.report(str(source.path), exc)
 
     def calibrate_one(self, source: Source, frame: int | None, image) -> None:
-        from runtime.pipeline.image import load_bgr
-
         name = str(source.path) if frame is None else f"{source.path}#{frame}"
         try:
             bgr = load_bgr(image, self.max_pixels)
             # The classical calibrator takes a photo file's EXIF focal as a prior (not a video's frames).
-            if self.reads_exif and frame is None:
-                from runtime.pipeline.exif import exif_reading
-                cal = self.calibrator.calibrate(bgr, exif=exif_reading(image))
+            if self.exif_reading is not None and frame is None:
+                cal = self.calibrator.calibrate(bgr, exif=self.exif_reading(image))
             else:
                 cal = self.calibrator.calibrate(bgr)
         except ModelRunError:

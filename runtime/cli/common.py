@@ -78,7 +78,7 @@ def add_lines_flags(p: argparse.ArgumentParser) -> None:
                    help="longest: the 512 longest segments (default, deterministic); official: 512 drawn by "
                         "length from --seed")
     p.add_argument("--seed", type=seed_type, default=0,
-                   help="seed of --selection official; with the classical calibrator, of its RANSAC (0 to 2^32-1)")
+                   help="seed of --selection official; with the classical calibrator, of its RANSAC (0 to 2^32 - 32)")
     p.add_argument("--ensemble", type=int, default=1, metavar="N",
                    help="classical calibrator only: fit the vanishing points with N seeds (--seed, --seed+1, ...) "
                         "and report the fit with the median horizon; steadier on real photos, N times the time "

@@ -53,8 +53,7 @@ def parse_seeds(spec: str) -> list[int]:
         raise argparse.ArgumentTypeError(f"expected A-B (A ≤ B) or A,B,C with integers, got {spec!r}") from None
     if not seeds or min(seeds) < 0 or len(set(seeds)) != len(seeds) or len(seeds) > MAX_SEEDS:
         raise argparse.ArgumentTypeError(f"expected 1 to {MAX_SEEDS} distinct seeds ≥ 0, got {spec!r}")
-    for seed in (seeds[0], max(seeds)):
-        seed_type(str(seed))                      # within what numpy's generators take
+    seed_type(str(max(seeds)))                    # within what numpy's generators take (>= 0 is checked above)
     return seeds
 
 
@@ -85,8 +84,8 @@ def run(args: argparse.Namespace) -> int:
             return codes[-1]
         per_seed[seed] = summary
     spread = _seed_spread(per_seed)
-    report = {"seeds": list(per_seed), "auc_rule": next(iter(per_seed.values()))["auc_rule"], "ensemble": args.ensemble, "focal_px": args.focal_px,
-              "focal_sigma": args.focal_sigma, "principal_point": args.principal_point, "camera": args.camera,
+    report = {"seeds": list(per_seed), "auc_rule": next(iter(per_seed.values()))["auc_rule"],
+              "ensemble": args.ensemble, "focal_px": args.focal_px, "focal_sigma": args.focal_sigma, "principal_point": args.principal_point, "camera": args.camera,
               "exif": args.exif if args.model == "classical" else None, "spread": spread,
               "per_seed": {str(s): {"auc": v["auc"], "subsets": v.get("subsets", {})} for s, v in per_seed.items()}}
     try:

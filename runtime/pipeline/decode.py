@@ -32,14 +32,13 @@ import math
 
 import numpy as np
 
-from runtime.archs import (FOVY, FOVY_KINDS, HL, HOMOGENEOUS_KINDS, OUTPUT_SEMANTICS, SCORE_CLASS_LINES,
+from runtime.archs import (FOVY, HL, OUTPUT_SEMANTICS, SCORE_CLASS_LINES, SEMANTICS_CHOICES,
                            VERTICAL_HORIZONTAL_LINES, ZVP, aux_name, line_logits_kind)
 from runtime.errors import InvalidOptionError, ModelOutputError, OutputValueError, UnknownArchError
 from runtime.geometry import focal_from_fov, fov_from_focal, intrinsics, pixel_points
 from runtime.pipeline.calibration import Calibration
 from runtime.pipeline.image import PROTOCOLS
 
-_HOMOGENEOUS, _FOVY = HOMOGENEOUS_KINDS, FOVY_KINDS
 _SOFI_LINES = line_logits_kind(SCORE_CLASS_LINES)
 _CTRLC_LINES = line_logits_kind(VERTICAL_HORIZONTAL_LINES)
 _FOVY_MIN = 1e-4                                 # rad; keeps tan(fovy/2) finite and positive
@@ -146,7 +145,8 @@ def decode_outputs(arch: str, outputs: dict, width: int, height: int, *, protoco
     if arch not in OUTPUT_SEMANTICS and semantics is None:
         raise UnknownArchError(f"unknown arch {arch!r}; expected one of {tuple(OUTPUT_SEMANTICS)}.")
     sem = {**OUTPUT_SEMANTICS.get(arch, {}), **(semantics or {})}
-    for key, allowed in (("zvp", _HOMOGENEOUS), ("hl", _HOMOGENEOUS), ("fovy", _FOVY)):
+    for key in ("zvp", "hl", "fovy"):
+        allowed = SEMANTICS_CHOICES[key]
         if sem.get(key) not in allowed:
             raise ModelOutputError(f"{arch}: unsupported {key} semantics {sem.get(key)!r}; expected one of "
                                    f"{allowed}; re-export the model.")
