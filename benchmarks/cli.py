@@ -44,7 +44,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--batches", nargs="+", type=int, default=[1, 4], help="batch sizes (default 1 4)")
     p.add_argument("--runs", type=int, default=5, help="minimum timed runs per setting (default 5)")
     p.add_argument("--warmup", type=int, default=1, help="discarded warm-up rounds (default 1)")
-    p.add_argument("--min-time", type=float, default=2.0, help="minimum seconds of timed rounds per setting, sized from the last warm-up round "
+    p.add_argument("--min-time", type=float, default=2.0,
+                   help="minimum seconds of timed rounds per setting, sized from the last warm-up round "
                         "(with --warmup 0 there is none to size from: --runs rounds exactly)")
     p.add_argument("--max-runs", type=int, default=50)
     p.add_argument("--only", nargs="+", choices=PARTS, default=list(PARTS), help="parts to run (default all)")

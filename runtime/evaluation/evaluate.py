@@ -188,9 +188,9 @@ def evaluate(items: list[Item], predictor, *, official_lines: bool = False,
 
 
 def _scored(run: EvalRun) -> list[dict]:
-    """Every listed image's horizon error, subset and confidence: the rows, and each failure as a miss
-    (an infinite error, the least confidence) — the protocol gives every image an error, so an image
-    that fails must lower the AUC, not leave it."""
+    """Every listed image's horizon error and subset: the rows, and each failure as a miss (an infinite
+    error) — the protocol gives every image an error, so an image that fails must lower the AUC, not
+    leave it."""
     return [*run.rows, *({"hl-err": math.inf, "subset": subset} for subset in run.failure_subsets)]
 
 

@@ -120,7 +120,7 @@ def to_8bit(image: np.ndarray, what: str = "the image") -> np.ndarray:
             raise ImageReadError(f"{what}: the image holds NaN or infinite values; not a photo to calibrate.")
         top = max(float(image.max()), 1.0)
         return np.clip(np.rint(image * (255.0 / top)), 0, 255).astype(np.uint8)
-    if image.dtype.kind in "iu":                 # signed 16-bit, 32-bit TIFFs: by their own range
+    if image.dtype.kind in "iu":                 # signed 16-bit TIFFs (any other integer depth): by their range
         low, top = int(image.min()), int(image.max())
         span = max(top - low, 1)
         return ((image.astype(np.float64) - low) * (255.0 / span)).round().astype(np.uint8)

@@ -302,7 +302,7 @@ def _hdr(d) -> tuple[int, int] | None:
 
 
 _JP2_SIGNATURE = b"\x00\x00\x00\x0cjP  \r\n\x87\n"
-MAX_BOXES = 1 << 12              # boxes walked in all of a JPEG 2000 or AVIF file before giving up (real: ~30)
+MAX_BOXES = 1 << 12              # boxes walked in all of a JPEG 2000 file before giving up (real ones: ~10)
 
 
 class _Budget:

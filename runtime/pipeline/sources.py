@@ -18,7 +18,8 @@ import numpy as np
 
 from runtime.errors import ImageReadError
 
-# Every format OpenCV's wheel decodes and image_header probes, so a folder walk takes what a file argument does.
+# Every format OpenCV's wheel decodes, so a folder walk takes what a file argument does (an AVIF is then
+# refused by name under a pixel limit, as a file argument is).
 IMAGE_EXTS = frozenset({".jpg", ".jpeg", ".jpe", ".png", ".bmp", ".dib", ".tif", ".tiff", ".webp", ".jp2", ".j2k",
                         ".pgm", ".ppm", ".pbm", ".pnm", ".pam", ".pfm", ".gif", ".avif", ".hdr", ".pic", ".ras",
                         ".sr"})
