@@ -41,15 +41,17 @@ def test_a_video_is_opened_as_the_local_file_its_name_says(tmp_path):
     assert "j%d.avi: OpenCV cannot open this video" in res.stderr and res.returncode == 1
 
 
-def _limit_files_to_8_kib() -> None:
-    resource.setrlimit(resource.RLIMIT_FSIZE, (8192, 8192))     # Python ignores SIGXFSZ: writes fail EFBIG
+def _file_size_limit(limit: int):
+    """A ``preexec_fn`` capping the files the child writes at ``limit`` bytes (Python ignores SIGXFSZ, so
+    its writes fail with EFBIG: a full disk)."""
+    return lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
 
 
 def test_a_drawing_that_cannot_be_written_loses_no_result_and_leaves_no_part(tmp_path):
     # A full disk (here a file-size limit): the row was computed, so it is printed; the drawing's failure is
     # its own line, the run exits 1, and no truncated JPEG is left to block the name on a rerun.
     assert cv2.imwrite(str(tmp_path / "rocket.jpg"), photo("rocket"))
-    res = calibrate([tmp_path / "rocket.jpg", "--draw", tmp_path / "drawn"], preexec_fn=_limit_files_to_8_kib)
+    res = calibrate([tmp_path / "rocket.jpg", "--draw", tmp_path / "drawn"], preexec_fn=_file_size_limit(8192))
     assert res.returncode == 1, res.stderr
     assert res.stdout.splitlines()[1].endswith("rocket.jpg")
     assert "rocket.jpg: cannot write" in res.stderr and "(File too large)" in res.stderr
@@ -138,16 +140,12 @@ def test_shortened_drawing_names_keep_a_names_bytes():
     assert _short_stem("é" * 150) == "é" * 100 and _short_stem("short") == "short"
 
 
-def _limit_files_to_500_bytes() -> None:
-    resource.setrlimit(resource.RLIMIT_FSIZE, (500, 500))
-
-
 def test_an_image_whose_write_fails_at_close_leaves_no_file(tmp_path):
     # A small image fits the write buffer: the error comes at close (and NFS reports quotas there).
     code = ("import numpy as np, sys\nfrom runtime.pipeline.image import save_image\n"
             "try:\n    save_image(sys.argv[1], np.random.default_rng(0).integers(0, 255, (20, 20, 3), np.uint8))\n"
             "except OSError as e:\n    print('OSError', e.strerror)\n")
     res = subprocess.run([sys.executable, "-c", code, str(tmp_path / "small.png")], capture_output=True, text=True,
-                         cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, preexec_fn=_limit_files_to_500_bytes)
+                         cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, preexec_fn=_file_size_limit(500))
     assert res.stdout.strip() == "OSError File too large", res.stderr
     assert not (tmp_path / "small.png").exists()
