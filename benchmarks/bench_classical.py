@@ -31,7 +31,7 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 
-from runtime.classical.calibrator import ClassicalCalibrator, _long_segments  # noqa: E402
+from runtime.classical.calibrator import ClassicalCalibrator, long_segments  # noqa: E402
 from runtime.classical.horizon import fit_horizon  # noqa: E402
 from runtime.pipeline.image import load_bgr  # noqa: E402
 from runtime.classical.vanishing import fit_manhattan  # noqa: E402
@@ -73,7 +73,7 @@ def time_image(cal: ClassicalCalibrator, backend: str, image: np.ndarray,
     segs = detect_segments(image, backend)
     cal.calibrate(image, segs)                       # warm-up
     h, w = image.shape[:2]
-    long = _long_segments(segs)
+    long = long_segments(segs)
     fit = fit_manhattan(long, w, h, cal.params)
     t_lsd, t_cal, t_hor = [], [], []
     for _ in range(repeats):

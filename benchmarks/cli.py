@@ -55,7 +55,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--cache", help="folder for exported models (default $SOFI_EDGE_CACHE/bench or "
                                    "~/.cache/sofi-edge/bench)")
     p.add_argument("--out", default=str(RESULTS), help="folder for bench.json/.md/.png")
-    p.add_argument("--fixtures", help="folder of the official fixture cases (default ../shared/fixtures/official)")
+    p.add_argument("--fixtures", help="folder of the official fixture cases (default tests/fixtures/official in the checkout)")
     p.add_argument("--opset", type=int, default=DEFAULT_OPSET)
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     add_engine_flag(p, "auto: onnxruntime and OpenVINO columns (OpenVINO where installed; the e2e part uses "

@@ -1,6 +1,6 @@
 """Benchmark inputs: the official fixture cases (photo, segments, network tensors), torch-free.
 
-The fixtures (``../shared/fixtures/official``: a 640×480 street and a 1200×900
+The fixtures (``tests/fixtures/official``, the repository's copy: a 640×480 street and a 1200×900
 mosaic) give realistic line counts and the reference inputs that the variant
 deviations are measured on. Where they are absent, two ``runtime.evaluation.synth`` street scenes go
 through the runtime's own preprocessing instead, so the benchmark still runs.
@@ -57,7 +57,7 @@ def _synth_case(name: str, seed: int) -> Case:
 
 
 def load_cases(folder: Path | None = None) -> list[Case]:
-    """The fixture cases from ``folder`` (default ``../shared/fixtures/official``), else two synthetic street scenes."""
+    """The fixture cases from ``folder`` (default ``tests/fixtures/official``), else two synthetic street scenes."""
     folder = Path(folder) if folder else FIXTURES
     cases = [c for c in (_fixture_case(folder, n) for n in CASES) if c is not None]
     return cases or [_synth_case(f"synth{i}", i) for i in range(2)]

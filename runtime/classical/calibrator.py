@@ -118,7 +118,7 @@ def _finite(values) -> list[float | None]:
     return [float(v) if np.isfinite(v) else None for v in np.ravel(np.asarray(values, float))]
 
 
-def _long_segments(segments: np.ndarray) -> np.ndarray:
+def long_segments(segments: np.ndarray) -> np.ndarray:
     """Given segments ``[N, ≥4]`` longer than ``MIN_LINE_LENGTH`` (as ``filter_segments``), kept in float64."""
     raw = np.asarray(segments, np.float64)
     if raw.size == 0:
@@ -272,7 +272,7 @@ class ClassicalCalibrator:
         if segments is None:
             segs, backend = detect_segments(bgr, self.lines_backend, return_backend=True)
         else:
-            segs, backend = _long_segments(segments), None
+            segs, backend = long_segments(segments), None
         # A known principal point: the fit runs on the segments moved so that it lies at the image centre
         # (where the method assumes it), and the image-space results are moved back.
         fitted = segs + np.tile(shift, 2) if shift is not None else segs

@@ -10,7 +10,7 @@ from pathlib import Path
 import cv2
 
 from runtime.cli.common import (Progress, add_camera_flags, add_lines_flags, add_progress_flag, add_session_flags,
-                                check_camera, check_ensemble, classical_options, error_exit)
+                                check_camera, check_engine, check_ensemble, classical_options, error_exit)
 from runtime.errors import ImageReadError, InputTooLargeError, InvalidOptionError, ModelRunError, SofiEdgeError
 from runtime.collection.inputs import input_key
 from runtime.pipeline.image import load_bgr, save_image
@@ -87,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
 
     prog = "sofi-edge calibrate"
     from runtime.cli import calibrate_ray
-    if (why := check_ensemble(args) or check_camera(args)) is not None:
+    if (why := check_ensemble(args) or check_camera(args) or check_engine(args)) is not None:
         return error_exit(prog, why)
     if calibrate_ray.wants_ray(args):
         return calibrate_ray.run(args)

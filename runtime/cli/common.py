@@ -156,6 +156,16 @@ def classical_options(args: argparse.Namespace) -> dict:
     return opts
 
 
+def check_engine(args: argparse.Namespace) -> str | None:
+    """Why ``--engine`` / ``--provider`` cannot run as given (asked of the classical calibrator), or None."""
+    given = [f"--{key} {getattr(args, key)}" for key in ("engine", "provider")
+             if getattr(args, key, "auto") != "auto"]
+    if given and args.model in (None, "classical"):
+        return (f"{' and '.join(given)} choose how a network model runs (--model MODEL.onnx); the classical "
+                "calibrator runs no inference engine")
+    return None
+
+
 def check_camera(args: argparse.Namespace) -> str | None:
     """Why ``--focal-px`` / ``--focal-sigma`` / ``--principal-point`` / ``--no-exif`` cannot run as given, or None."""
     from runtime.classical.calibrator import FOCAL_SIGMA_RANGE

@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from runtime.cli.common import (Progress, add_camera_flags, add_lines_flags, add_progress_flag, add_session_flags,
-                                check_camera, check_ensemble, classical_options, error_exit, seed_type)
+                                check_camera, check_engine, check_ensemble, classical_options, error_exit, seed_type)
 from runtime.errors import SofiEdgeError
 
 
@@ -118,7 +118,8 @@ def _run_one(args: argparse.Namespace, out: Path, summary_out: dict | None = Non
     from runtime.evaluation.evaluate import (DEFAULT_AUC, DEFAULT_PROTOCOL, evaluate, load_predictor, summarize,
                                              write_outputs)
 
-    if (why := check_ensemble(args) or check_camera(args) or _check_dataset_camera(args)) is not None:
+    if (why := check_ensemble(args) or check_camera(args) or check_engine(args)
+            or _check_dataset_camera(args)) is not None:
         return error_exit(PROG, why)
     protocol = args.protocol or DEFAULT_PROTOCOL[args.dataset]
     try:

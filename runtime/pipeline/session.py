@@ -19,7 +19,6 @@ from runtime.pipeline.metadata import ModelSpec, check_unique_keys, not_utf8_err
 
 CPU, CUDA = "CPUExecutionProvider", "CUDAExecutionProvider"
 PROVIDER_CHOICES: tuple[str, ...] = ("auto", "cpu", "cuda")
-ENGINES: tuple[str, ...] = ("onnxruntime",)
 OPT_LEVELS: tuple[str, ...] = ("disable", "basic", "extended", "all")
 
 # onnxruntime graph fusions that make a CPU session slower. SkipLayerNormFusion turns each residual
@@ -130,18 +129,16 @@ def _needs_custom_op(exc: Exception) -> bool:
 
 def open_session(model: str | Path | bytes, *, providers: str | list | None = None, threads: int | None = None,
                  custom_ops: str | Path | None = "auto", optimize: bool | str = True, ort_fusions: bool = False,
-                 profile_prefix: str | None = None, engine: str = "onnxruntime") -> ort.InferenceSession:
-    """The one place a session is made: the runtime, the benchmarks and ``sofi-edge export --verify`` use it.
+                 profile_prefix: str | None = None) -> ort.InferenceSession:
+    """The one place an onnxruntime session is made: the runtime's onnxruntime engine, the benchmarks and
+    ``sofi-edge export --verify`` use it (``runtime.pipeline.engines.open_engine`` picks the engine).
 
     ``model``: a file or serialised ONNX bytes. ``providers``: see :func:`resolve_providers`.
     ``custom_ops``: "auto" registers the built MSDeformAttn library when there is one,
     a path registers that file, None registers nothing. ``optimize``: True/False or a
     level name (``OPT_LEVELS``). The fusions that are slow on CPU (:func:`disabled_optimizers`)
-    stay off unless ``ort_fusions`` asks for onnxruntime's own full set. ``engine`` picks
-    the inference engine (``ENGINES``).
+    stay off unless ``ort_fusions`` asks for onnxruntime's own full set.
     """
-    if engine not in ENGINES:
-        raise ProviderError(f"unknown inference engine {engine!r}; choose one of {ENGINES}.")
     source = model if isinstance(model, bytes) else Path(model)
     name = "the model" if isinstance(source, bytes) else str(source)
     if isinstance(source, Path) and not source.is_file():

@@ -186,7 +186,10 @@ def test_the_cli_takes_the_camera_and_refuses_it_for_a_network(tmp_path, capsys)
                               (["--principal-point", "a,b"], "expected CX,CY"),
                               (["--focal-px", "-1"], "--focal-px must be a finite number of pixels > 0"),
                               (["--model", str(tmp_path / "m.onnx"), "--focal-px", "500"],
-                               "are for the classical calibrator")], capsys)
+                               "are for the classical calibrator"),
+                              (["--engine", "openvino"], "--engine openvino choose how a network model runs"),
+                              (["--provider", "cpu", "--engine", "onnxruntime"],
+                               "--engine onnxruntime and --provider cpu choose how a network model runs")], capsys)
 
 
 def test_the_manhattan_frame_is_fitted_under_a_known_focal():

@@ -457,7 +457,9 @@ def test_cli_classical_with_each_images_own_camera(fixed_camera_set, tmp_path, c
     for argv, message in [(["--model", "m.onnx"], "--camera dataset is for the classical calibrator"),
                           (["--model", "classical", "--focal-px", "500"], "leave out --focal-px"),
                           (["--model", "classical", "--dataset", "ecd"], "ecd gives only the horizon"),
-                          (["--model", "m.onnx", "--focal-sigma", "0.1"], "are for the classical calibrator")]:
+                          (["--model", "m.onnx", "--focal-sigma", "0.1"], "are for the classical calibrator"),
+                          (["--model", "classical", "--engine", "openvino"],
+                           "the classical calibrator runs no inference engine")]:
         base = ["eval", "--dataset", "synthetic", "--root", str(fixed_camera_set), "--camera", "dataset"]
         assert cli.main(base + argv) == 2
         assert message in capsys.readouterr().err

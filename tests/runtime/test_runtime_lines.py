@@ -14,7 +14,7 @@ from runtime.pipeline.lines import available_backends, gaussian_subsample, lsd_o
 from tests.support.photos import photo
 
 PHOTOS = ("rocket", "motorcycle_left", "brick", "camera", "coffee")
-# Measured (see README "Runtime and CLI"): the fraction of pylsd's segments that the opencv
+# Measured (docs/lsd.md, the backends' table): the fraction of pylsd's segments that the opencv
 # backend finds with both endpoints within 1 px, per photo; the test holds each photo to it.
 OPENCV_RECALL_FLOOR = {"rocket": 0.48, "motorcycle_left": 0.49, "brick": 0.82, "camera": 0.52, "coffee": 0.33}
 
