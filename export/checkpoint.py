@@ -27,6 +27,7 @@ from runtime.archs import ARCH_SPECS, guess_arch
 from runtime.errors import SofiEdgeError
 from runtime.provenance import file_sha256  # noqa: F401 - re-exported: onnx_export and callers use it here
 
+from .models.backbone import FrozenBatchNorm2d
 from .output_file import check_output_path, temporary_path
 
 STATE_DICT_KEYS = ("model", "state_dict", "model_state_dict")
@@ -49,7 +50,11 @@ def _data_only_globals() -> list:
     allowed = [argparse.Namespace, np.dtype, np.ndarray]
     allowed += [np.dtype(t).type for t in ("f8", "f4", "f2", "i8", "i4", "b1")]
     allowed += [type(np.dtype(t)) for t in ("f8", "f4", "f2", "i8", "i4", "b1")]
-    allowed += [getattr(np._core.multiarray, "scalar"), getattr(np._core.multiarray, "_reconstruct")]
+    for name in ("scalar", "_reconstruct"):
+        # numpy 2 pickles these as numpy._core.multiarray.*, numpy 1.x (most released training files) as
+        # numpy.core.multiarray.*: the same functions under both names.
+        allowed += [getattr(np._core.multiarray, name), (getattr(np._core.multiarray, name),
+                                                         f"numpy.core.multiarray.{name}")]
     return allowed
 
 
@@ -190,6 +195,9 @@ def _normalise(sd: dict, path: Path | str = "checkpoint") -> dict[str, torch.Ten
         if value.layout != torch.strided or value.dtype not in DTYPES:
             raise CheckpointError(f"{path}: {key} is a {value.layout} {value.dtype} tensor; a checkpoint's are "
                                   "dense real numbers.")
+        if value.device.type != "cpu":            # map_location="cpu" leaves a meta tensor where it is
+            raise CheckpointError(f"{path}: {key} is a {value.device.type} tensor, which holds no values; a "
+                                  "checkpoint's tensors hold their numbers.")
         held = value.untyped_storage().nbytes() - value.storage_offset() * value.element_size()
         if value.numel() * value.element_size() > held:
             raise CheckpointError(f"{path}: {key} {tuple(value.shape)} repeats {held} bytes of storage (an expanded "
@@ -198,8 +206,10 @@ def _normalise(sd: dict, path: Path | str = "checkpoint") -> dict[str, torch.Ten
         if total > MAX_ELEMENTS:
             raise CheckpointError(f"{path} holds more than {MAX_ELEMENTS} numbers (at {key}); the models hold at "
                                   "most ~83 M: it is no checkpoint of theirs.")
-        if key.startswith("module."):
-            key = key[len("module."):]
+        key = key.removeprefix("module.")
+        if key in out:                            # the same parameter twice: which one is the model's?
+            raise CheckpointError(f"{path} holds both {key} and module.{key}; it was not saved from one "
+                                  "model (a DataParallel file has the prefix on every key).")
         out[key] = value.float() if value.is_floating_point() else value
         if value.is_floating_point() and not bool(torch.isfinite(out[key]).all()):
             bad.append(key)
@@ -237,7 +247,9 @@ def _listing(keys: list[str], limit: int = 12) -> str:
 def load_state_dict_into(model: nn.Module, sd: dict[str, torch.Tensor], source: str = "checkpoint") -> None:
     """Strict load: every key present, none extra, every shape right; else a CheckpointError that lists them."""
     arch = getattr(model, "arch", None)
-    sd = _fill_aliases(model, sd)
+    # A frozen batch norm drops the counter an nn.BatchNorm2d checkpoint carries, as the official loader does.
+    frozen = {f"{name}.num_batches_tracked" for name, m in model.named_modules() if isinstance(m, FrozenBatchNorm2d)}
+    sd = _fill_aliases(model, {k: v for k, v in sd.items() if k not in frozen})
     expected = model.state_dict()
     missing = [k for k in expected if k not in sd]
     unexpected = [k for k in sd if k not in expected]
@@ -296,7 +308,7 @@ def convert_checkpoint(src: str | Path, dst: str | Path, trust_pickle: bool = Fa
     tmp = temporary_path(dst)
     try:
         with open(tmp, "xb") as fh:
-            np.savez(fh, **arrays)
+            _write_npz(fh, arrays)
         os.replace(tmp, dst)
     except OSError as exc:
         raise CheckpointError(f"cannot write {dst}: {exc.strerror or exc}") from None
@@ -304,3 +316,13 @@ def convert_checkpoint(src: str | Path, dst: str | Path, trust_pickle: bool = Fa
         with contextlib.suppress(OSError):
             tmp.unlink(missing_ok=True)
     return dst
+
+
+def _write_npz(fh, arrays: dict[str, np.ndarray]) -> None:
+    """``arrays`` as the ``.npy`` members of an uncompressed zip, as ``np.savez`` writes them; each key is a
+    member's name only (``np.savez`` takes them as keywords, so a parameter named ``file`` clashed and one
+    named ``allow_pickle`` vanished)."""
+    with zipfile.ZipFile(fh, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as archive:
+        for key, value in arrays.items():
+            with archive.open(f"{key}.npy", "w", force_zip64=True) as member:
+                np.lib.format.write_array(member, np.asanyarray(value), allow_pickle=False)

@@ -17,6 +17,9 @@ def import_export(cmd: str):
     try:
         import export
         import export.build  # noqa: F401 - the torch import, which a runtime-only install lacks
+        if cmd == "export":              # the ONNX side loads lazily; a torch-only install lacks it
+            import export.onnx_export  # noqa: F401
+            import onnxscript  # noqa: F401 - torch's exporter imports it on the first export
     except ImportError as exc:
         if exc.name in ("torch", "onnx", "onnxscript"):
             raise SofiEdgeError(NEEDS_TORCH.format(cmd=cmd)) from None

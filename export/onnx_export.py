@@ -150,16 +150,16 @@ def export_onnx(arch: str, out_path: str | Path, *, checkpoint: str | Path | Non
         proto.metadata_props.add(key=key, value=value)
     proto.producer_name, proto.producer_version = "sofi-edge", spec.exporter_version
     _check_graph(proto, cfg)
-    # Written under a temporary name beside ``out`` and renamed only once verified, so a failed
-    # export never leaves an unverified file at ``out`` (nor clobbers a good one already there).
+    # Verified from memory first (the longest, most memory-hungry step, where a run is likeliest to be
+    # killed), then written under a temporary name beside ``out`` and renamed: a failed or killed export
+    # never leaves an unverified file at ``out``, nor clobbers a good one already there.
+    data = proto.SerializeToString()
+    diff = verify_export(data, model, cfg, aux, label=out, batch=batch or 1) if verify else None
     tmp = temporary_path(out)
     try:
         try:
-            onnx.save_model(proto, str(tmp))
-        except OSError as exc:
-            raise ExportError(f"cannot write {out}: {exc.strerror or exc}") from None
-        diff = verify_export(tmp, model, cfg, aux, label=out, batch=batch or 1) if verify else None
-        try:
+            with open(tmp, "xb") as fh:
+                fh.write(data)
             os.replace(tmp, out)
         except OSError as exc:
             raise ExportError(f"cannot write {out}: {exc.strerror or exc}") from None
@@ -179,14 +179,14 @@ def _check_graph(proto: onnx.ModelProto, cfg: ArchSpec) -> None:
         raise ExportError(f"exported graph has unused inputs {dead}; this is a bug in sofi-edge's exporter.")
 
 
-def verify_export(path: Path, model: nn.Module, cfg: ArchSpec, aux: bool, seed: int = 7,
+def verify_export(model_file: Path | bytes, model: nn.Module, cfg: ArchSpec, aux: bool, seed: int = 7,
                   tol: float = VERIFY_TOL, label: str | Path | None = None, batch: int = 1) -> float:
-    """Run the file in onnxruntime and the torch model on a fresh input of ``batch`` images (a fixed-
-    batch export takes only its own); fail beyond ``tol`` max abs (or on NaN). ``label`` names the file
-    in the error (default ``path``)."""
+    """Run the ONNX model (a file, or its serialised bytes) in onnxruntime and the torch model on a fresh
+    input of ``batch`` images (a fixed-batch export takes only its own); fail beyond ``tol`` max abs (or on
+    NaN). ``label`` names the file in the error (default ``model_file``)."""
     # The runtime's own factory: the same providers, fusions and custom-op library as users' sessions,
     # so the graph verified is the graph that runs.
-    sess = open_session(path, providers="cpu")
+    sess = open_session(model_file, providers="cpu")
     feeds = sample_inputs(cfg.input_names, batch=batch, seed=seed)
     got = sess.run(None, feeds)
     for m in model.modules():              # torch reference always uses the grid_sample core
@@ -197,6 +197,6 @@ def verify_export(path: Path, model: nn.Module, cfg: ArchSpec, aux: bool, seed: 
     worst = max(float(np.abs(g - w.numpy()).max()) for g, w in zip(got, want))
     if not worst <= tol:
         raise ExportError(f"verification failed: onnxruntime differs from torch by {worst:.3g} (> {tol}) on "
-                          f"the verification input; the export of {label or path} is not trustworthy, "
+                          f"the verification input; the export of {label or 'the model'} is not trustworthy, "
                           "so it was not written.")
     return worst

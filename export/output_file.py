@@ -37,6 +37,7 @@ def _check(out: Path, sources: tuple, error: type[SofiEdgeError]) -> None:
 
 
 def temporary_path(out: Path) -> Path:
-    """A fresh name beside ``out`` to write to and rename from, short whatever ``out``'s length (a 245-
-    character name is legal; with a prefix and suffix added it was not)."""
-    return out.with_name(f".sofi-edge-{secrets.token_hex(8)}.tmp")
+    """A fresh hidden name beside ``out`` to write to and rename from, starting with ``out``'s own name (at
+    most 64 characters of it, so that the name stays legal: a 245-character name is, and with a prefix and
+    suffix added it was not) so that a file a killed run left behind says whose it was."""
+    return out.with_name(f".{out.name[:64]}.sofi-edge-{secrets.token_hex(8)}.tmp")

@@ -138,7 +138,9 @@ ARCH_SPECS: dict[str, ArchSpec] = {
     "sofi": ArchSpec(
         "sofi", "SOFI", (IMAGE, LINES, LINE_MASK, SEGS), SCORE_CLASS_LINES,
         {"zvp": "raw_homogeneous", "fovy": "radians", "hl": "raw_homogeneous"}, has_msda=True,
-        checkpoint=CheckpointSignature((("transformer.level_embed",), ("line_class_embed.",)), priority=1)),
+        # level_embed alone is any Deformable-DETR's: with it, a key only SOFI's line branch has.
+        checkpoint=CheckpointSignature((("transformer.level_embed", "input_line_geometric_proj."),
+                                        ("transformer.level_embed", "line_class_embed.")), priority=1)),
     "ctrlc": ArchSpec(
         "ctrlc", "CTRL-C", (IMAGE, LINES, LINE_MASK), VERTICAL_HORIZONTAL_LINES, _CTRLC_SEMANTICS, has_msda=False,
         checkpoint=CheckpointSignature((("input_line_proj.weight", "transformer.decoder.norm.weight"),))),

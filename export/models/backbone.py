@@ -25,7 +25,8 @@ class FrozenBatchNorm2d(nn.Module):
         self.register_buffer("running_var", torch.ones(num_features))
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
-        # torchvision / nn.BatchNorm2d checkpoints carry this counter; it means nothing here.
+        # torchvision / nn.BatchNorm2d checkpoints carry this counter; it means nothing here (checkpoint.py's
+        # strict pre-check drops it too).
         state_dict.pop(prefix + "num_batches_tracked", None)
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import zipfile
 
 import numpy as np
 import pytest
@@ -39,6 +40,24 @@ def test_sofi_training_file_with_args_loads_without_trust(tmp_path):
     np.testing.assert_array_equal(model.transformer.level_embed.detach().numpy(), want)
 
 
+def test_sofi_training_file_saved_under_numpy_1_loads_without_trust(tmp_path):
+    # numpy 1.x, which most released training files date from, pickles a numpy float's reconstructor as
+    # numpy.core.multiarray.scalar (numpy 2: numpy._core.multiarray.scalar): the same data-only function.
+    args = argparse.Namespace(position_embedding_scale=np.float64(2 * np.pi), enc_n_points=32)
+    new = save_official_checkpoint("sofi", 4, tmp_path / "np2.pth", args=args)
+    old = tmp_path / "np1.pth"
+    with zipfile.ZipFile(new) as src, zipfile.ZipFile(old, "w", compression=zipfile.ZIP_STORED) as dst:
+        for info in src.infolist():
+            data = src.read(info)
+            if info.filename.endswith("data.pkl"):
+                assert b"numpy._core.multiarray" in data
+                data = data.replace(b"numpy._core.multiarray", b"numpy.core.multiarray")
+            dst.writestr(info.filename, data)
+    model = export.load_checkpoint(export.build_model("sofi"), old)
+    np.testing.assert_array_equal(model.transformer.level_embed.detach().numpy(),
+                                  state_dict("sofi", 4)["transformer.level_embed"])
+
+
 def test_config_object_needs_trust_flag(tmp_path, ctrlc_weights):
     path = tmp_path / "ctrlc.pth"
     torch.save({"model": ctrlc_weights, "cfg": FakeCfgNode(MODEL="GPTran")}, path)
@@ -56,6 +75,27 @@ def test_bare_state_dict_with_module_prefix_and_fp16(tmp_path, ctrlc_weights):
     got = model.state_dict()["input_proj.weight"]
     assert got.dtype == torch.float32
     torch.testing.assert_close(got, ctrlc_weights["input_proj.weight"].half().float(), rtol=0, atol=0)
+
+
+def test_one_parameter_with_and_without_the_module_prefix_is_refused(tmp_path, ctrlc_weights):
+    # Two values for one parameter: whichever came last would silently win.
+    sd = dict(ctrlc_weights, **{"module.hl_embed.bias": torch.zeros_like(ctrlc_weights["hl_embed.bias"])})
+    torch.save({"model": sd}, tmp_path / "both.pth")
+    with pytest.raises(CheckpointError, match=r"holds both hl_embed.bias and module.hl_embed.bias"):
+        read_state_dict(tmp_path / "both.pth")
+
+
+def test_batch_norm_counters_are_dropped_where_the_official_loader_drops_them(tmp_path, ctrlc_weights):
+    # The frozen batch norms drop nn.BatchNorm2d's counter, as the official FrozenBatchNorm2d does; the
+    # same key on another module is still unexpected.
+    counter = torch.tensor(7)
+    sd = dict(ctrlc_weights, **{"backbone.0.body.bn1.num_batches_tracked": counter,
+                                "backbone.0.body.layer1.0.bn2.num_batches_tracked": counter})
+    torch.save({"model": sd}, tmp_path / "bn.pth")
+    _assert_loaded(export.load_checkpoint(export.build_model("ctrlc"), tmp_path / "bn.pth"), ctrlc_weights)
+    torch.save({"model": dict(sd, **{"input_proj.num_batches_tracked": counter})}, tmp_path / "other.pth")
+    with pytest.raises(CheckpointError, match=r"unexpected 1 keys: input_proj.num_batches_tracked"):
+        export.load_checkpoint(export.build_model("ctrlc"), tmp_path / "other.pth")
 
 
 def test_thop_leftovers_are_ignored(tmp_path, ctrlc_weights):
@@ -130,6 +170,14 @@ def test_convert_to_npz_roundtrip_needs_no_pickle(tmp_path, ctrlc_weights):
     with pytest.raises(CheckpointError, match="it is the input .*ctrlc.npz, which it would destroy"):
         export.convert_checkpoint(dst, dst)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ctrlc.npz", "ctrlc.pth", "link.npz", "target.txt"]
+    # Each key is a member's name only: np.savez took them as keywords ('file' clashed with its first
+    # argument, 'allow_pickle' vanished into its own).
+    odd = {"file": torch.arange(3.0), "allow_pickle": torch.ones(2), "w": torch.full((2, 2), 0.5)}
+    torch.save(odd, tmp_path / "odd.pth")
+    back = read_state_dict(export.convert_checkpoint(tmp_path / "odd.pth", tmp_path / "odd.npz"))
+    assert sorted(back) == ["allow_pickle", "file", "w"]
+    for key, value in odd.items():
+        torch.testing.assert_close(back[key], value, rtol=0, atol=0)
 
 
 def test_mscc_loads_with_either_backbone_prefix_only(tmp_path):
@@ -157,6 +205,9 @@ def test_guess_arch_from_official_keys():
     assert guess_arch(state_dict("sofi", 1)) == "sofi"
     assert guess_arch(state_dict("ctrlc", 1)) == "ctrlc"
     assert guess_arch(state_dict("mscc", 1)) == "mscc"
+    # Every Deformable-DETR has transformer.level_embed; without SOFI's line branch it is none of ours.
+    detr = ["transformer.level_embed", "class_embed.0.weight", "bbox_embed.0.layers.0.weight", "query_embed.weight"]
+    assert guess_arch(detr) is None
 
 
 class RunsCodeOnLoad:
@@ -200,6 +251,10 @@ def test_checkpoint_whose_pickle_runs_code_is_refused_without_trust(tmp_path, ct
 def test_crafted_tensor_files_are_refused_before_their_data_is_copied(tmp_path, ctrlc_weights):
     # A 1.6 KB .pth of one expanded number (2^28 elements) became a 1 GB .npz; a 522 KB .npz of zeros
     # inflated to 512 MiB; both are refused from what they declare, before any copy.
+    # A meta tensor (shape only: torch.load's map_location leaves it so) holds no numbers to load.
+    torch.save({"model": {"w": torch.empty(4, device="meta")}}, tmp_path / "meta.pth")
+    with pytest.raises(CheckpointError, match=r"meta.pth: w is a meta tensor, which holds no values"):
+        read_state_dict(tmp_path / "meta.pth")
     torch.save({"model": {"w": torch.zeros(1).expand(2**28)}}, tmp_path / "expanded.pth")
     with pytest.raises(CheckpointError, match=r"expanded.pth: w \(268435456,\) repeats 4 bytes of storage"):
         read_state_dict(tmp_path / "expanded.pth")

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import os
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +19,7 @@ from export import export_onnx  # noqa: E402
 from export.checkpoint import CheckpointError  # noqa: E402
 from export.onnx_export import ExportError  # noqa: E402
 from export.output_file import temporary_path  # noqa: E402
+from tests.support import REPO  # noqa: E402
 from tests.support.official_fixtures import (ARCHS, CASES, expected_outputs, load_case, model_inputs,  # noqa: E402
                                              save_official_checkpoint, state_dict)
 from runtime.cli import main as cli  # noqa: E402
@@ -148,9 +151,11 @@ def test_outputs_that_cannot_be_written_are_refused_before_any_work(tmp_path, mo
     for batch in (0, -1, 1025, True):
         with pytest.raises(ExportError, match=r"--batch must be 1 to 1024 \(or left out for a dynamic batch\)"):
             export_onnx("ctrlc", tmp_path / "x.onnx", random_init=True, batch=batch)
-    # The temporary name beside the output is short, whatever the output's (255 bytes is a legal name);
-    # one the system refuses is named, not a traceback.
-    assert len(temporary_path(tmp_path / ("a" * 250 + ".onnx")).name) == 31
+    # The temporary name beside the output is hidden, says whose it is and stays short, whatever the
+    # output's (255 bytes is a legal name); one the system refuses is named, not a traceback.
+    long = temporary_path(tmp_path / ("a" * 250 + ".onnx")).name
+    assert len(long) == 96 and long.startswith("." + "a" * 64 + ".sofi-edge-") and long.endswith(".tmp")
+    assert re.fullmatch(r"\.x\.onnx\.sofi-edge-[0-9a-f]{16}\.tmp", temporary_path(tmp_path / "x.onnx").name)
     with pytest.raises(ExportError, match="cannot write .*a.onnx: File name too long"):
         export_onnx("ctrlc", tmp_path / ("a" * 300 + ".onnx"), random_init=True)
 
@@ -173,6 +178,21 @@ def test_cli_reports_errors_with_nonzero_exit(tmp_path, capsys):
     assert "this checkpoint is MSCC, not CTRL-C" in capsys.readouterr().err
     code = cli.main(["export", "--arch", "ctrlc", "--random-init", "--opset", "5", "--out", str(tmp_path / "y.onnx")])
     assert code == 2 and "opset 5 is not supported" in capsys.readouterr().err
+
+
+def test_export_without_onnx_says_which_extra(tmp_path):
+    # torch installed but not onnx (or onnxscript): the install hint, not a traceback from the lazy import.
+    blocked = tmp_path / "blocked"
+    for name in ("onnx", "onnxscript"):
+        (blocked / name).mkdir(parents=True)
+        (blocked / name / "__init__.py").write_text(f"raise ModuleNotFoundError('blocked', name={name!r})\n")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(blocked), str(REPO)])}
+    res = subprocess.run([sys.executable, "-m", "runtime.cli", "export", "--arch", "ctrlc", "--random-init",
+                          "--out", str(tmp_path / "x.onnx")], capture_output=True, text=True, env=env, cwd=REPO,
+                         timeout=300)
+    assert res.returncode == 2, res.stderr
+    assert "sofi-edge export needs PyTorch and onnx: install the export extra" in res.stderr
+    assert "Traceback" not in res.stderr and not (tmp_path / "x.onnx").exists()
 
 
 def test_failed_verification_leaves_no_file_and_keeps_the_old_one(tmp_path):
