@@ -59,9 +59,11 @@ def available() -> bool:
 
 
 # Accepted range of each parameter: (low, high, low inclusive, high inclusive). Beyond the
-# library's own validity rules these bound the work and memory a caller can ask for:
-# n_bins sizes two arrays of that many entries, and the Gaussian kernel's cost grows with
-# sigma_scale (1e4 took 54 s on 640x480). Defaults sit well inside every range.
+# library's own validity rules these bound the memory a caller can ask for (with the library's
+# own cap on up-sampling, 2^27 pixels): n_bins sizes two arrays of that many entries, and the
+# Gaussian kernel's cost grows with sigma_scale (1e4 took 54 s on 640x480). They do not bound the
+# time of every combination: ang_th=90 with density_th=1 grows about quadratically with the
+# pixels. Defaults sit well inside every range.
 PARAM_RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "scale": (0.0, 64.0, False, True),
     "sigma_scale": (0.0, 10.0, False, True),

@@ -49,6 +49,10 @@ constexpr double kTwoPi = 6.28318530717958647692;
 constexpr double kThreeHalvesPi = 4.71238898038468985769;
 constexpr double kLn10 = 2.30258509299404568402;
 constexpr int64_t kMaxPixels = int64_t(1) << 31;  // coordinates are stored as int
+// Up-sampling may grow the image to at most this many pixels (or to the input's own count, if that is
+// more): each sub-sampled pixel costs ~30 bytes of working arrays, so scale 64 on a 724x724 image
+// asked for ~70 GB, which overcommit may grant and the OOM killer then take back.
+constexpr int64_t kMaxUpsampledPixels = int64_t(1) << 27;
 
 // Relative comparison for the few places where the articles treat values
 // that differ only by rounding as equal (vertical rectangle sides, an
@@ -112,12 +116,13 @@ int64_t reflect(int64_t j, int64_t n) {
 std::vector<double> gaussian_sample(const double* in, int64_t w, int64_t h, double scale,
                                     double sigma_scale, int64_t* out_w, int64_t* out_h) {
   const double fw = std::floor(double(w) * scale), fh = std::floor(double(h) * scale);
-  if (fw > double(kMaxPixels) || fh > double(kMaxPixels)) throw TooLarge();
+  if (fw >= double(kMaxPixels) || fh >= double(kMaxPixels)) throw TooLarge();  // int(sw) below must fit
   const int64_t nw = int64_t(fw), nh = int64_t(fh);
   *out_w = nw;
   *out_h = nh;
   if (nw <= 0 || nh <= 0) return {};
   if (nw * nh > kMaxPixels || nw * h > kMaxPixels) throw TooLarge();
+  if (nw * nh > std::max(w * h, kMaxUpsampledPixels)) throw TooLarge();
   const double sigma = scale < 1.0 ? sigma_scale / scale : sigma_scale;
   const double prec = 3.0;  // kernel truncated where it falls below 10^-prec
   const double half_d = std::ceil(sigma * std::sqrt(2.0 * prec * std::log(10.0)));

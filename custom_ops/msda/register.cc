@@ -33,21 +33,45 @@ class Scratch {
   Scratch(OrtKernelContext* context, size_t bytes) {
     const Ort::MemoryInfo info = Ort::MemoryInfo::CreateCpu(OrtArenaAllocator, OrtMemTypeDefault);
     allocator_ = Ort::KernelContext(context).GetAllocator(*static_cast<const OrtMemoryInfo*>(info));
-    data_ = allocator_->Alloc(allocator_, bytes);
-    if (data_ == nullptr) ORT_CXX_API_THROW("MSDeformAttn: out of memory for the value layout buffer", ORT_FAIL);
+    // A constructor that throws runs no destructor: give the allocator back on every failure (it is a
+    // heap object, and it holds a reference to the session's arena).
+    try {
+      data_ = allocator_->Alloc(allocator_, bytes);   // an arena that is full throws
+    } catch (...) {
+      release();
+      throw;
+    }
+    if (data_ == nullptr) {
+      release();
+      ORT_CXX_API_THROW("MSDeformAttn: out of memory for the value layout buffer", ORT_FAIL);
+    }
   }
   ~Scratch() {
     if (data_ != nullptr) allocator_->Free(allocator_, data_);
-    if (allocator_ != nullptr) Ort::GetApi().ReleaseAllocator(allocator_);
+    release();
   }
   Scratch(const Scratch&) = delete;
   Scratch& operator=(const Scratch&) = delete;
   float* data() const { return static_cast<float*>(data_); }
 
  private:
+  void release() {
+    if (allocator_ != nullptr) Ort::GetApi().ReleaseAllocator(allocator_);
+    allocator_ = nullptr;
+  }
   OrtAllocator* allocator_ = nullptr;
   void* data_ = nullptr;
 };
+
+// Every input and output is required. The lite wrapper declares them optional, so onnxruntime
+// accepted a node with an input left out ("") or no output, and the run then read a null tensor.
+OrtCustomOpInputOutputCharacteristic required(const OrtCustomOp*, size_t) { return INPUT_OUTPUT_REQUIRED; }
+
+Ort::Custom::OrtLiteCustomOp* all_required(Ort::Custom::OrtLiteCustomOp* op) {
+  op->GetInputCharacteristic = required;
+  op->GetOutputCharacteristic = required;
+  return op;
+}
 
 // Shapes and the level table, checked alike for every provider (the CUDA op
 // asks for the level table in CPU memory); empty when the inputs are valid.
@@ -186,8 +210,8 @@ Ort::Status infer_shape(Ort::ShapeInferContext& ctx) {
 }
 
 Ort::Custom::OrtLiteCustomOp* cpu_op() {
-  static std::unique_ptr<Ort::Custom::OrtLiteCustomOp> op{
-      Ort::Custom::CreateLiteCustomOp(SOFI_EDGE_MSDA_OP, "CPUExecutionProvider", compute_cpu, infer_shape)};
+  static std::unique_ptr<Ort::Custom::OrtLiteCustomOp> op{all_required(
+      Ort::Custom::CreateLiteCustomOp(SOFI_EDGE_MSDA_OP, "CPUExecutionProvider", compute_cpu, infer_shape))};
   return op.get();
 }
 
@@ -201,7 +225,7 @@ Ort::Custom::OrtLiteCustomOp* cuda_op() {
     created->GetInputMemoryType = [](const OrtCustomOp*, size_t index) {
       return (index == 1 || index == 2) ? OrtMemTypeCPUInput : OrtMemTypeDefault;
     };
-    return created;
+    return all_required(created);
   }()};
   return op.get();
 }
@@ -220,20 +244,24 @@ RegisterCustomOps(OrtSessionOptions* options, const OrtApiBase* api_base) {
                             api_base->GetVersionString() + "; upgrade onnxruntime";
     return api_base->GetApi(1)->CreateStatus(ORT_FAIL, msg.c_str());
   }
-  Ort::InitApi(api);
-  // Domains must outlive every session created from these options; one per
-  // registration, kept for the library's lifetime.
-  static std::vector<Ort::CustomOpDomain> domains;
+  // The domain must outlive every session created from these options: one, made at the first
+  // registration and kept for the library's lifetime (onnxruntime stores only its pointer, so every
+  // registration shares it; one per registration grew without bound in a service that opens
+  // sessions per request).
+  static std::unique_ptr<Ort::CustomOpDomain> domain;
   static std::mutex mutex;
   try {
     std::lock_guard<std::mutex> lock(mutex);
-    Ort::CustomOpDomain domain{SOFI_EDGE_DOMAIN};
-    domain.Add(sofi_edge::cpu_op());
+    Ort::InitApi(api);
+    if (!domain) {
+      auto made = std::make_unique<Ort::CustomOpDomain>(SOFI_EDGE_DOMAIN);
+      made->Add(sofi_edge::cpu_op());
 #ifdef SOFI_EDGE_WITH_CUDA
-    domain.Add(sofi_edge::cuda_op());
+      made->Add(sofi_edge::cuda_op());
 #endif
-    Ort::UnownedSessionOptions(options).Add(domain);
-    domains.push_back(std::move(domain));
+      domain = std::move(made);
+    }
+    Ort::UnownedSessionOptions(options).Add(*domain);
   } catch (const Ort::Exception& e) {
     return api->CreateStatus(e.GetOrtErrorCode(), e.what());
   } catch (const std::exception& e) {

@@ -218,6 +218,11 @@ def test_non_finite_and_extreme_gray_levels_do_not_crash():
 def test_image_too_large_for_the_scale_is_an_error():
     with pytest.raises(LineDetectorError, match="lower `scale`"):
         lsd_native.detect(np.zeros((1000, 1000)), scale=64.0)   # the largest scale, 64000^2 px
+    # Up-sampled to more than 2^27 pixels (and more than the image's own): ~5 GB of working arrays, refused
+    # before any is allocated; up-sampling within the bound runs.
+    with pytest.raises(LineDetectorError, match="lower `scale`"):
+        lsd_native.detect(np.zeros((200, 200)), scale=64.0)
+    assert lsd_native.detect(np.zeros((100, 100)), scale=8.0).shape == (0, 5)
 
 
 @pytest.mark.parametrize("params", [dict(scale=0.0), dict(scale=-1.0), dict(ang_th=0.0), dict(ang_th=180.0),

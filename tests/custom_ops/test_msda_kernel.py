@@ -291,8 +291,11 @@ def test_largest_fitting_level_table_still_runs(msda_library):
     assert np.abs(got - ms_deform_attn(**inputs)).max() <= TOL
 
 
-def _crafted_graph(table: np.ndarray, starts: np.ndarray, n_inputs: int = 5) -> bytes:
-    """One MSDeformAttn node with exactly these initializers (any shape) and undeclared input shapes."""
+def _crafted_graph(table: np.ndarray, starts: np.ndarray, n_inputs: int = 5, omit: int | None = None,
+                   outputs: tuple[str, ...] = ("output",)) -> bytes:
+    """One MSDeformAttn node with exactly these initializers (any shape) and undeclared input shapes; ``omit``
+    leaves that input out (""), ``outputs`` are the node's (the graph's output is an Identity of value
+    when the node gives none)."""
     from onnx import TensorProto, helper, numpy_helper
 
     from runtime.constants import DEFAULT_OPSET, MSDA_DOMAIN, MSDA_OP
@@ -304,8 +307,14 @@ def _crafted_graph(table: np.ndarray, starts: np.ndarray, n_inputs: int = 5) -> 
     inits = [numpy_helper.from_array(np.asarray(table, np.int64), "spatial_shapes"),
              numpy_helper.from_array(np.asarray(starts, np.int64), "level_start_index")]
     names = ["value", "spatial_shapes", "level_start_index", "sampling_locations", "attention_weights"][:n_inputs]
-    node = helper.make_node(MSDA_OP, names, ["output"], domain=MSDA_DOMAIN)
-    graph = helper.make_graph([node], "crafted", inputs, [helper.make_tensor_value_info("output", f, None)],
+    if omit is not None:
+        names[omit] = ""
+    nodes = [helper.make_node(MSDA_OP, names, list(outputs), domain=MSDA_DOMAIN)]
+    out = "output"
+    if "output" not in outputs:
+        nodes.append(helper.make_node("Identity", ["value"], ["copy"]))
+        out = "copy"
+    graph = helper.make_graph(nodes, "crafted", inputs, [helper.make_tensor_value_info(out, f, None)],
                               initializer=inits)
     return helper.make_model(graph, opset_imports=[helper.make_opsetid("", DEFAULT_OPSET),
                                                    helper.make_opsetid(MSDA_DOMAIN, 1)]).SerializeToString()
@@ -351,8 +360,19 @@ def test_zero_sized_axis_cannot_make_the_output_size_overflow(msda_library):
 
 @pytest.mark.parametrize("n_inputs", [0, 3, 4])
 def test_node_with_too_few_inputs_is_refused_at_load(n_inputs, msda_library):
-    with pytest.raises(Exception, match=f"MSDeformAttn: the node must have 5 inputs .* it has {n_inputs}"):
+    # All five inputs required: onnxruntime's schema check refuses the node (the op's own shape
+    # inference refused it before that, and still would).
+    with pytest.raises(Exception, match=rf"MSDeformAttn:1\) has input size {n_inputs} not in range \[min=5, max=5\]"):
         _session(_crafted_graph(np.array([[4, 4]]), np.array([0]), n_inputs=n_inputs))
+
+
+@pytest.mark.parametrize("omit, outputs", [(0, ("output",)), (1, ("output",)), (2, ("output",)), (3, ("output",)),
+                                           (4, ("output",)), (None, ()), (None, ("",))])
+def test_node_with_an_input_or_output_left_out_is_refused_at_load(omit, outputs, msda_library):
+    # The op's inputs and output are all required: such a node loaded, and its first run read a null tensor
+    # (a segfault).
+    with pytest.raises(ort.capi.onnxruntime_pybind11_state.InvalidGraph, match="INVALID_GRAPH"):
+        _session(_crafted_graph(np.array([[4, 4]]), np.array([0]), omit=omit, outputs=outputs))
 
 
 def test_sanitize_mode_builds_instrumented_libraries_into_their_own_folder(tmp_path, monkeypatch):
