@@ -110,7 +110,12 @@ class Calibrator:
         n, parts = len(tensors), []
         for start in range(0, n, fixed):
             idx = np.minimum(np.arange(start, start + fixed), n - 1)
-            out = self.model.run({k: v[idx] for k, v in feeds.items()})
+            try:
+                chunk = {k: v[idx] for k, v in feeds.items()}
+            except MemoryError:                  # the model's fixed batch, not this input, asks for it
+                raise ModelRunError(f"{self.model.path}: out of memory padding the inputs to the model's fixed batch "
+                                    f"of {fixed}; export it with a smaller --batch, or a dynamic one") from None
+            out = self.model.run(chunk)
             parts.append({k: v[:min(fixed, n - start)] for k, v in out.items()})
         return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 

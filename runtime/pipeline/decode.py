@@ -129,6 +129,10 @@ def classify_lines(outputs: dict, kind: str, count: int, index: int = 0, suffix:
     else:
         raise ModelOutputError(f"unknown line-logit semantics {kind!r}; expected {_SOFI_LINES!r} or "
                                f"{_CTRLC_LINES!r}; re-export the model.")
+    if np.isnan(score).any() or (kind == _SOFI_LINES and np.isnan(probs).any()):
+        # NaN compares false: every line read as one class, and --json printed NaN scores.
+        raise OutputValueError(f"the model's line logits{suffix and ' (' + suffix[1:] + ')'} for this input hold NaN; "
+                               "the input is skipped. If every input gives this, the model file is broken.")
     return cls.astype(np.int8), score.astype(np.float32)
 
 

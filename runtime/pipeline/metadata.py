@@ -13,7 +13,9 @@ from pathlib import Path
 from runtime import constants as C
 from runtime.archs import (CAMERA_OUTPUTS, IMAGE, LINE_MASK, LINES, MAX_BATCH, OUTPUT_SEMANTICS, SEGS, aux_name,
                            head_tails)
-from runtime.errors import ModelMetadataError
+import numpy as np
+
+from runtime.errors import ModelLoadError, ModelMetadataError, ModelRunError
 from runtime.pipeline.model_props import read_metadata_props
 from runtime.pipeline.metadata_schema import PREFIX, SCHEMA_VERSION, parse_props  # noqa: F401 - PREFIX, SCHEMA_VERSION: read from here
 
@@ -69,11 +71,13 @@ class ModelSpec:
     def check_graph(self, inputs: list[str], outputs: list[str], source: str = "model") -> None:
         """Raise ModelLoadError unless the graph's ``inputs``/``outputs`` are what this spec declares.
 
-        Every graph input must be one the runtime feeds and the spec lists; every declared
-        output, and every head the decoder reads (with its ``_auxI`` copies), must be in the graph.
+        Every graph input must be one the runtime feeds and the spec lists, and every input the spec
+        lists in the graph; every declared output, and every head the decoder reads (with its ``_auxI``
+        copies), must be in the graph.
         """
-        from runtime.errors import ModelLoadError
-
+        missing = [n for n in self.inputs if n not in inputs]
+        if missing:
+            raise ModelLoadError(f"{source}: metadata declares inputs {missing} the graph lacks; re-export the model.")
         unknown = [n for n in inputs if n not in self.inputs]
         if unknown:
             raise ModelLoadError(f"{source}: the graph has inputs {unknown} its metadata does not declare "
@@ -100,9 +104,10 @@ class ModelSpec:
         ``graph_inputs``: name → (element type as numpy names it, shape with None for a dynamic axis, or
         None when the graph declares no shape). Checked at load, so a mismatch stops the run (exit 2)
         instead of failing each input, and no fixed batch makes the runtime pad a call without bound.
+        Every input's batch axis is the same: all dynamic, or all fixed to one size (onnxruntime refused
+        a mixed graph at the first image, OpenVINO ran it).
         """
-        from runtime.errors import ModelLoadError
-
+        batches: dict[str, int | None] = {}
         for name, (dtype, shape) in graph_inputs.items():
             want = self.feed_shape(name)
             fix = "the file is malformed or was not written by `sofi-edge export`: re-export it."
@@ -113,6 +118,7 @@ class ModelSpec:
                 raise ModelLoadError(f"{source}: graph input {name!r} has {shown}; the runtime feeds "
                                      f"[batch, {', '.join(map(str, want))}]; {fix}")
             batch, rest = shape[0], shape[1:]
+            batches[name] = batch
             if batch is not None and not 1 <= batch <= MAX_BATCH:
                 raise ModelLoadError(f"{source}: graph input {name!r} has a fixed batch of {batch}; an export's is "
                                      f"1 to {MAX_BATCH}; {fix}")
@@ -120,17 +126,26 @@ class ModelSpec:
                 shown = ", ".join("?" if d is None else str(d) for d in rest)
                 raise ModelLoadError(f"{source}: graph input {name!r} takes [batch, {shown}]; its metadata makes the "
                                      f"runtime feed [batch, {', '.join(map(str, want))}]; {fix}")
+        if len(set(batches.values())) > 1:
+            shown = ", ".join(f"{n}: {'dynamic' if b is None else b}" for n, b in batches.items())
+            raise ModelLoadError(f"{source}: its inputs' batch axes differ ({shown}); an export's are all dynamic "
+                                 "or all fixed to one size: re-export it.")
 
     def check_arrays(self, outputs: dict, batch: int, source: str = "model") -> None:
-        """Raise ModelRunError unless every head the decoder reads has its shape ``[batch, ...]``.
+        """Raise ModelRunError unless every output is an array ``[batch, ...]`` and every head the decoder
+        reads has its shape.
 
         A graph can declare any output shape (or none): a wrong one would otherwise surface as a
-        reshape error per image, or as line classes read from the wrong slots.
+        reshape error per image, or as line classes read from the wrong slots, and an extra output
+        that is not batched (a scalar) as an IndexError where each input's row of it is kept.
         """
-        import numpy as np
-
-        from runtime.errors import ModelRunError
-
+        for name, arr in outputs.items():
+            shape = np.shape(arr) if isinstance(arr, np.ndarray) else None
+            if shape is None or not shape or shape[0] != batch:
+                shown = type(arr).__name__ if shape is None else str(list(shape))
+                raise ModelRunError(f"{source}: output {name!r} is {shown}, not one row per input of the batch of "
+                                    f"{batch}; the file is malformed or was not written by `sofi-edge export`: "
+                                    "re-export it.")
         tails = head_tails(",".join(self.line_outputs()), self.num_lines)
         for layer in [""] + [aux_name("", i) for i in range(self.aux_layers)]:
             for head, tail in tails.items():
@@ -166,6 +181,13 @@ def not_utf8_error(path: Path | str, exc: UnicodeDecodeError) -> ModelMetadataEr
     """The error for metadata text that is not UTF-8, which an engine's reader raised as ``exc``."""
     return ModelMetadataError(f"{path}: its metadata holds text that is not UTF-8 ({exc.reason} at byte "
                               f"{exc.start}); the file is malformed: re-export it.")
+
+
+def not_utf8_names_error(path: Path | str, exc: UnicodeDecodeError) -> ModelLoadError:
+    """The error for a graph input or output named in text that is not UTF-8 (an engine raised ``exc``)."""
+    return ModelLoadError(f"{path}: the graph names an input or output in text that is not UTF-8 ({exc.reason} "
+                          f"at byte {exc.start}); the file is malformed or was not written by `sofi-edge export`: "
+                          "re-export it.")
 
 
 def check_unique_keys(path: Path, entries: list[tuple[str | None, str | None]] | None = None) -> None:

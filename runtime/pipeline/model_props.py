@@ -5,17 +5,21 @@ onnxruntime hands the runtime a map (the last of two equal keys wins) and OpenVI
 one way by one engine and the other way by the other. Reading the entries as the file
 holds them lets both refuse it alike. Only the top-level fields of ``ModelProto`` are
 walked; the graph (field 7) and everything else are skipped by their declared length,
-so a model of any size costs a few reads.
+so a model of any size costs a few reads — and at most ``MAX_FIELDS`` fields are read (an
+export has a few dozen; 10 M one-byte fields in front of a model took 18 s to walk).
 """
 from __future__ import annotations
 
 from pathlib import Path
 from typing import BinaryIO
 
+from runtime.errors import ModelMetadataError
+
 METADATA_PROPS = 14               # ModelProto.metadata_props: repeated StringStringEntryProto
 MAX_TEXT_BYTES = 1 << 20          # a key or value kept (the schema holds ours to 64 KiB); longer ones are
                                   # kept as None: still counted, never read
 MAX_GROUP_DEPTH = 128             # protobuf's own recursion limit is 100
+MAX_FIELDS = 1 << 16              # fields read in all (top level, entries, groups)
 _VARINT, _FIXED64, _LEN, _START, _END, _FIXED32 = 0, 1, 2, 3, 4, 5
 
 
@@ -23,15 +27,22 @@ class _Stop(Exception):
     """The bytes are no protobuf this walk can follow (the engines refuse such a file themselves)."""
 
 
+class _TooMany(Exception):
+    """More than ``MAX_FIELDS`` fields: no export has them, and walking them costs without bound."""
+
+
 class _Reader:
     """Varints and fields of a file, read forward; lengths checked against the file's end."""
 
     def __init__(self, f: BinaryIO, end: int) -> None:
-        self.f, self.end = f, end
+        self.f, self.end, self.fields = f, end, 0
 
     def tag(self) -> int:
         """A field's tag as protobuf's C++ parser (onnxruntime's) takes it: a varint cut to 32 bits. A tag
         written in 5 bytes with high bits set is the field it names there, not a field no one reads."""
+        self.fields += 1
+        if self.fields > MAX_FIELDS:
+            raise _TooMany
         return self.varint() & 0xFFFFFFFF
 
     def varint(self) -> int:
@@ -123,4 +134,8 @@ def read_metadata_props(path: str | Path) -> list[tuple[str | None, str | None]]
                     r.skip(tag & 7, tag >> 3)
         except _Stop:
             pass
+        except _TooMany:
+            raise ModelMetadataError(f"{path} holds more than {MAX_FIELDS} top-level protobuf fields or metadata "
+                                     "fields; an export has a few dozen: the file is crafted or was not written by "
+                                     "`sofi-edge export`.") from None
     return entries

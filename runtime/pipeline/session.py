@@ -15,7 +15,8 @@ import onnxruntime as ort
 from custom_ops import msda
 from custom_ops.paths import BUILD_COMMAND
 from runtime.errors import CustomOpLibraryError, ModelLoadError, ProviderError
-from runtime.pipeline.metadata import ModelSpec, check_unique_keys, not_utf8_error, read_props_raw
+from runtime.pipeline.metadata import (ModelSpec, check_unique_keys, not_utf8_error, not_utf8_names_error,
+                                       read_props_raw)
 
 CPU, CUDA = "CPUExecutionProvider", "CUDAExecutionProvider"
 PROVIDER_CHOICES: tuple[str, ...] = ("auto", "cpu", "cuda")
@@ -127,6 +128,17 @@ def _needs_custom_op(exc: Exception) -> bool:
     return f"{msda.DOMAIN}:{msda.OP}" in text and "is not a registered" in text
 
 
+def model_file_problem(path: Path) -> str | None:
+    """Why ``path`` is no model file to open (missing, a folder, a FIFO or device), or None."""
+    if not path.exists():
+        return f"model file not found: {path}; export one with `sofi-edge export`."
+    if path.is_dir():
+        return f"{path} is a folder, not a model file; give the exported .onnx file."
+    if not path.is_file():
+        return f"{path} is not a regular file (a FIFO, device or socket); give the exported .onnx file."
+    return None
+
+
 def open_session(model: str | Path | bytes, *, providers: str | list | None = None, threads: int | None = None,
                  custom_ops: str | Path | None = "auto", optimize: bool | str = True, ort_fusions: bool = False,
                  profile_prefix: str | None = None) -> ort.InferenceSession:
@@ -141,8 +153,8 @@ def open_session(model: str | Path | bytes, *, providers: str | list | None = No
     """
     source = model if isinstance(model, bytes) else Path(model)
     name = "the model" if isinstance(source, bytes) else str(source)
-    if isinstance(source, Path) and not source.is_file():
-        raise ModelLoadError(f"model file not found: {source}; export one with `sofi-edge export`.")
+    if isinstance(source, Path) and (why := model_file_problem(source)):
+        raise ModelLoadError(why)
     library = custom_op_library() if custom_ops == "auto" else (Path(custom_ops) if custom_ops else None)
     wanted = resolve_providers(providers)
     level = graph_level(optimize)
@@ -164,7 +176,8 @@ def open_session(model: str | Path | bytes, *, providers: str | list | None = No
                 f"{name} uses the custom node {msda.DOMAIN}:{msda.OP}, and its library {found}. Build it "
                 f"with `{BUILD_COMMAND}`, or re-export the model with `--msda grid_sample` "
                 f"(plain ONNX ops).") from exc
-        raise ModelLoadError(f"onnxruntime cannot load {name}: {exc}. Check that it is an ONNX model written "
+        why = " ".join(str(exc).split())           # one line: onnxruntime's may span several
+        raise ModelLoadError(f"onnxruntime cannot load {name}: {why[:600]}. Check that it is an ONNX model written "
                              "by `sofi-edge export`.") from exc
 
 
@@ -188,16 +201,16 @@ def open_model(model_path: str | Path, providers: str | list[str] | None = None,
     if providers == "cuda" and CUDA not in used:
         raise ProviderError(f"CUDA was requested but onnxruntime could not use a GPU for {path} "
                             "(no device or CUDA/cuDNN libraries missing); use --provider cpu.")
-    names = {i.name for i in session.get_inputs()}
-    missing = [n for n in spec.inputs if n not in names]
-    if missing:
-        raise ModelLoadError(f"{path}: metadata declares inputs {missing} the graph lacks; re-export the model.")
-    spec.check_graph([i.name for i in session.get_inputs()], [o.name for o in session.get_outputs()], str(path))
-    spec.check_input_shapes({i.name: (_ORT_TYPES.get(i.type, i.type), _ort_shape(i.shape))
-                             for i in session.get_inputs()}, str(path))
-    for out in session.get_outputs():
-        if not out.type.startswith("tensor("):      # a sequence or map: np.asarray of it raised ValueError per image
-            raise ModelLoadError(f"{path}: graph output {out.name!r} is {out.type}, not a tensor; the file is malformed "
+    try:                                                # names and types are decoded as they are read
+        inputs = [(i.name, _ORT_TYPES.get(i.type, i.type), _ort_shape(i.shape)) for i in session.get_inputs()]
+        outputs = [(o.name, o.type) for o in session.get_outputs()]
+    except UnicodeDecodeError as exc:
+        raise not_utf8_names_error(path, exc) from None
+    spec.check_graph([name for name, _, _ in inputs], [name for name, _ in outputs], str(path))
+    spec.check_input_shapes({name: (dtype, shape) for name, dtype, shape in inputs}, str(path))
+    for name, kind in outputs:
+        if not kind.startswith("tensor("):          # a sequence or map: np.asarray of it raised ValueError per image
+            raise ModelLoadError(f"{path}: graph output {name!r} is {kind}, not a tensor; the file is malformed "
                                  "or was not written by `sofi-edge export`: re-export it.")
     return LoadedModel(path=path, session=session, spec=spec, providers=used)
 

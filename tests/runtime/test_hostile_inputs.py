@@ -698,7 +698,7 @@ MSDA_NODE_CASES = {  # case: (onnxruntime's cause, OpenVINO's)
                     "node is invalid \\(MSDeformAttn: spatial_shapes must be int64, got i16\\)"),
     "float_table": ("Type 'tensor\\(float\\)' of input parameter \\(spatial_shapes\\)",
                     "node is invalid \\(MSDeformAttn: spatial_shapes must be int64, got f32\\)"),
-    "4_inputs": ("MSDeformAttn: the node must have 5 inputs .*it has 4",
+    "4_inputs": ("MSDeformAttn:1\\) has input size 4 not in range \\[min=5, max=5\\]",
                  "node is invalid \\(MSDeformAttn: the node must have 5 inputs .*it has 4\\)"),
     "6_inputs": ("has input size 6", "node is invalid \\(MSDeformAttn: the node must have 5 inputs .*it has 6\\)")}
 
@@ -861,18 +861,18 @@ def test_external_data_outside_the_model_folder_is_refused(where, engine, tmp_pa
     (folder / "link.bin").symlink_to(secret)
     location = {"absolute": str(secret), "parent": "../secret.txt", "symlink": "link.bin", "inside": "weights.bin"}
     model = onnx.load(str(toy_model(folder / "m.onnx", "ctrlc")))
-    tensor = onnx.TensorProto(name="blob", data_type=onnx.TensorProto.UINT8, dims=[8],
+    tensor = onnx.TensorProto(name="blob", data_type=onnx.TensorProto.UINT8, dims=[1, 8],
                               data_location=onnx.TensorProto.EXTERNAL)
     for key, value in (("location", location[where]), ("offset", "0"), ("length", "8")):
         tensor.external_data.add(key=key, value=value)
     model.graph.initializer.append(tensor)
     model.graph.node.append(helper.make_node("Identity", ["blob"], ["blob_out"]))
-    model.graph.output.append(helper.make_tensor_value_info("blob_out", onnx.TensorProto.UINT8, [8]))
+    model.graph.output.append(helper.make_tensor_value_info("blob_out", onnx.TensorProto.UINT8, [1, 8]))
     onnx.save(model, str(folder / "m.onnx"))
     if where == "inside":
         raw = Calibrator(folder / "m.onnx", threads=1, engine=engine).calibrate(photo("rocket")).raw
         blob = raw["blob_out"] if "blob_out" in raw else raw["blob"]    # OpenVINO may keep the Identity's input name
-        assert blob == ord("w")          # raw holds this input's row of each output: the file's first byte
+        assert bytes(blob) == b"weights!"      # raw holds this input's row of each output: the file's bytes
         return
     why = "External data path" if engine == "onnxruntime" else "which is outside the base directory"
     with pytest.raises(ModelLoadError, match=why) as err:
@@ -1100,3 +1100,105 @@ def test_polyglots_and_palettes_cannot_slip_past_the_probe(tmp_path):
     jp2 = _JP2 + struct.pack(">I4s", 8 + len(ihdr) + len(pclr), b"jp2h") + ihdr + pclr + struct.pack(">I4s", 0, b"jp2c") + siz
     assert declared_size(jp2) is None
     assert declared_size(jp2.replace(pclr, struct.pack(">I4sHB", 11, b"pclr", 2, 3))) == (1000, 500)
+
+
+# --------------------------------------------------------------------------- model files (round 16 review)
+
+@pytest.mark.parametrize("case", ["ir_named_onnx", "text"])
+def test_openvino_reads_only_onnx(case, files, tmp_path):
+    # Core.read_model tries every reader OpenVINO has: an IR saved as m.onnx ran, reading the m.bin beside it
+    # (a FIFO hung it; a link read a file outside the folder), and a text file went through TensorFlow's parser.
+    import openvino as ov
+
+    path = tmp_path / "m.onnx"
+    if case == "ir_named_onnx":
+        ov.save_model(ov.Core().read_model(str(toy_model(tmp_path / "toy.onnx", "ctrlc"))), str(tmp_path / "ir.xml"))
+        (tmp_path / "ir.xml").rename(path)
+        (tmp_path / "ir.bin").rename(tmp_path / "m.bin")
+    else:
+        path.write_text('node { name: "x" op: "Const" }\n')
+    with pytest.raises(ModelLoadError, match="OpenVINO cannot read .*m.onnx: it is not an ONNX model"):
+        Calibrator(path, threads=1, engine="openvino")
+    res = cli(["calibrate", files["rocket"], "--model", path])       # auto: onnxruntime refuses it too
+    assert res.returncode == 2 and "onnxruntime cannot load" in res.stderr
+    assert "tensorflow" not in res.stderr.lower() and len(stderr_lines(res)) == 1
+
+
+def _model_bytes_with(path: Path, extra_output: str, value: np.ndarray | None = None) -> bytes:
+    """The toy CTRL-C model with one more graph output: an Identity of pred_zvp, or ``value`` as a constant."""
+    model = onnx.load(str(toy_model(path, "ctrlc")))
+    if value is None:
+        model.graph.node.append(helper.make_node("Identity", ["pred_zvp"], [extra_output]))
+    else:
+        model.graph.node.append(helper.make_node("Constant", [], [extra_output], value=numpy_helper.from_array(value)))
+    model.graph.output.append(helper.make_tensor_value_info(extra_output, onnx.TensorProto.FLOAT, None))
+    return model.SerializeToString()
+
+
+@pytest.mark.parametrize("engine", ["onnxruntime", "openvino"])
+def test_a_graph_name_that_is_not_utf8_is_a_model_error(engine, files, tmp_path):
+    # Each engine decodes names as they are read: a UnicodeDecodeError reached the user as a traceback.
+    path = tmp_path / "m.onnx"
+    path.write_bytes(_model_bytes_with(tmp_path / "toy.onnx", "extraQ").replace(b"extraQ", b"extra\xff"))
+    with pytest.raises(ModelLoadError, match="names an input or output in text that is not UTF-8"):
+        Calibrator(path, threads=1, engine=engine)
+
+
+@pytest.mark.parametrize("engine", ["onnxruntime", "openvino"])
+@pytest.mark.parametrize("value", [np.array(1.0, np.float32), np.ones(1, np.float32)], ids=["scalar", "one_row"])
+def test_an_output_that_is_not_batched_is_a_model_error(engine, value, files, tmp_path):
+    # raw keeps each input's row of every output: a scalar raised IndexError per image (a traceback), and a
+    # [1] output at batch 2 an IndexError for the second image.
+    path = tmp_path / "m.onnx"
+    path.write_bytes(_model_bytes_with(tmp_path / "toy.onnx", "extra", value))
+    cal = Calibrator(path, threads=1, engine=engine)
+    with pytest.raises(ModelRunError, match=r"output 'extra' is \[(1)?\], not one row per input of the batch of 2"):
+        cal.calibrate_batch([files["rocket"], files["rocket"]], errors="return")
+
+
+def test_nan_line_logits_fail_that_input_not_the_json(files, tmp_path):
+    # NaN compared false: every line came out horizontal, and --json --include-lines printed NaN scores.
+    model = onnx.load(str(toy_model(tmp_path / "toy.onnx", "ctrlc")))
+    for node in model.graph.node:
+        if node.output[0] == "pred_vline_logits":
+            node.output[0] = "v_ok"
+    model.graph.node.extend([
+        helper.make_node("Constant", [], ["nan"], value=numpy_helper.from_array(np.array(np.nan, np.float32))),
+        helper.make_node("Mul", ["v_ok", "nan"], ["pred_vline_logits"])])
+    onnx.save(model, str(tmp_path / "m.onnx"))
+    res = cli(["calibrate", files["rocket"], "--model", tmp_path / "m.onnx", "--json", "--include-lines"])
+    assert res.returncode == 1 and "line logits for this input hold NaN" in res.stderr
+    assert "NaN" not in res.stdout and "score" not in res.stdout       # no row for it, rather than a wrong one
+
+
+@pytest.mark.parametrize("engine", ["onnxruntime", "openvino"])
+def test_inputs_whose_batch_axes_differ_are_refused_at_load(engine, tmp_path):
+    # onnxruntime refused such a graph at the first image, OpenVINO ran it with its batch rewritten.
+    model = onnx.load(str(toy_model(tmp_path / "toy.onnx", "ctrlc")))
+    lines = next(i for i in model.graph.input if i.name == "lines")
+    lines.type.tensor_type.shape.dim[0].ClearField("dim_param")
+    lines.type.tensor_type.shape.dim[0].dim_value = 2
+    onnx.save(model, str(tmp_path / "m.onnx"))
+    with pytest.raises(ModelLoadError, match=r"its inputs' batch axes differ \(image: dynamic, lines: 2"):
+        Calibrator(tmp_path / "m.onnx", threads=1, engine=engine)
+
+
+def test_the_metadata_walk_reads_a_bounded_number_of_fields(tmp_path):
+    # 10 M repeated one-byte fields in front of a valid model took 18 s to walk (onnxruntime opens it in 0.1 s).
+    good = toy_model(tmp_path / "toy.onnx", "ctrlc").read_bytes()
+    (tmp_path / "m.onnx").write_bytes(b"\x08\x0a" * 200_000 + good)
+    start = time.perf_counter()
+    with pytest.raises(ModelMetadataError, match="more than 65536 top-level protobuf fields"):
+        read_metadata_props(tmp_path / "m.onnx")
+    assert time.perf_counter() - start < 5
+    assert read_metadata_props(tmp_path / "toy.onnx")            # an export's few fields are read as before
+
+
+@pytest.mark.parametrize("engine", ["onnxruntime", "openvino"])
+def test_a_model_path_that_is_no_file_says_what_it_is(engine, tmp_path):
+    os.mkfifo(tmp_path / "fifo.onnx")
+    (tmp_path / "folder.onnx").mkdir()
+    for name, why in (("missing.onnx", "model file not found"), ("folder.onnx", "is a folder, not a model file"),
+                      ("fifo.onnx", r"is not a regular file \(a FIFO, device or socket\)")):
+        with pytest.raises(ModelLoadError, match=why):
+            Calibrator(tmp_path / name, threads=1, engine=engine)

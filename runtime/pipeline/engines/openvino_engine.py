@@ -18,7 +18,8 @@ import numpy as np
 from runtime import constants as C
 from runtime.errors import (CustomOpLibraryError, EngineError, ModelLoadError, ModelRunError,
                             PrecisionError, ProviderError, SofiEdgeError)
-from runtime.pipeline.metadata import ModelSpec, check_unique_keys, not_utf8_error
+from runtime.pipeline.metadata import ModelSpec, check_unique_keys, not_utf8_error, not_utf8_names_error
+from runtime.pipeline.session import model_file_problem
 
 NAME = "openvino"
 EXTRA = "pip install 'sofi-edge[openvino]'"
@@ -74,6 +75,18 @@ def _core(extension: str | None):
             raise CustomOpLibraryError(f"OpenVINO cannot load the MSDeformAttn extension {extension}: {reason(exc)}. "
                                        f"Rebuild it with `{EXTENSION_BUILD}`.") from exc
     return core
+
+
+def is_onnx(path: Path) -> bool:
+    """Whether OpenVINO's ONNX reader takes the file. ``Core.read_model`` tries every reader it has (IR, TF,
+    TFLite, Paddle): an IR saved as ``m.onnx`` ran, reading a ``m.bin`` beside it that may be a FIFO (a hang)
+    or a link out of the folder, and a text file went through TensorFlow's parser."""
+    from openvino.frontend import FrontEndManager
+
+    try:
+        return bool(FrontEndManager().load_by_framework("onnx").supported(str(path)))
+    except Exception:                   # OpenVINO raises RuntimeError subclasses of its own
+        return False
 
 
 def cpu_precisions() -> tuple[str, ...]:
@@ -252,8 +265,8 @@ class OpenVINOEngine:
         one, a path adds that file, None adds nothing. ``precision``: "f32" or "bf16" (refused where the
         CPU cannot run it, never silently run as f32)."""
         path = Path(model_path)
-        if not path.is_file():
-            raise ModelLoadError(f"model file not found: {path}; export one with `sofi-edge export`.")
+        if why := model_file_problem(path):
+            raise ModelLoadError(why)
         if providers not in (None, "auto", "cpu"):
             raise ProviderError(f"the OpenVINO engine runs on the CPU only, not provider {providers!r}; use "
                                 "--engine onnxruntime for CUDA.")
@@ -265,6 +278,9 @@ class OpenVINOEngine:
                                  f"OpenVINO reports {', '.join(cpu_precisions())}); use precision 'f32'.")
         extension = extension_path() if custom_ops == "auto" else (Path(custom_ops) if custom_ops else None)
         core = _core(None if extension is None else str(extension))
+        if not is_onnx(path):
+            raise ModelLoadError(f"OpenVINO cannot read {path}: it is not an ONNX model (this engine reads only ONNX "
+                                 "files, not OpenVINO's other formats). Check that it was written by `sofi-edge export`.")
         try:
             model = core.read_model(str(path))
         except Exception as exc:
@@ -281,19 +297,19 @@ class OpenVINOEngine:
                                  "Check that it is an ONNX model written by `sofi-edge export`.") from exc
         check_unique_keys(path)
         spec = _spec_of(model, path)
-        names = {p.get_any_name() for p in model.inputs}
-        missing = [n for n in spec.inputs if n not in names]
-        if missing:
-            raise ModelLoadError(f"{path}: metadata declares inputs {missing} the graph lacks; re-export the model.")
-        spec.check_graph([p.get_any_name() for p in model.inputs], [p.get_any_name() for p in model.outputs], str(path))
-        spec.check_input_shapes({_port_name(p, spec.inputs): (_numpy_type(p), _ov_shape(p)) for p in model.inputs},
-                                str(path))
         config = {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_PRECISION_HINT": precision}
         if threads:
             config["INFERENCE_NUM_THREADS"] = int(threads)
-        # A dynamic batch axis is compiled for batch 1 first (what a photo at a time runs); other batch
-        # sizes are compiled when first fed (_for_batch).
-        engine = cls(path, model, core, config, spec, threads)
+        try:                                            # names are decoded as they are read
+            spec.check_graph([p.get_any_name() for p in model.inputs], [p.get_any_name() for p in model.outputs],
+                             str(path))
+            spec.check_input_shapes({_port_name(p, spec.inputs): (_numpy_type(p), _ov_shape(p))
+                                     for p in model.inputs}, str(path))
+            # A dynamic batch axis is compiled for batch 1 first (what a photo at a time runs); other batch
+            # sizes are compiled when first fed (_for_batch).
+            engine = cls(path, model, core, config, spec, threads)
+        except UnicodeDecodeError as exc:
+            raise not_utf8_names_error(path, exc) from None
         if engine.precision != precision:
             raise PrecisionError(f"OpenVINO compiled {path} at {engine.precision}, not the requested {precision}.")
         return engine
