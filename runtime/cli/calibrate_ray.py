@@ -74,7 +74,9 @@ def run(args: argparse.Namespace) -> int:
     try:
         from runtime.collection.ray_calibrate import calibrate_dataset, connect, require_ray
         from runtime.collection.results import output_format
+        from runtime.pipeline.limits import check_max_pixels
         output_format(args.out)
+        max_pixels = check_max_pixels(args.max_pixels)
         ray = require_ray()
         started = connect(args.ray)
     except SofiEdgeError as exc:
@@ -85,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
             actors=args.actors, threads_per_actor=args.threads_per_actor, batch_size=args.batch_size,
             options=_options(args), include_lines=args.include_lines, gpus_per_actor=args.gpus_per_actor,
             ship_model="auto" if args.ship_model is None else args.ship_model, part_rows=args.part_rows,
-            progress=args.progress is not False)
+            progress=args.progress is not False, max_pixels=max_pixels)
     except SofiEdgeError as exc:
         return error_exit(PROG, exc)
     except KeyboardInterrupt:

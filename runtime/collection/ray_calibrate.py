@@ -32,9 +32,12 @@ in the modules this one loads); ``require_ray`` says which extra to install.
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import logging
 import math
+import os
+import socket
 import time
 import warnings
 from pathlib import Path
@@ -45,8 +48,10 @@ import numpy as np
 from runtime.collection.inputs import WorkItem, list_work
 from runtime.collection.progress import Progress, Summary
 from runtime.collection.results import PartWriter, ResultsFolder
-from runtime.collection.rows import KEY, rows_to_table
+from runtime.collection.rows import KEY, error_row, rows_to_table
 from runtime.collection.worker import CalibratorWorker, make_calibrator
+from runtime.pipeline.image import MAX_PIXELS
+from runtime.pipeline.limits import check_max_pixels
 from runtime.errors import CollectionError, MissingExtraError, ModelRunError
 from runtime.pipeline.sources import is_utf8, printable
 
@@ -55,6 +60,7 @@ DEFAULT_BATCH = 8
 SHIP_MAX_BYTES = 1 << 30          # "auto" ships models up to 1 GiB through the object store
 MAX_BLOCKS = 10_000               # input blocks of the path list (a block is about one batch)
 TASK_RETRIES = 2                  # Ray reruns of a batch whose actor died (then our own restart)
+WORKER_CRASHED = "WorkerCrashed"   # the error_type of an input that killed its worker each time
 log = logging.getLogger("sofi_edge.collection")
 RESULT_OPTIONS = ("protocol", "selection", "seed", "lines", "on_unreliable", "params", "ensemble", "focal_px",
                   "principal_point", "focal_sigma", "exif")
@@ -92,12 +98,28 @@ def connect(address: str | None = None) -> bool:
         kwargs.update(address="local", include_dashboard=False)
     else:
         kwargs["address"] = address
+        _check_reachable(address)
     try:
         ray.init(**kwargs)
     except (ConnectionError, RuntimeError, ValueError) as exc:
         raise CollectionError(f"cannot join the Ray cluster at {address!r}: {str(exc).rstrip('.')}. Start one with "
                               "`ray start --head`, or use --ray local for a one-machine run.") from exc
     return True
+
+
+def _check_reachable(address: str, timeout: float = 5.0) -> None:
+    """Refuse a ``host:port`` (or ``ray://host:port``) that takes no connection: ``ray.init`` waited on one
+    for minutes before saying so."""
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if not sep or not port.isdigit() or not host:
+        return                                   # "auto", a name Ray resolves itself: Ray's own message
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout):
+            pass
+    except (OSError, ValueError) as exc:
+        raise CollectionError(f"cannot join the Ray cluster at {address!r}: nothing answers there "
+                              f"({getattr(exc, 'strerror', None) or exc}). Start one with `ray start --head`, "
+                              "or use --ray local for a one-machine run.") from None
 
 
 def source_tree_env() -> dict[str, Any]:
@@ -180,6 +202,15 @@ class _Model:
                 "model_sha256": self.digest, "options": chosen, "include_lines": bool(include_lines)}
 
 
+def _batch_size(batch_size: int | None, model: "_Model") -> int:
+    """The images per model call: ``batch_size``, else the model's fixed batch, else ``DEFAULT_BATCH``."""
+    if batch_size is None:
+        return int(model.fixed_batch or DEFAULT_BATCH)
+    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+        raise CollectionError(f"batch size ({batch_size!r}) must be an integer >= 1.")   # 0 was taken as "default"
+    return batch_size
+
+
 def _cluster_check(ray, actors: int | None, threads: int, gpus: float) -> int:
     cpus = int(ray.cluster_resources().get("CPU", 0))
     if threads < 1:
@@ -222,18 +253,42 @@ def _source(ray, inputs, done: set[str], batch_size: int):
 
 
 def _map(ds, model: _Model, *, actors: int, threads: int, batch_size: int, options: dict[str, Any],
-         include_lines: bool, gpus: float):
+         include_lines: bool, gpus: float, max_pixels: int | None = MAX_PIXELS, isolate: bool = False):
+    """The rows of ``ds`` from a pool of calibrator actors. ``isolate``: one task at a time per actor (a
+    crash then takes down only the task that caused it, not the others queued on that actor)."""
     ray = require_ray()
+    pool = ray.data.ActorPoolStrategy(size=actors, max_tasks_in_flight_per_actor=1 if isolate else None)
     with warnings.catch_warnings():
         # Ray 2.61 has no named parameter for these yet; its default max_task_retries=-1 would retry
         # forever a batch whose input crashes the worker process, so it is bounded here.
         warnings.simplefilter("ignore", category=DeprecationWarning)
         return ds.map_batches(
             CalibratorWorker, batch_size=batch_size, batch_format="numpy",
-            compute=ray.data.ActorPoolStrategy(size=actors), num_cpus=threads, num_gpus=gpus or None,
+            compute=pool, num_cpus=threads, num_gpus=gpus or None,
             fn_constructor_kwargs={"model": model.name, "model_ref": model.ref, "threads": threads,
-                                   "options": options, "include_lines": include_lines},
+                                   "options": options, "include_lines": include_lines, "max_pixels": max_pixels},
             max_restarts=-1, max_task_retries=TASK_RETRIES)
+
+
+def run_is_relative(inputs) -> bool:
+    """Whether ``inputs`` (paths, not a Dataset) name any file or folder relative to the working directory."""
+    if isinstance(inputs, (str, Path)):
+        inputs = [inputs]
+    return isinstance(inputs, (list, tuple)) and any(not Path(p).is_absolute() for p in inputs)
+
+
+@contextlib.contextmanager
+def _errored_blocks_skipped(ray, skip: bool):
+    """Ray Data's ``max_errored_blocks`` at -1 (a block whose task kept failing is left out, the execution
+    goes on) while ``skip``; as it was afterwards."""
+    context = ray.data.DataContext.get_current()
+    before = context.max_errored_blocks
+    if skip:
+        context.max_errored_blocks = -1
+    try:
+        yield
+    finally:
+        context.max_errored_blocks = before
 
 
 def _resolve(inputs, ray):
@@ -252,7 +307,8 @@ def _resolve(inputs, ray):
 def calibration_dataset(inputs, model: str | Path | None = None, *, actors: int | None = None,
                         threads_per_actor: int = 1, batch_size: int | None = None,
                         options: dict[str, Any] | None = None, include_lines: bool = False,
-                        gpus_per_actor: float = 0, ship_model: bool | str = "auto", ray_address: str | None = None):
+                        gpus_per_actor: float = 0, ship_model: bool | str = "auto", ray_address: str | None = None,
+                        max_pixels: int | None = MAX_PIXELS):
     """The lazy ``ray.data.Dataset`` of result rows (``rows.COLUMNS``) of ``inputs``; nothing is written.
 
     Same inputs and options as ``calibrate_dataset``. Bad paths and videos are error rows
@@ -263,11 +319,11 @@ def calibration_dataset(inputs, model: str | Path | None = None, *, actors: int 
     options = dict(options or {})
     work, failed = _resolve(inputs, ray)
     m = _Model(ray, model, options, ship_model)
-    size = batch_size or m.fixed_batch or DEFAULT_BATCH
+    size = _batch_size(batch_size, m)
     ds, _ = _source(ray, work, set(), size)
     ds = _map(ds, m, actors=_cluster_check(ray, actors, threads_per_actor, gpus_per_actor),
               threads=threads_per_actor, batch_size=size, options=options, include_lines=include_lines,
-              gpus=gpus_per_actor)
+              gpus=gpus_per_actor, max_pixels=check_max_pixels(max_pixels))
     return ds.union(ray.data.from_arrow(rows_to_table(failed))) if failed else ds
 
 
@@ -276,7 +332,8 @@ def calibrate_dataset(inputs, model: str | Path | None = None, *, out: str | Pat
                       options: dict[str, Any] | None = None, include_lines: bool = False,
                       gpus_per_actor: float = 0, ship_model: bool | str = "auto", ray_address: str | None = None,
                       part_rows: int = 256, part_seconds: float = 30.0, max_attempts: int = 3,
-                      progress: bool = True, on_batch: Callable[[Summary], None] | None = None) -> Summary:
+                      progress: bool = True, on_batch: Callable[[Summary], None] | None = None,
+                      max_pixels: int | None = MAX_PIXELS) -> Summary:
     """Calibrate ``inputs`` on Ray and write one row per input to the folder ``out``; resumable.
 
     ``inputs``: files and folders (folders recursively, image types only), or a Ray Dataset
@@ -289,7 +346,8 @@ def calibrate_dataset(inputs, model: str | Path | None = None, *, out: str | Pat
     ``selection``, ``seed``, ``lines``, ``custom_ops``; classical: ``lines``, ``on_unreliable``,
     ``params``). ``ship_model``: "auto" (through the object store when ≤ 1 GiB), True, or False
     (the path must then be readable on every node). A part is written every ``part_rows`` rows or
-    ``part_seconds``. ``on_batch(summary)`` is called after each batch of rows arrives.
+    ``part_seconds``. ``on_batch(summary)`` is called after each batch of rows arrives. ``max_pixels``:
+    larger images are refused before decoding, as ``sofi-edge calibrate --max-pixels`` (None: no limit).
     """
     ray = require_ray()
     connect(ray_address)
@@ -297,28 +355,41 @@ def calibrate_dataset(inputs, model: str | Path | None = None, *, out: str | Pat
     options = dict(options or {})
     work, failed_rows = _resolve(inputs, ray)
     m = _Model(ray, model, options, ship_model)
-    size = int(batch_size or m.fixed_batch or DEFAULT_BATCH)
-    if size < 1:
-        raise CollectionError(f"batch size must be >= 1, not {size}.")
+    size = _batch_size(batch_size, m)
+    max_pixels = check_max_pixels(max_pixels)
+    if isinstance(part_rows, bool) or not isinstance(part_rows, int) or part_rows < 1:
+        raise CollectionError(f"rows per part ({part_rows!r}) must be an integer >= 1.")
     n_actors = _cluster_check(ray, actors, threads_per_actor, gpus_per_actor)
     folder = ResultsFolder(out)
-    folder.open(m.identity(options, include_lines))
+    identity = m.identity(options, include_lines)
+    if run_is_relative(inputs):
+        # A row is found again by its input's path as given: from another folder, photos/x.jpg is another
+        # file, and its row (the first folder's photo) was taken as done.
+        identity["cwd"] = os.getcwd()
+    folder.open(identity)
     run = None
     try:
         run = _Run(folder, work, failed_rows, part_rows, part_seconds, progress, on_batch)
 
-        def mapped(batch: int):
+        def mapped(batch: int, isolate: bool):
             return _map(_source(ray, work, run.writer.keys, batch)[0], m, actors=n_actors, threads=threads_per_actor,
-                        batch_size=batch, options=options, include_lines=include_lines, gpus=gpus_per_actor)
+                        batch_size=batch, options=options, include_lines=include_lines, gpus=gpus_per_actor,
+                        max_pixels=max_pixels, isolate=isolate)
 
         for attempt in range(1, max_attempts + 1):
             if run.is_list and not _missing(work, run.writer.keys):
                 run.summary.complete = True
                 break
             run.summary.attempts = attempt
-            # After a failed execution, batches of one: an input that crashes its worker holds back only itself.
+            # After a failed execution, every input alone (a block and a batch of one, one task at a time per
+            # actor, a failed block skipped rather than fatal): an input that crashes its worker on each of
+            # Ray's retries holds back only itself, and gets the row that says so.
+            isolate = attempt > 1 and run.is_list and len(_missing(work, run.writer.keys)) <= MAX_BLOCKS
             try:
-                run.execute(mapped(size if attempt == 1 else 1))
+                with _errored_blocks_skipped(ray, isolate):
+                    run.execute(mapped(size if attempt == 1 else 1, isolate))
+                if isolate:
+                    run.crashed(TASK_RETRIES + 1)
                 break
             except ray.exceptions.RayError as exc:
                 run.writer.flush()
@@ -380,6 +451,18 @@ class _Run:
             close = getattr(batches, "close", None)
             if close is not None:
                 close()                   # stops the executor and its actors when we leave early
+
+    def crashed(self, tries: int) -> None:
+        """Error rows for the inputs an isolating execution left without one: each alone in its block, each
+        killed its worker on every one of Ray's ``tries`` (a rerun would only crash again)."""
+        rows = [error_row(w.key, w.index, f"{w.key}: the worker calibrating this input died each of the {tries} "
+                          "times it was tried (a crash in a native library, or the memory ran out); the input is "
+                          "skipped", WORKER_CRASHED) for w in self.work if w.key not in self.writer.keys]
+        if rows:
+            log.warning("%d input(s) crashed their worker every time (%s); each gets an error row", len(rows),
+                        ", ".join(printable(r[KEY]) for r in rows[:5]) + (" …" if len(rows) > 5 else ""))
+            self.writer.add(rows)
+            self._count()
 
     def finish(self) -> Summary:
         self.writer.flush()

@@ -15,6 +15,8 @@ released by the OS even when the run is killed).
 """
 from __future__ import annotations
 
+import contextlib
+import errno
 import json
 import os
 import stat
@@ -68,21 +70,30 @@ class ResultsFolder:
         """Create/lock the folder, refuse results of another calibrator, remove crash leftovers."""
         if self.path.exists() and not self.path.is_dir():
             raise CollectionError(f"output {self.path} exists and is not a folder; choose another --out.")
-        self.path.mkdir(parents=True, exist_ok=True)
+        try:
+            self.path.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:          # a file where a parent folder should be, a read-only file system
+            raise CollectionError(f"cannot create the output folder {self.path} ({exc.strerror or exc}); choose "
+                                  "another --out.") from None
         self._take_lock()
         meta = self.path / META_NAME
         if meta.exists() or meta.is_symlink():
             held = self._read_meta(meta)
             if held != identity:
                 diff = sorted(k for k in set(held) | set(identity) if held.get(k) != identity.get(k))
+                where = (f"; its inputs were given relative to {held['cwd']}: run from there"
+                         if "cwd" in diff and isinstance(held.get("cwd"), str) else "")
                 raise CollectionError(
-                    f"{self.path} holds results of another run configuration (differs in {', '.join(diff)}); "
+                    f"{self.path} holds results of another run configuration (differs in {', '.join(diff)}{where}); "
                     "resume with the same model and options, or write to another --out.")
         elif self.part_files():
             raise CollectionError(f"{self.path} has part files but no {META_NAME}; it was not written by "
                                   "sofi-edge: choose another --out.")
         else:
-            self._atomic_write(meta, json.dumps(identity, indent=1, sort_keys=True).encode())
+            try:
+                self._atomic_write(meta, json.dumps(identity, indent=1, sort_keys=True).encode())
+            except OSError as exc:
+                raise CollectionError(f"cannot write {meta} ({exc.strerror or exc}); choose another --out.") from None
         for stale in self.path.glob(TMP_PREFIX + "*"):
             if stale.is_file() or stale.is_symlink():
                 stale.unlink(missing_ok=True)     # a part whose writer died before the rename
@@ -95,6 +106,9 @@ class ResultsFolder:
         try:
             fd = os.open(path, flags | os.O_NONBLOCK | getattr(os, "O_NOFOLLOW", 0), 0o644)
         except OSError as exc:
+            if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+                raise CollectionError(f"{path} cannot be opened ({exc.strerror}): the folder {path.parent} is not "
+                                      "writable here; choose another --out.") from None
             raise CollectionError(f"{path} cannot be opened ({exc.strerror or exc}); it is not the file sofi-edge "
                                   "writes there: remove it.") from None
         if not stat.S_ISREG(os.fstat(fd).st_mode):
@@ -205,13 +219,20 @@ class ResultsFolder:
     def write_part(self, rows: list[dict[str, Any]], name: str) -> Path:
         """Write ``rows`` as part ``name`` (without suffix), atomically."""
         final = self.path / (name + self.ext)
-        if self.format == "parquet":
-            import pyarrow.parquet as pq
-            table = rows_to_table(rows)
-            self._atomic_write(final, writer=lambda tmp: pq.write_table(table, tmp))
-        else:
-            text = "".join(json.dumps(row_to_record(r), allow_nan=False) + "\n" for r in rows)
-            self._atomic_write(final, text.encode("utf-8"))
+        try:
+            if self.format == "parquet":
+                import pyarrow.parquet as pq
+                table = rows_to_table(rows)
+                self._atomic_write(final, writer=lambda tmp: pq.write_table(table, tmp))
+            else:
+                text = "".join(json.dumps(row_to_record(r), allow_nan=False) + "\n" for r in rows)
+                self._atomic_write(final, text.encode("utf-8"))
+        except OSError as exc:          # a full disk, the folder gone or made read-only
+            with contextlib.suppress(OSError):
+                final.with_name(TMP_PREFIX + final.name).unlink(missing_ok=True)
+            raise CollectionError(f"cannot write a part of {len(rows)} row(s) to {self.path} ({exc.strerror or exc}); "
+                                  "the parts written before are kept: make room (or fix the folder) and rerun the "
+                                  "same command to resume.") from None
         return final
 
 
@@ -230,6 +251,7 @@ class PartWriter:
         self.buffer: list[dict[str, Any]] = []
         self.parts: list[Path] = []
         self.rows = self.failed = self.duplicates = 0
+        self.broken = False
         self._last = time.monotonic()
 
     def add(self, rows: Iterable[dict[str, Any]]) -> int:
@@ -249,9 +271,14 @@ class PartWriter:
         return new
 
     def flush(self) -> None:
-        """Write the buffered rows as one part (nothing when empty)."""
-        if self.buffer:
-            self.parts.append(self.folder.write_part(self.buffer, f"part-{self.run}-{len(self.parts):06d}"))
+        """Write the buffered rows as one part (nothing when empty). After a part could not be written,
+        nothing more is tried: the run is ending with that error, and trying again would raise it again."""
+        if self.buffer and not self.broken:
+            try:
+                self.parts.append(self.folder.write_part(self.buffer, f"part-{self.run}-{len(self.parts):06d}"))
+            except CollectionError:
+                self.broken = True
+                raise
             self.buffer = []
         self._last = time.monotonic()
 

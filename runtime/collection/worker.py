@@ -19,18 +19,16 @@ import cv2
 import numpy as np
 
 from runtime.collection.rows import error_row, result_row, rows_to_table
-from runtime.errors import CollectionError, SofiEdgeError
+from runtime.errors import CollectionError
 from runtime.pipeline.exif import ExifError, exif_reading
-from runtime.pipeline.image import decode_image, load_bgr
+from runtime.pipeline.image import MAX_PIXELS, decode_image, load_bgr
 
-# What the single-process CLI reports per input; anything else is an unexpected error (still one row).
-INPUT_ERRORS = (SofiEdgeError, cv2.error, OSError, ValueError, MemoryError)
 MODEL_CACHE = "sofi-edge-models"
 
 
-def decode_bytes(key: str, data: bytes | None) -> np.ndarray:
+def decode_bytes(key: str, data: bytes | None, max_pixels: int | None = MAX_PIXELS) -> np.ndarray:
     """BGR image from encoded bytes, with ``load_bgr``'s pixel limit and messages."""
-    return decode_image(np.frombuffer(data or b"", dtype=np.uint8), key)
+    return decode_image(np.frombuffer(data or b"", dtype=np.uint8), key, max_pixels)
 
 
 def materialise_model(data: bytes, digest: str) -> Path:
@@ -68,7 +66,7 @@ class CalibratorWorker:
     """
 
     def __init__(self, model: str | None, model_ref: tuple | None, threads: int, options: dict[str, Any],
-                 include_lines: bool) -> None:
+                 include_lines: bool, max_pixels: int | None = MAX_PIXELS) -> None:
         cv2.setNumThreads(max(1, int(threads)))       # OpenCV's pool would otherwise use every core
         path = None
         if model is not None:
@@ -79,7 +77,7 @@ class CalibratorWorker:
             else:
                 path = Path(model)
         self.model, self.path = model, path
-        self.include_lines = include_lines
+        self.include_lines, self.max_pixels = include_lines, max_pixels
         self.calibrator = make_calibrator(model, path, threads, options)
 
     @staticmethod
@@ -112,8 +110,9 @@ class CalibratorWorker:
         images: list = []
         for j, key in enumerate(keys):
             try:
-                images.append(decode_bytes(key, blobs[j]) if blobs is not None else load_bgr(batch["path"][j]))
-            except INPUT_ERRORS as exc:
+                images.append(decode_bytes(key, blobs[j], self.max_pixels) if blobs is not None
+                              else load_bgr(batch["path"][j], self.max_pixels))
+            except Exception as exc:        # noqa: BLE001 — whatever decoding one input raises is its row
                 images.append(exc)
         good = [j for j, img in enumerate(images) if not isinstance(img, BaseException)]
         results: list = list(images)

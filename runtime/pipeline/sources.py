@@ -126,7 +126,8 @@ def _why(exc: OSError) -> str:
 
 
 def _images_under(folder: Path) -> tuple[list[Path], list[tuple[str, str]]]:
-    """Image files under ``folder``, sorted, and ``(subfolder, why)`` for those that cannot be read. Walked
+    """Image files under ``folder``, sorted, and ``(path, why)`` for the subfolders that cannot be read and the
+    entries named as images that are no file to read (a FIFO, a broken or looping link), sorted. Walked
     with a stack, not recursion (a tree 1500 folders deep raised RecursionError), into real folders only
     (a symlinked folder can loop back); a file may be a symlink to one."""
     found, unreadable, stack = [], [], [folder]
@@ -142,11 +143,22 @@ def _images_under(folder: Path) -> tuple[list[Path], list[tuple[str, str]]]:
             try:
                 if entry.is_dir(follow_symlinks=False):
                     stack.append(Path(entry.path))
-                elif Path(entry.name).suffix.lower() in IMAGE_EXTS and stat.S_ISREG(os.stat(entry.path).st_mode):
-                    found.append(Path(entry.path))
-            except OSError:                         # a dangling link, a name too long to stat: not an image
+                    continue
+            except OSError:                         # a name too long to stat: no folder to walk
                 continue
-    return sorted(found), unreadable
+            if Path(entry.name).suffix.lower() not in IMAGE_EXTS:
+                continue
+            # Named as an image but none to read: said, not dropped (it got no row and no message).
+            try:
+                mode = os.stat(entry.path).st_mode
+            except OSError as exc:
+                unreadable.append((entry.path, f"cannot be read ({_why(exc)}: a broken or looping link?)"))
+                continue
+            if stat.S_ISREG(mode):
+                found.append(Path(entry.path))
+            else:
+                unreadable.append((entry.path, "not a regular file (a pipe, a device or a link to a folder?)"))
+    return sorted(found), sorted(unreadable)
 
 
 def _missing_frames(path: Path, read: int, declared: int) -> bool:

@@ -24,7 +24,7 @@ from runtime.collection.inputs import VIDEO_UNSUPPORTED, list_work              
 from runtime.collection.ray_calibrate import calibrate_dataset, source_tree_env       # noqa: E402
 from runtime.collection.results import TMP_PREFIX, read_table                         # noqa: E402
 from runtime.collection.rows import error_row, result_row, row_to_record, rows_to_table  # noqa: E402
-from runtime.errors import CollectionError                                           # noqa: E402
+from runtime.errors import CollectionError, SofiEdgeError                            # noqa: E402
 from tests.support import REPO                                                      # noqa: E402
 from tests.support.photos import write_clip                                                # noqa: E402
 from tests.support.runtime_models import perfect_outputs, toy_model                   # noqa: E402
@@ -397,12 +397,15 @@ def test_a_model_that_cannot_run_stops_the_run_and_writes_no_row(ray_session, co
     assert res.returncode == 2 and "output 'pred_zvp' is float32[1, 2]" in res.stderr, res.stderr[-2000:]
 
 
-@pytest.mark.parametrize("option, value, cause", [("threads_per_actor", 0, r"threads per actor \(0\) must be >= 1"),
+@pytest.mark.parametrize("option, value, cause", [("batch_size", 0, r"batch size \(0\) must be an integer >= 1"),
+                                                  ("part_rows", 0, r"rows per part \(0\) must be an integer >= 1"),
+                                                  ("max_pixels", -1, r"max_pixels must be a pixel count"),
+                                                  ("threads_per_actor", 0, r"threads per actor \(0\) must be >= 1"),
                                                   ("gpus_per_actor", -1, r"GPUs per actor \(-1\) must be a number"),
                                                   ("gpus_per_actor", float("nan"), r"GPUs per actor \(nan\)")])
 def test_ray_options_out_of_range_are_refused_before_the_folder_is_made(ray_session, collection, tmp_path,
                                                                          option, value, cause):
-    with pytest.raises(CollectionError, match=cause):
+    with pytest.raises(SofiEdgeError, match=cause):          # CollectionError; max_pixels: InvalidOptionError
         calibrate_dataset([collection / "synth_000001.jpg"], out=tmp_path / "o.parquet", progress=False,
                           **{option: value})
     assert not (tmp_path / "o.parquet").exists()
@@ -472,3 +475,105 @@ def test_a_part_larger_than_any_run_writes_is_refused_before_it_is_read(fmt, tmp
     with pytest.raises(CollectionError, match=rf"part file {part} is unreadable \(it (holds \d+ bytes uncompressed|is "
                                               r"over 100 bytes), more than a part's"):
         folder.scan()
+
+
+CRASH_HOOK = """import os
+if os.environ.get("SOFI_EDGE_TEST_CRASH"):
+    import runtime.pipeline.image as image
+    _load = image.load_bgr
+    def load_bgr(path, *args, **kwargs):
+        if "CRASH" in str(path):
+            os._exit(3)              # the worker process dies on this input, as a native crash would
+        return _load(path, *args, **kwargs)
+    image.load_bgr = load_bgr
+"""
+
+
+def test_an_input_that_crashes_its_worker_every_time_gets_its_row_and_loses_no_other(collection, tmp_path):
+    # Ray Data aborted the execution at the first failed task, and the tasks queued beside the crash on the
+    # same actor died with it: every input behind it stayed without a row, on every rerun. Now the inputs
+    # left run alone, one task at a time; the one that kills its worker each time gets a WorkerCrashed row.
+    # --max-pixels holds under --ray too (it was not passed to the workers).
+    hook, folder = tmp_path / "hook", tmp_path / "in"
+    hook.mkdir()
+    folder.mkdir()
+    (hook / "sitecustomize.py").write_text(CRASH_HOOK)
+    for i in range(4):
+        os.link(collection / f"synth_{i:06d}.jpg", folder / f"a{i}.jpg")
+    os.link(collection / "synth_000005.jpg", folder / "a1_CRASH.jpg")
+    big = cv2.resize(cv2.imread(str(collection / "synth_000006.jpg")), (640, 480))
+    cv2.imwrite(str(folder / "big.jpg"), big)
+    out = tmp_path / "o.parquet"
+    args = [folder, "--ray", "local", "--out", out, "--actors", "1", "--batch-size", "2", "--no-progress",
+            "--max-pixels", "100000"]
+    env = {"PYTHONPATH": os.pathsep.join([str(hook), str(REPO)]), "SOFI_EDGE_TEST_CRASH": "1"}
+    res = cli(args, timeout=400, env=env)
+    assert res.returncode == 1, res.stderr
+    assert "1 input(s) crashed their worker every time" in res.stderr
+    rows = {Path(r["input"]).name: r for r in read_table(out).to_pylist()}
+    assert sorted(rows) == ["a0.jpg", "a1.jpg", "a1_CRASH.jpg", "a2.jpg", "a3.jpg", "big.jpg"]
+    assert rows["a1_CRASH.jpg"]["error_type"] == "WorkerCrashed" and "died each of the 3 times" in \
+        rows["a1_CRASH.jpg"]["error"]
+    assert rows["big.jpg"]["error_type"] == "InputTooLargeError" and "over the limit of 0.1 MP" in rows["big.jpg"]["error"]
+    assert all(rows[f"a{i}.jpg"]["ok"] for i in range(4))
+    again = cli(args, timeout=400, env=env)          # nothing left to do: the crash is not retried forever
+    assert again.returncode == 1 and "0 row(s) calibrated" in again.stderr and "6 already done" in again.stderr
+
+
+def test_an_output_folder_that_cannot_be_written_is_a_clear_error(ray_session, collection, tmp_path):
+    # A file where a parent folder should be gave a NotADirectoryError traceback (exit 1).
+    blocker = tmp_path / "file.jpg"
+    blocker.write_bytes(b"x")
+    with pytest.raises(CollectionError, match=r"cannot create the output folder .*file.jpg/o.parquet \(Not a directory\)"):
+        calibrate_dataset([collection / "synth_000001.jpg"], out=blocker / "o.parquet", progress=False)
+
+
+def test_a_part_that_cannot_be_written_is_named_once_and_the_earlier_parts_are_kept(tmp_path):
+    # A full disk (a file-size limit: Python ignores SIGXFSZ, so the write fails with EFBIG) raised an OSError
+    # traceback, and the driver's final flush raised it again, chained.
+    import resource
+
+    from runtime.collection.results import PartWriter, ResultsFolder
+
+    folder = ResultsFolder(tmp_path / "o.jsonl")
+    folder.open({"calibrator": "test"})
+    writer = PartWriter(folder, set(), part_rows=2)
+    writer.add([error_row("a.jpg", 0, "bad"), error_row("b.jpg", 1, "bad")])      # one part written
+    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (64, hard))
+    try:
+        with pytest.raises(CollectionError, match=r"cannot write a part of 2 row\(s\) to .*\(File too large\); "
+                                                  r"the parts written before are kept"):
+            writer.add([error_row("c.jpg", 2, "x" * 100), error_row("d.jpg", 3, "bad")])
+        writer.flush()                                   # the run is ending: nothing is tried again
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+    folder.close()
+    assert [r["input"] for r in read_table(tmp_path / "o.jsonl").to_pylist()] == ["a.jpg", "b.jpg"]
+    assert not [p for p in (tmp_path / "o.jsonl").iterdir() if p.name.startswith(TMP_PREFIX)]
+
+
+def test_a_cluster_address_where_nothing_answers_is_refused_at_once(tmp_path):
+    # ray.init waited on it for minutes.
+    start = time.monotonic()
+    res = cli([tmp_path, "--ray", "127.0.0.1:1", "--out", tmp_path / "o.parquet"], timeout=120)
+    assert res.returncode == 2 and "cannot join the Ray cluster at '127.0.0.1:1': nothing answers there" in res.stderr
+    assert time.monotonic() - start < 60
+
+
+def test_relative_inputs_resume_only_from_the_folder_they_were_given_in(ray_session, tmp_path, monkeypatch):
+    # A row is found again by its input's path as given: run from another folder, photos/x.jpg was another
+    # file, and the first folder's row was taken as its result.
+    for name in ("A", "B"):
+        (tmp_path / name / "photos").mkdir(parents=True)
+        (tmp_path / name / "photos" / "x.jpg").write_bytes(b"not an image")
+    out = tmp_path / "o.parquet"
+    monkeypatch.chdir(tmp_path / "A")
+    calibrate_dataset(["photos"], out=out, actors=1, progress=False)
+    assert json.loads((out / "_sofi_edge_run.json").read_text())["cwd"] == str(tmp_path / "A")
+    monkeypatch.chdir(tmp_path / "B")
+    with pytest.raises(CollectionError, match=r"differs in cwd; its inputs were given relative to .*A: run from there"):
+        calibrate_dataset(["photos"], out=out, actors=1, progress=False)
+    summary = calibrate_dataset([str(tmp_path / "B" / "photos")], out=tmp_path / "abs.parquet", actors=1,
+                                progress=False)
+    assert summary.computed == 1 and "cwd" not in json.loads((tmp_path / "abs.parquet" / "_sofi_edge_run.json").read_text())

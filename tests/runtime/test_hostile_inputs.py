@@ -625,6 +625,21 @@ def test_folders_deep_or_unreadable_and_names_too_long_are_that_paths_failure(fi
     assert expand_inputs([str(tmp_path / "pipe.jpg"), str(tmp_path / "dangling.jpg")])[1] == [
         (str(tmp_path / name), "not a regular file or folder (a pipe, a device or a broken link?)")
         for name in ("pipe.jpg", "dangling.jpg")]
+    # Inside a folder, entries named as images that are no file to read are said too (they got no row and
+    # no message), beside the folder's images.
+    odd = tmp_path / "odd"
+    odd.mkdir()
+    os.link(files["rocket"], odd / "good.jpg")
+    os.mkfifo(odd / "fifo.jpg")
+    (odd / "dangling.jpg").symlink_to(odd / "nowhere.jpg")
+    (odd / "loop.jpg").symlink_to(odd / "loop.jpg")
+    (odd / "dir.jpg").symlink_to(tmp_path)
+    (odd / "notes.txt").symlink_to(odd / "nowhere.txt")        # not named as an image: not looked at
+    sources, bad = expand_inputs([str(odd)])
+    assert [s.path.name for s in sources] == ["good.jpg"]
+    assert [(Path(p).name, why.split(" (")[0]) for p, why in bad] == [
+        ("dangling.jpg", "cannot be read"), ("dir.jpg", "not a regular file"), ("fifo.jpg", "not a regular file"),
+        ("loop.jpg", "cannot be read")]
     res = cli(["calibrate", "x" * 300, files["rocket"]])
     assert res.returncode == 1 and res.stdout.splitlines()[-1].endswith("rocket.jpg")
     assert f"{'x' * 300}: File name too long; skipped" in res.stderr

@@ -54,3 +54,19 @@ def check_official(exported, arch: str, case_name: str, msda: str, engine: str) 
     np.testing.assert_array_equal(again.up, cal.up)
     np.testing.assert_array_equal(again.line_class, cal.line_class)
     assert again.focal_px == cal.focal_px and len(cal.line_class) == len(case["selected_segments_px"])
+
+
+@needs_openvino
+def test_auto_picks_the_engine_the_measurements_found_faster_for_each_export(exported, openvino_extension):
+    # OpenVINO was the faster CPU engine for every graph but SOFI's custom-op export off Intel CPUs (AMD EPYC:
+    # 0.84x in two runs; an Intel Xeon: 1.12-1.19x), docs/engines.md.
+    from runtime.pipeline.engines.choice import INTEL, cpu_vendor, custom_op_graph, slower_on_openvino
+
+    assert slower_on_openvino(True, "AuthenticAMD") and slower_on_openvino(True, "")
+    assert not slower_on_openvino(True, INTEL) and not slower_on_openvino(False, "AuthenticAMD")
+    custom, plain = exported("sofi", "custom", "street").path, exported("sofi", "grid_sample", "street").path
+    assert custom_op_graph(custom) and not custom_op_graph(plain)
+    want = "openvino" if cpu_vendor() == INTEL else "onnxruntime"
+    auto = Calibrator(custom, threads=1)
+    assert auto.engine == want and ("not Intel's" in auto.engine_reason) == (want == "onnxruntime")
+    assert Calibrator(plain, threads=1).engine == "openvino"

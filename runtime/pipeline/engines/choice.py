@@ -2,7 +2,9 @@
 
 The rule (docs/engines.md has the measurements behind it): OpenVINO, when it is
 installed, runs on the CPU and can read the model (SOFI's custom-op export needs
-its ``msda_openvino`` extension built); onnxruntime otherwise — always for CUDA,
+its ``msda_openvino`` extension built) — except SOFI's custom-op export on a CPU
+that is not Intel's, which onnxruntime ran faster (AMD EPYC: OpenVINO at 0.84× in
+two runs; an Intel Xeon: 1.12–1.19×); onnxruntime otherwise — always for CUDA,
 which OpenVINO does not drive. A model OpenVINO cannot open under ``auto`` is
 opened by onnxruntime instead, and ``Opened.reason`` says why.
 """
@@ -35,6 +37,38 @@ def openvino_installed() -> bool:
         return False
 
 
+INTEL = "GenuineIntel"
+
+
+def cpu_vendor() -> str:
+    """The CPU's vendor string (``vendor_id`` of /proc/cpuinfo: "GenuineIntel", "AuthenticAMD"), or ""."""
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
+            for line in f:
+                if line.startswith("vendor_id"):
+                    return line.partition(":")[2].strip()
+    except OSError:
+        pass
+    return ""
+
+
+def custom_op_graph(model_path) -> bool:
+    """Whether the file's metadata says its deformable attention is the custom op (SOFI's custom export);
+    False where it cannot be read (the engines then say what is wrong with the file)."""
+    from runtime.pipeline.metadata import read_props_raw
+    from runtime.pipeline.metadata_schema import PREFIX
+
+    try:
+        return read_props_raw(Path(model_path)).get(PREFIX + "msda") == "custom"
+    except (SofiEdgeError, OSError):
+        return False
+
+
+def slower_on_openvino(custom_op: bool, vendor: str) -> bool:
+    """The measured exception to "OpenVINO is faster on the CPU": the custom-op graph off Intel CPUs."""
+    return custom_op and vendor != INTEL
+
+
 def _wants_cuda(providers) -> bool:
     if providers in ("cuda",):
         return True
@@ -65,6 +99,9 @@ def open_engine(model_path: str | Path, engine: str = "auto", providers=None, th
         reason = "auto: openvino is not installed"
     elif _wants_cuda(providers):
         reason = "auto: a CUDA provider was asked for or is available (OpenVINO runs on the CPU here)"
+    elif slower_on_openvino(custom_op_graph(model_path), vendor := cpu_vendor()):
+        reason = (f"auto: SOFI's custom-op graph ran faster on onnxruntime than on OpenVINO on a CPU that is not "
+                  f"Intel's ({vendor or 'vendor unknown'}; docs/engines.md)")
     else:
         try:
             opened = _open("openvino", model_path, providers, threads, custom_ops, precision)
@@ -72,5 +109,5 @@ def open_engine(model_path: str | Path, engine: str = "auto", providers=None, th
             reason = f"auto: OpenVINO could not open it ({exc})"
         else:
             return Opened(opened, engine, "auto: OpenVINO is installed and can read the model; it was the faster "
-                                           "CPU engine for all three archs in docs/engines.md")
+                                           "CPU engine for this graph in docs/engines.md")
     return Opened(_open("onnxruntime", model_path, providers, threads, custom_ops, precision), engine, reason)
