@@ -108,8 +108,39 @@ def read_state_dict(path: str | Path, trust_pickle: bool = False) -> dict[str, t
             raise CheckpointError(
                 f"cannot read {path} as a PyTorch checkpoint ({type(exc).__name__}: {_first_line(exc)}); "
                 "is it a complete .pth file?") from None
+        if not trust_pickle:
+            _check_plain_data(obj, path)
         sd = _find_state_dict(obj, path)
     return _normalise(sd, path)
+
+
+MAX_DEPTH = 64
+
+
+def _check_plain_data(obj, path: Path, depth: int = 0) -> None:
+    """Refuse numpy values whose dtype the pickle forged. The allowed dtype classes take any state: a file
+    can make a "float64" that holds an object pointer while its flags say it holds none, and reading that
+    array dereferences whatever the file wrote there (a segfault). A real dtype equals the one its own
+    type string makes."""
+    if depth > MAX_DEPTH:
+        raise CheckpointError(f"{path} nests its data more than {MAX_DEPTH} levels deep; it is no training file.")
+    if isinstance(obj, (np.ndarray, np.generic, np.dtype)):
+        dt = obj if isinstance(obj, np.dtype) else obj.dtype
+        plain = np.dtype(dt.str) if dt.fields is None and dt.kind != "V" else None
+        if plain is None or dt.hasobject or dt != plain or dt.flags != plain.flags or dt.itemsize != plain.itemsize:
+            raise CheckpointError(f"{path} holds a numpy value of a crafted dtype ({dt!r}); it is no training "
+                                  "file's plain data. Load it with trust_pickle=True only if you made it.")
+        return
+    if isinstance(obj, dict):
+        items = list(obj.keys()) + list(obj.values())
+    elif isinstance(obj, (list, tuple, set, frozenset)):
+        items = list(obj)
+    elif isinstance(obj, argparse.Namespace):
+        items = list(vars(obj).values())
+    else:
+        return
+    for item in items:
+        _check_plain_data(item, path, depth + 1)
 
 
 def _find_state_dict(obj, path: Path) -> dict:
@@ -190,6 +221,9 @@ def _normalise(sd: dict, path: Path | str = "checkpoint") -> dict[str, torch.Ten
     ``MAX_ELEMENTS`` in all, and every float finite."""
     out, total, bad = {}, 0, []
     for key, value in sd.items():
+        if not isinstance(key, str):
+            raise CheckpointError(f"{path}: its state dict has a key {key!r} that is no name; a checkpoint's keys "
+                                  "are parameter names.")
         if not isinstance(value, torch.Tensor) or key.endswith(IGNORED_SUFFIXES):
             continue
         if value.layout != torch.strided or value.dtype not in DTYPES:
@@ -248,7 +282,8 @@ def load_state_dict_into(model: nn.Module, sd: dict[str, torch.Tensor], source: 
     """Strict load: every key present, none extra, every shape right; else a CheckpointError that lists them."""
     arch = getattr(model, "arch", None)
     # A frozen batch norm drops the counter an nn.BatchNorm2d checkpoint carries, as the official loader does.
-    frozen = {f"{name}.num_batches_tracked" for name, m in model.named_modules() if isinstance(m, FrozenBatchNorm2d)}
+    frozen = {f"{name}.num_batches_tracked" for name, m in model.named_modules(remove_duplicate=False)  # MSCC's
+              if isinstance(m, FrozenBatchNorm2d)}                                        # backbone: 2 prefixes
     sd = _fill_aliases(model, {k: v for k, v in sd.items() if k not in frozen})
     expected = model.state_dict()
     missing = [k for k in expected if k not in sd]
@@ -301,6 +336,9 @@ def convert_checkpoint(src: str | Path, dst: str | Path, trust_pickle: bool = Fa
         raise CheckpointError(f"convert writes .npz files; got {dst}")
     check_output_path(dst, (src,), CheckpointError)
     sd = read_state_dict(src, trust_pickle)
+    if NPZ_ARCH_KEY in sd:
+        raise CheckpointError(f"{src} holds a tensor named {NPZ_ARCH_KEY}, the name convert gives the arch; it is "
+                              "no checkpoint of the models.")
     arrays = {k: v.detach().cpu().numpy() for k, v in sd.items()}
     arch = guess_arch(sd)
     if arch:
@@ -319,9 +357,16 @@ def convert_checkpoint(src: str | Path, dst: str | Path, trust_pickle: bool = Fa
 
 
 def _write_npz(fh, arrays: dict[str, np.ndarray]) -> None:
-    """``arrays`` as the ``.npy`` members of an uncompressed zip, as ``np.savez`` writes them; each key is a
-    member's name only (``np.savez`` takes them as keywords, so a parameter named ``file`` clashed and one
-    named ``allow_pickle`` vanished)."""
+    """``arrays`` as the ``.npy`` members of an uncompressed zip, as ``np.savez`` writes them, each key one
+    member (``np.savez`` takes them as keywords, so a parameter named ``file`` clashed and one named
+    ``allow_pickle`` vanished). A key that would not be one plain member name is refused: zipfile cuts a name
+    at a NUL (a duplicate that overwrote another key), numpy reads a key ending in ``.npy`` as another one,
+    and a path (``../x``) is a member some unzip tools write outside the folder."""
+    for key in arrays:
+        if (not key or "\0" in key or "/" in key or "\\" in key or key in (".", "..") or key.endswith(".npy")
+                or key.startswith(".")):
+            raise CheckpointError(f"the checkpoint's key {key!r} cannot be a .npz member name; it is no parameter "
+                                  "name of the models.")
     with zipfile.ZipFile(fh, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as archive:
         for key, value in arrays.items():
             with archive.open(f"{key}.npy", "w", force_zip64=True) as member:

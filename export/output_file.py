@@ -38,6 +38,7 @@ def _check(out: Path, sources: tuple, error: type[SofiEdgeError]) -> None:
 
 def temporary_path(out: Path) -> Path:
     """A fresh hidden name beside ``out`` to write to and rename from, starting with ``out``'s own name (at
-    most 64 characters of it, so that the name stays legal: a 245-character name is, and with a prefix and
+    most 64 bytes of it, so that the name stays legal: a 245-character name is, and with a prefix and
     suffix added it was not) so that a file a killed run left behind says whose it was."""
-    return out.with_name(f".{out.name[:64]}.sofi-edge-{secrets.token_hex(8)}.tmp")
+    head = os.fsdecode(os.fsencode(out.name)[:64])     # 64 bytes (a character may take 4), not characters
+    return out.with_name(f".{head}.sofi-edge-{secrets.token_hex(8)}.tmp")

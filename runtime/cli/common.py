@@ -37,8 +37,8 @@ def add_engine_flag(p: argparse.ArgumentParser, help: str | None = None) -> None
 
     p.add_argument("--engine", choices=ENGINE_CHOICES, default="auto",
                    help=help or "inference engine: auto (OpenVINO when installed and able to read the model, "
-                                "else onnxruntime; see docs/engines.md), onnxruntime, or openvino (the openvino "
-                                "extra)")
+                                "but onnxruntime for SOFI's custom-op export off Intel CPUs, where it measured "
+                                "faster; see docs/engines.md), onnxruntime, or openvino (the openvino extra)")
 
 
 MAX_SEED = 2**32 - 32         # numpy's RandomState takes 0 … 2^32 - 1, and the ensemble adds up to 31

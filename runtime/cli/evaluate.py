@@ -190,8 +190,8 @@ def register(subparsers) -> None:
                         "calc_auc.m, the ECD/YUD tables; default for ecd and yud) or step (SOFI's results.py "
                         "AA(); default for gsv, hlw, holicity and synthetic)")
     p.add_argument("--protocol", choices=PROTOCOLS, default=None,
-                   help="network input: default resize for gsv/holicity (official), crop for hlw (official) "
-                        "and synthetic")
+                   help="network input: default resize for gsv/holicity (official), crop for hlw (official), "
+                        "ecd, yud and synthetic (non-square photos)")
     add_lines_flags(p)
     add_camera_flags(p)
     p.add_argument("--camera", choices=("dataset",), default=None,

@@ -22,10 +22,12 @@ unwritten ``ray.data.Dataset`` of rows, to compose with other Ray Data steps, is
 Faults: actors are created with ``max_restarts=-1`` and their tasks with
 ``max_task_retries`` (Ray reruns a batch whose actor died and came back). When an
 execution still fails (an actor killed for good, a node lost), the rows already
-received are kept, and a new execution is started for the inputs not yet written, with
-batches of one (so an input that crashes its worker only holds back itself), up to
-``max_attempts`` executions. Inputs still missing then are listed in
-``Summary.pending`` (rerun to retry them); nothing is written twice.
+received are kept, and a new execution is started for the inputs not yet written, each
+alone (a block and a batch of one, one task at a time per actor, a failed task skipped), up
+to ``max_attempts`` executions: an input whose task failed on every try then gets a
+``WorkerCrashed`` error row and holds back no other. A Dataset's inputs, or more than
+``MAX_BLOCKS`` left, are retried in batches of one without that isolation. Inputs still
+missing then are listed in ``Summary.pending`` (rerun to retry them); nothing is written twice.
 
 Ray, Ray Data and pyarrow come with the ``ray`` extra and are imported only here (and
 in the modules this one loads); ``require_ray`` says which extra to install.
@@ -36,6 +38,7 @@ import contextlib
 import hashlib
 import logging
 import math
+import operator
 import os
 import socket
 import time
@@ -206,9 +209,19 @@ def _batch_size(batch_size: int | None, model: "_Model") -> int:
     """The images per model call: ``batch_size``, else the model's fixed batch, else ``DEFAULT_BATCH``."""
     if batch_size is None:
         return int(model.fixed_batch or DEFAULT_BATCH)
-    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
-        raise CollectionError(f"batch size ({batch_size!r}) must be an integer >= 1.")   # 0 was taken as "default"
-    return batch_size
+    if not _is_count(batch_size):            # 0 was taken as "default"
+        raise CollectionError(f"batch size ({batch_size!r}) must be an integer >= 1.")
+    return operator.index(batch_size)
+
+
+def _is_count(value) -> bool:
+    """Whether ``value`` is an integer (numpy's too, not a bool) >= 1."""
+    if isinstance(value, (bool, np.bool_)):
+        return False
+    try:
+        return operator.index(value) >= 1
+    except TypeError:
+        return False
 
 
 def _cluster_check(ray, actors: int | None, threads: int, gpus: float) -> int:
@@ -270,11 +283,12 @@ def _map(ds, model: _Model, *, actors: int, threads: int, batch_size: int, optio
             max_restarts=-1, max_task_retries=TASK_RETRIES)
 
 
-def run_is_relative(inputs) -> bool:
-    """Whether ``inputs`` (paths, not a Dataset) name any file or folder relative to the working directory."""
-    if isinstance(inputs, (str, Path)):
-        inputs = [inputs]
-    return isinstance(inputs, (list, tuple)) and any(not Path(p).is_absolute() for p in inputs)
+def run_is_relative(work, failed_rows: list[dict]) -> bool:
+    """Whether a path list's inputs (its work items and error rows; not a Dataset's) include a path relative
+    to the working directory."""
+    if not isinstance(work, list):
+        return False
+    return any(not Path(key).is_absolute() for key in [w.key for w in work] + [r[KEY] for r in failed_rows])
 
 
 @contextlib.contextmanager
@@ -357,12 +371,12 @@ def calibrate_dataset(inputs, model: str | Path | None = None, *, out: str | Pat
     m = _Model(ray, model, options, ship_model)
     size = _batch_size(batch_size, m)
     max_pixels = check_max_pixels(max_pixels)
-    if isinstance(part_rows, bool) or not isinstance(part_rows, int) or part_rows < 1:
+    if not _is_count(part_rows):
         raise CollectionError(f"rows per part ({part_rows!r}) must be an integer >= 1.")
     n_actors = _cluster_check(ray, actors, threads_per_actor, gpus_per_actor)
     folder = ResultsFolder(out)
     identity = m.identity(options, include_lines)
-    if run_is_relative(inputs):
+    if run_is_relative(work, failed_rows):
         # A row is found again by its input's path as given: from another folder, photos/x.jpg is another
         # file, and its row (the first folder's photo) was taken as done.
         identity["cwd"] = os.getcwd()
@@ -455,9 +469,10 @@ class _Run:
     def crashed(self, tries: int) -> None:
         """Error rows for the inputs an isolating execution left without one: each alone in its block, each
         killed its worker on every one of Ray's ``tries`` (a rerun would only crash again)."""
-        rows = [error_row(w.key, w.index, f"{w.key}: the worker calibrating this input died each of the {tries} "
-                          "times it was tried (a crash in a native library, or the memory ran out); the input is "
-                          "skipped", WORKER_CRASHED) for w in self.work if w.key not in self.writer.keys]
+        rows = [error_row(w.key, w.index, f"{w.key}: its task failed each of the {tries} times it was tried, alone "
+                          "(the worker died on it — a crash in a native library, or the memory ran out — or the "
+                          "cluster lost it); the input is skipped: delete its row's part to retry it", WORKER_CRASHED)
+                for w in self.work if w.key not in self.writer.keys]
         if rows:
             log.warning("%d input(s) crashed their worker every time (%s); each gets an error row", len(rows),
                         ", ".join(printable(r[KEY]) for r in rows[:5]) + (" …" if len(rows) > 5 else ""))

@@ -79,7 +79,9 @@ class ResultsFolder:
         meta = self.path / META_NAME
         if meta.exists() or meta.is_symlink():
             held = self._read_meta(meta)
-            if held != identity:
+            if "cwd" not in held and {k: v for k, v in identity.items() if k != "cwd"} == held:
+                pass                    # written before the working directory was recorded: the same run
+            elif held != identity:
                 diff = sorted(k for k in set(held) | set(identity) if held.get(k) != identity.get(k))
                 where = (f"; its inputs were given relative to {held['cwd']}: run from there"
                          if "cwd" in diff and isinstance(held.get("cwd"), str) else "")
@@ -107,8 +109,9 @@ class ResultsFolder:
             fd = os.open(path, flags | os.O_NONBLOCK | getattr(os, "O_NOFOLLOW", 0), 0o644)
         except OSError as exc:
             if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
-                raise CollectionError(f"{path} cannot be opened ({exc.strerror}): the folder {path.parent} is not "
-                                      "writable here; choose another --out.") from None
+                what = "writable" if flags & (os.O_WRONLY | os.O_RDWR) else "readable"
+                raise CollectionError(f"{path} cannot be opened ({exc.strerror}): it is not {what} here; fix its "
+                                      "permissions or choose another --out.") from None
             raise CollectionError(f"{path} cannot be opened ({exc.strerror or exc}); it is not the file sofi-edge "
                                   "writes there: remove it.") from None
         if not stat.S_ISREG(os.fstat(fd).st_mode):

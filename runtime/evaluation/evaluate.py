@@ -33,8 +33,11 @@ from runtime.pipeline.exif import exif_reading
 from runtime.pipeline.image import load_bgr, save_image
 
 LAYERS: dict[str, int | None] = {"final": None, "aux4": 4}
+# ECD and YUD have no official network loader: their photos are not square (ECD's include portraits), and
+# `resize` would stretch the image while the lines are normalised by the short side, so SOFI would sample its
+# line features off the image (reference: centre-crop arbitrary photos).
 DEFAULT_PROTOCOL: dict[str, str] = {"gsv": "resize", "holicity": "resize", "hlw": "crop", "synthetic": "crop",
-                                    "ecd": "resize", "yud": "resize"}
+                                    "ecd": "crop", "yud": "crop"}
 # How each dataset's horizon AUC is integrated in the tables it is compared with: SOFI's results.py
 # (``AA()``, a step) for its own datasets, Lezama's calc_auc.m (trapezoid) for the horizon benchmarks.
 DEFAULT_AUC: dict[str, str] = {"gsv": "step", "holicity": "step", "hlw": "step", "synthetic": "step",

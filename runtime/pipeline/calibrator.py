@@ -116,6 +116,7 @@ class Calibrator:
                 raise ModelRunError(f"{self.model.path}: out of memory padding the inputs to the model's fixed batch "
                                     f"of {fixed}; export it with a smaller --batch, or a dynamic one") from None
             out = self.model.run(chunk)
+            self.spec.check_arrays(out, fixed, str(self.model.path))     # before its rows are sliced off
             parts.append({k: v[:min(fixed, n - start)] for k, v in out.items()})
         return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 

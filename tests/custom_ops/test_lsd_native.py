@@ -220,7 +220,7 @@ def test_image_too_large_for_the_scale_is_an_error():
         lsd_native.detect(np.zeros((1000, 1000)), scale=64.0)   # the largest scale, 64000^2 px
     # Up-sampled to more than 2^27 pixels (and more than the image's own): ~5 GB of working arrays, refused
     # before any is allocated; up-sampling within the bound runs.
-    with pytest.raises(LineDetectorError, match="lower `scale`"):
+    with pytest.raises(LineDetectorError, match=r"\(image too large\); downscale the image or lower `scale`"):
         lsd_native.detect(np.zeros((200, 200)), scale=64.0)
     assert lsd_native.detect(np.zeros((100, 100)), scale=8.0).shape == (0, 5)
 

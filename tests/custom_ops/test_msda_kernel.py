@@ -371,7 +371,8 @@ def test_node_with_too_few_inputs_is_refused_at_load(n_inputs, msda_library):
 def test_node_with_an_input_or_output_left_out_is_refused_at_load(omit, outputs, msda_library):
     # The op's inputs and output are all required: such a node loaded, and its first run read a null tensor
     # (a segfault).
-    with pytest.raises(ort.capi.onnxruntime_pybind11_state.InvalidGraph, match="INVALID_GRAPH"):
+    with pytest.raises(ort.capi.onnxruntime_pybind11_state.InvalidGraph,
+                       match=r"is marked single but has an empty string|output size 0 not in range \[min=1"):
         _session(_crafted_graph(np.array([[4, 4]]), np.array([0]), omit=omit, outputs=outputs))
 
 

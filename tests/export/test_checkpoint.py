@@ -58,6 +58,36 @@ def test_sofi_training_file_saved_under_numpy_1_loads_without_trust(tmp_path):
                                   state_dict("sofi", 4)["transformer.level_embed"])
 
 
+class _ObjectDtype:
+    def __reduce__(self):
+        return (np.dtype, ("O8", False, True))
+
+
+class _ForgedDtype:
+    """Pickles as a float64 dtype whose state says it holds an object field and flags say it holds none."""
+
+    def __reduce__(self):
+        return (np.dtype, ("f8", False, True), (3, "|", None, ("a",), {"a": (_ObjectDtype(), 0)}, 8, 1, 0))
+
+
+class _ForgedArray:
+    def __reduce__(self):
+        return (np._core.multiarray._reconstruct, (np.ndarray, (0,), _ForgedDtype()),
+                (1, (2,), _ForgedDtype(), False, b"\x41" * 16))
+
+
+def test_a_numpy_value_of_a_forged_dtype_is_refused_without_trust(tmp_path):
+    # The allowed dtype classes take any state: reading such an array's field dereferenced the bytes the
+    # file wrote (0x4141..., a segfault). It loaded silently, waiting for code that would touch it.
+    path = tmp_path / "forged.pth"
+    torch.save({"model": {"w": torch.zeros(1)}, "args": _ForgedArray()}, path)
+    with pytest.raises(CheckpointError, match="holds a numpy value of a crafted dtype"):
+        read_state_dict(path)
+    torch.save({"model": {"w": torch.zeros(1)}, "args": argparse.Namespace(lr=np.float64(2e-4), k=np.arange(3))},
+               tmp_path / "plain.pth")
+    assert list(read_state_dict(tmp_path / "plain.pth")) == ["w"]         # real numpy values load as before
+
+
 def test_config_object_needs_trust_flag(tmp_path, ctrlc_weights):
     path = tmp_path / "ctrlc.pth"
     torch.save({"model": ctrlc_weights, "cfg": FakeCfgNode(MODEL="GPTran")}, path)
@@ -96,6 +126,14 @@ def test_batch_norm_counters_are_dropped_where_the_official_loader_drops_them(tm
     torch.save({"model": dict(sd, **{"input_proj.num_batches_tracked": counter})}, tmp_path / "other.pth")
     with pytest.raises(CheckpointError, match=r"unexpected 1 keys: input_proj.num_batches_tracked"):
         export.load_checkpoint(export.build_model("ctrlc"), tmp_path / "other.pth")
+    # MSCC holds its backbone under two prefixes (one module): the counter is dropped under both.
+    mscc = {k: torch.from_numpy(v) for k, v in state_dict("mscc", 1).items()}
+    for prefix in ("ctrlc.backbone", "backbone"):
+        mscc[f"{prefix}.0.body.bn1.num_batches_tracked"] = counter
+    torch.save({"model": mscc}, tmp_path / "mscc.pth")
+    model = export.load_checkpoint(export.build_model("mscc"), tmp_path / "mscc.pth")
+    key = next(k for k in ("backbone.0.body.conv1.weight", "ctrlc.backbone.0.body.conv1.weight") if k in mscc)
+    torch.testing.assert_close(model.state_dict()["backbone.0.body.conv1.weight"], mscc[key], rtol=0, atol=0)
 
 
 def test_thop_leftovers_are_ignored(tmp_path, ctrlc_weights):
@@ -172,6 +210,12 @@ def test_convert_to_npz_roundtrip_needs_no_pickle(tmp_path, ctrlc_weights):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ctrlc.npz", "ctrlc.pth", "link.npz", "target.txt"]
     # Each key is a member's name only: np.savez took them as keywords ('file' clashed with its first
     # argument, 'allow_pickle' vanished into its own).
+    for key in ("w.npy\0x", "a.npy", "../evil", "/abs", ".hidden", "__sofi_edge_arch__"):
+        torch.save({"w": torch.ones(2), key: torch.zeros(1)}, tmp_path / "bad.pth")
+        with pytest.raises(CheckpointError, match=r"cannot be a .npz member name|the name convert gives the arch"):
+            export.convert_checkpoint(tmp_path / "bad.pth", tmp_path / "bad.npz")
+        assert not (tmp_path / "bad.npz").exists()
+    (tmp_path / "bad.pth").unlink()
     odd = {"file": torch.arange(3.0), "allow_pickle": torch.ones(2), "w": torch.full((2, 2), 0.5)}
     torch.save(odd, tmp_path / "odd.pth")
     back = read_state_dict(export.convert_checkpoint(tmp_path / "odd.pth", tmp_path / "odd.npz"))

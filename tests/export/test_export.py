@@ -156,6 +156,9 @@ def test_outputs_that_cannot_be_written_are_refused_before_any_work(tmp_path, mo
     long = temporary_path(tmp_path / ("a" * 250 + ".onnx")).name
     assert len(long) == 96 and long.startswith("." + "a" * 64 + ".sofi-edge-") and long.endswith(".tmp")
     assert re.fullmatch(r"\.x\.onnx\.sofi-edge-[0-9a-f]{16}\.tmp", temporary_path(tmp_path / "x.onnx").name)
+    # 64 bytes of the name, not characters: 60 four-byte characters are a legal 245-byte name.
+    wide = temporary_path(tmp_path / ("\U0001F600" * 60 + ".onnx")).name
+    assert len(os.fsencode(wide)) == 96 and wide.startswith("." + "\U0001F600" * 16 + ".sofi-edge-")
     with pytest.raises(ExportError, match="cannot write .*a.onnx: File name too long"):
         export_onnx("ctrlc", tmp_path / ("a" * 300 + ".onnx"), random_init=True)
 

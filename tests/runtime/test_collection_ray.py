@@ -397,7 +397,14 @@ def test_a_model_that_cannot_run_stops_the_run_and_writes_no_row(ray_session, co
     assert res.returncode == 2 and "output 'pred_zvp' is float32[1, 2]" in res.stderr, res.stderr[-2000:]
 
 
+def test_numpy_integers_are_counts_too(ray_session, collection, tmp_path):
+    summary = calibrate_dataset([collection / "synth_000001.jpg"], out=tmp_path / "o.parquet", progress=False,
+                                batch_size=np.int64(2), part_rows=np.int32(4), actors=1)
+    assert summary.computed == 1
+
+
 @pytest.mark.parametrize("option, value, cause", [("batch_size", 0, r"batch size \(0\) must be an integer >= 1"),
+                                                  ("batch_size", 2.0, r"batch size \(2.0\) must be an integer"),
                                                   ("part_rows", 0, r"rows per part \(0\) must be an integer >= 1"),
                                                   ("max_pixels", -1, r"max_pixels must be a pixel count"),
                                                   ("threads_per_actor", 0, r"threads per actor \(0\) must be >= 1"),
@@ -574,6 +581,11 @@ def test_relative_inputs_resume_only_from_the_folder_they_were_given_in(ray_sess
     monkeypatch.chdir(tmp_path / "B")
     with pytest.raises(CollectionError, match=r"differs in cwd; its inputs were given relative to .*A: run from there"):
         calibrate_dataset(["photos"], out=out, actors=1, progress=False)
+    # A folder written before the working directory was recorded resumes as the same run.
+    record = json.loads((out / "_sofi_edge_run.json").read_text())
+    del record["cwd"]
+    (out / "_sofi_edge_run.json").write_text(json.dumps(record))
+    assert calibrate_dataset(["photos"], out=out, actors=1, progress=False).skipped == 1
     summary = calibrate_dataset([str(tmp_path / "B" / "photos")], out=tmp_path / "abs.parquet", actors=1,
                                 progress=False)
     assert summary.computed == 1 and "cwd" not in json.loads((tmp_path / "abs.parquet" / "_sofi_edge_run.json").read_text())

@@ -25,6 +25,7 @@ from runtime.evaluation import metrics as M
 from runtime.evaluation import synth
 from runtime.evaluation.datasets import lezama_yud_horizon, read_dataset
 from runtime.evaluation.evaluate import evaluate, summarize, write_outputs
+from tests.support.runtime_models import toy_model
 
 ECD_HEADER = ["file", "width", "height", "hor_a", "hor_b", "hor_c", "ecd_index", "lezama_split"]
 FLIP = np.diag([1.0, -1.0, 1.0])                          # y down ↔ YUD's y up
@@ -141,6 +142,12 @@ def test_ecd_cli_with_the_classical_calibrator_finds_rendered_horizons(tmp_path)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["confidence"]["auc@0.25_all"] == pytest.approx(M.auc_trapezoid(np.array(errors), 0.25))
     assert set(summary["subsets"]) == {"train", "test"}
+    # A network on these 320x240 photos gets the centre crop by default (resize stretched the image while
+    # the lines are normalised by the short side), and the rows record it.
+    model = toy_model(tmp_path / "toy.onnx", "sofi")
+    assert cli.main(["eval", "--dataset", "ecd", "--root", str(tmp_path / "ecd"), "--model", str(model),
+                     "--out", str(tmp_path / "net")]) == 0
+    assert json.loads((tmp_path / "net" / "summary.json").read_text())["protocol"] == "crop"
 
 
 def test_ecd_reader_rejects_other_files(tmp_path):

@@ -1139,9 +1139,10 @@ def test_openvino_reads_only_onnx(case, files, tmp_path):
     assert "tensorflow" not in res.stderr.lower() and len(stderr_lines(res)) == 1
 
 
-def _model_bytes_with(path: Path, extra_output: str, value: np.ndarray | None = None) -> bytes:
-    """The toy CTRL-C model with one more graph output: an Identity of pred_zvp, or ``value`` as a constant."""
-    model = onnx.load(str(toy_model(path, "ctrlc")))
+def _model_bytes_with(path: Path, extra_output: str, value: np.ndarray | None = None, batch: int | None = None) -> bytes:
+    """The toy CTRL-C model (``batch``: fixed) with one more graph output: an Identity of pred_zvp, or ``value``
+    as a constant."""
+    model = onnx.load(str(toy_model(path, "ctrlc", batch=batch)))
     if value is None:
         model.graph.node.append(helper.make_node("Identity", ["pred_zvp"], [extra_output]))
     else:
@@ -1169,6 +1170,12 @@ def test_an_output_that_is_not_batched_is_a_model_error(engine, value, files, tm
     cal = Calibrator(path, threads=1, engine=engine)
     with pytest.raises(ModelRunError, match=r"output 'extra' is \[(1)?\], not one row per input of the batch of 2"):
         cal.calibrate_batch([files["rocket"], files["rocket"]], errors="return")
+    # A graph with a fixed batch: each padded chunk is checked before its rows are sliced off (a scalar
+    # raised IndexError there, before the check).
+    fixed = tmp_path / "fixed.onnx"
+    fixed.write_bytes(_model_bytes_with(tmp_path / "toy2.onnx", "extra", value, batch=2))
+    with pytest.raises(ModelRunError, match=r"output 'extra' is \[(1)?\], not one row per input of the batch of 2"):
+        Calibrator(fixed, threads=1, engine=engine).calibrate(files["rocket"])
 
 
 def test_nan_line_logits_fail_that_input_not_the_json(files, tmp_path):
@@ -1209,8 +1216,9 @@ def test_the_metadata_walk_reads_a_bounded_number_of_fields(tmp_path):
     assert read_metadata_props(tmp_path / "toy.onnx")            # an export's few fields are read as before
 
 
-@pytest.mark.parametrize("engine", ["onnxruntime", "openvino"])
+@pytest.mark.parametrize("engine", ["onnxruntime", "openvino", "auto"])
 def test_a_model_path_that_is_no_file_says_what_it_is(engine, tmp_path):
+    # auto read the file's metadata to choose (a FIFO blocked it forever) before an engine said what it is.
     os.mkfifo(tmp_path / "fifo.onnx")
     (tmp_path / "folder.onnx").mkdir()
     for name, why in (("missing.onnx", "model file not found"), ("folder.onnx", "is a folder, not a model file"),

@@ -58,14 +58,20 @@ def custom_op_graph(model_path) -> bool:
     from runtime.pipeline.metadata import read_props_raw
     from runtime.pipeline.metadata_schema import PREFIX
 
+    from runtime.pipeline.session import model_file_problem
+
+    path = Path(model_path)
+    if model_file_problem(path):             # a FIFO would block the read: the engine names the problem
+        return False
     try:
-        return read_props_raw(Path(model_path)).get(PREFIX + "msda") == "custom"
+        return read_props_raw(path).get(PREFIX + "msda") == "custom"
     except (SofiEdgeError, OSError):
         return False
 
 
 def slower_on_openvino(custom_op: bool, vendor: str) -> bool:
-    """The measured exception to "OpenVINO is faster on the CPU": the custom-op graph off Intel CPUs."""
+    """The measured exception to "OpenVINO is faster on the CPU": the custom-op graph off Intel CPUs (an
+    unknown vendor counts as not Intel: onnxruntime is the engine without OpenVINO too)."""
     return custom_op and vendor != INTEL
 
 
@@ -99,7 +105,7 @@ def open_engine(model_path: str | Path, engine: str = "auto", providers=None, th
         reason = "auto: openvino is not installed"
     elif _wants_cuda(providers):
         reason = "auto: a CUDA provider was asked for or is available (OpenVINO runs on the CPU here)"
-    elif slower_on_openvino(custom_op_graph(model_path), vendor := cpu_vendor()):
+    elif (vendor := cpu_vendor()) != INTEL and slower_on_openvino(custom_op_graph(model_path), vendor):
         reason = (f"auto: SOFI's custom-op graph ran faster on onnxruntime than on OpenVINO on a CPU that is not "
                   f"Intel's ({vendor or 'vendor unknown'}; docs/engines.md)")
     else:
