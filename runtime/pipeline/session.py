@@ -6,6 +6,8 @@ model's metadata read from that same session.
 """
 from __future__ import annotations
 
+import contextlib
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -166,9 +168,15 @@ def open_session(model: str | Path | bytes, *, providers: str | list | None = No
     # The fusions exist from level "extended" on; below it there is nothing to turn off.
     fused = int(level) >= int(ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED) and not ort_fusions
     disabled = disabled_optimizers(wanted) if fused else []
+    # onnxruntime's Python layer retries a failed session on its fallback providers and prints a banner
+    # on stdout (into --json) saying so: on the CPU alone that retry is the same failure, made twice.
+    # Where CUDA was wanted the retry on the CPU is kept, and the banner goes to stderr.
+    fallback = CUDA in wanted
     try:
-        return ort.InferenceSession(source if isinstance(source, bytes) else str(source), options,
-                                    providers=wanted, disabled_optimizers=disabled)
+        with contextlib.redirect_stdout(sys.stderr) if fallback else contextlib.nullcontext():
+            return ort.InferenceSession(source if isinstance(source, bytes) else str(source), options,
+                                        providers=wanted, disabled_optimizers=disabled,
+                                        enable_fallback=int(fallback))
     except Exception as exc:         # onnxruntime raises its own pybind exception types
         if _needs_custom_op(exc):
             found = "is not registered" if library is None else f"did not load from {library}"

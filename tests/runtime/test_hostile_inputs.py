@@ -1225,3 +1225,16 @@ def test_a_model_path_that_is_no_file_says_what_it_is(engine, tmp_path):
                       ("fifo.onnx", r"is not a regular file \(a FIFO, device or socket\)")):
         with pytest.raises(ModelLoadError, match=why):
             Calibrator(tmp_path / name, threads=1, engine=engine)
+
+
+def test_a_session_that_fails_to_build_prints_nothing_on_stdout(files, tmp_path):
+    # A node whose op type is not UTF-8 fails session creation with a RuntimeError; onnxruntime's Python layer
+    # then retried on its fallback providers (the same CPU) and printed an "EP Error" banner on stdout, into
+    # the --json output.
+    model = onnx.load(str(toy_model(tmp_path / "toy.onnx", "ctrlc")))
+    model.graph.node.append(helper.make_node("ZzzOp", ["pred_zvp"], ["zz"]))
+    model.graph.output.append(helper.make_tensor_value_info("zz", onnx.TensorProto.FLOAT, None))
+    (tmp_path / "m.onnx").write_bytes(model.SerializeToString().replace(b"ZzzOp", b"Zzz\xffp"))
+    res = cli(["calibrate", files["rocket"], "--model", tmp_path / "m.onnx", "--engine", "onnxruntime", "--json"])
+    assert res.returncode == 2 and "onnxruntime cannot load" in res.stderr
+    assert res.stdout == "" and "EP Error" not in res.stderr
