@@ -519,7 +519,7 @@ def test_an_input_that_crashes_its_worker_every_time_gets_its_row_and_loses_no_o
     assert "1 input(s) crashed their worker every time" in res.stderr
     rows = {Path(r["input"]).name: r for r in read_table(out).to_pylist()}
     assert sorted(rows) == ["a0.jpg", "a1.jpg", "a1_CRASH.jpg", "a2.jpg", "a3.jpg", "big.jpg"]
-    assert rows["a1_CRASH.jpg"]["error_type"] == "WorkerCrashed" and "died each of the 3 times" in \
+    assert rows["a1_CRASH.jpg"]["error_type"] == "WorkerCrashed" and "its task failed each of the 3 times" in \
         rows["a1_CRASH.jpg"]["error"]
     assert rows["big.jpg"]["error_type"] == "InputTooLargeError" and "over the limit of 0.1 MP" in rows["big.jpg"]["error"]
     assert all(rows[f"a{i}.jpg"]["ok"] for i in range(4))
