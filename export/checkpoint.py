@@ -363,8 +363,8 @@ def _write_npz(fh, arrays: dict[str, np.ndarray]) -> None:
     at a NUL (a duplicate that overwrote another key), numpy reads a key ending in ``.npy`` as another one,
     and a path (``../x``) is a member some unzip tools write outside the folder."""
     for key in arrays:
-        if (not key or "\0" in key or "/" in key or "\\" in key or key in (".", "..") or key.endswith(".npy")
-                or key.startswith(".")):
+        if (not key or "\0" in key or "/" in key or "\\" in key or key.startswith(".")
+                or key.endswith(".npy")):
             raise CheckpointError(f"the checkpoint's key {key!r} cannot be a .npz member name; it is no parameter "
                                   "name of the models.")
     with zipfile.ZipFile(fh, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as archive:

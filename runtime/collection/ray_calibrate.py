@@ -467,14 +467,14 @@ class _Run:
                 close()                   # stops the executor and its actors when we leave early
 
     def crashed(self, tries: int) -> None:
-        """Error rows for the inputs an isolating execution left without one: each alone in its block, each
-        killed its worker on every one of Ray's ``tries`` (a rerun would only crash again)."""
+        """Error rows for the inputs an isolating execution left without one: each alone in its block, its task
+        failed on every one of Ray's ``tries`` (a worker that died on it, or a task the cluster lost)."""
         rows = [error_row(w.key, w.index, f"{w.key}: its task failed each of the {tries} times it was tried, alone "
                           "(the worker died on it — a crash in a native library, or the memory ran out — or the "
                           "cluster lost it); the input is skipped: delete its row's part to retry it", WORKER_CRASHED)
                 for w in self.work if w.key not in self.writer.keys]
         if rows:
-            log.warning("%d input(s) crashed their worker every time (%s); each gets an error row", len(rows),
+            log.warning("%d input(s) failed their task every time (%s); each gets an error row", len(rows),
                         ", ".join(printable(r[KEY]) for r in rows[:5]) + (" …" if len(rows) > 5 else ""))
             self.writer.add(rows)
             self._count()

@@ -516,7 +516,7 @@ def test_an_input_that_crashes_its_worker_every_time_gets_its_row_and_loses_no_o
     env = {"PYTHONPATH": os.pathsep.join([str(hook), str(REPO)]), "SOFI_EDGE_TEST_CRASH": "1"}
     res = cli(args, timeout=400, env=env)
     assert res.returncode == 1, res.stderr
-    assert "1 input(s) crashed their worker every time" in res.stderr
+    assert "1 input(s) failed their task every time" in res.stderr
     rows = {Path(r["input"]).name: r for r in read_table(out).to_pylist()}
     assert sorted(rows) == ["a0.jpg", "a1.jpg", "a1_CRASH.jpg", "a2.jpg", "a3.jpg", "big.jpg"]
     assert rows["a1_CRASH.jpg"]["error_type"] == "WorkerCrashed" and "its task failed each of the 3 times" in \

@@ -62,10 +62,10 @@ def test_auto_picks_the_engine_the_measurements_found_faster_for_each_export(exp
     # 0.84x in two runs; an Intel Xeon: 1.12-1.19x), docs/engines.md.
     from runtime.pipeline.engines.choice import INTEL, cpu_vendor, custom_op_graph, slower_on_openvino
 
-    assert slower_on_openvino(True, "AuthenticAMD") and slower_on_openvino(True, "")
-    assert not slower_on_openvino(True, INTEL) and not slower_on_openvino(False, "AuthenticAMD")
     custom, plain = exported("sofi", "custom", "street").path, exported("sofi", "grid_sample", "street").path
     assert custom_op_graph(custom) and not custom_op_graph(plain)
+    assert slower_on_openvino(custom, "AuthenticAMD") and slower_on_openvino(custom, "")
+    assert not slower_on_openvino(custom, INTEL) and not slower_on_openvino(plain, "AuthenticAMD")
     want = "openvino" if cpu_vendor() == INTEL else "onnxruntime"
     auto = Calibrator(custom, threads=1)
     assert auto.engine == want and ("not Intel's" in auto.engine_reason) == (want == "onnxruntime")

@@ -57,7 +57,6 @@ def custom_op_graph(model_path) -> bool:
     False where it cannot be read (the engines then say what is wrong with the file)."""
     from runtime.pipeline.metadata import read_props_raw
     from runtime.pipeline.metadata_schema import PREFIX
-
     from runtime.pipeline.session import model_file_problem
 
     path = Path(model_path)
@@ -69,10 +68,11 @@ def custom_op_graph(model_path) -> bool:
         return False
 
 
-def slower_on_openvino(custom_op: bool, vendor: str) -> bool:
-    """The measured exception to "OpenVINO is faster on the CPU": the custom-op graph off Intel CPUs (an
-    unknown vendor counts as not Intel: onnxruntime is the engine without OpenVINO too)."""
-    return custom_op and vendor != INTEL
+def slower_on_openvino(model_path, vendor: str) -> bool:
+    """The measured exception to "OpenVINO is faster on the CPU": SOFI's custom-op graph off Intel CPUs (an
+    unknown vendor counts as not Intel: onnxruntime is the engine without OpenVINO too). The vendor is tested
+    first, so on Intel CPUs the file's metadata is not read."""
+    return vendor != INTEL and custom_op_graph(model_path)
 
 
 def _wants_cuda(providers) -> bool:
@@ -105,7 +105,7 @@ def open_engine(model_path: str | Path, engine: str = "auto", providers=None, th
         reason = "auto: openvino is not installed"
     elif _wants_cuda(providers):
         reason = "auto: a CUDA provider was asked for or is available (OpenVINO runs on the CPU here)"
-    elif (vendor := cpu_vendor()) != INTEL and slower_on_openvino(custom_op_graph(model_path), vendor):
+    elif slower_on_openvino(model_path, vendor := cpu_vendor()):
         reason = (f"auto: SOFI's custom-op graph ran faster on onnxruntime than on OpenVINO on a CPU that is not "
                   f"Intel's ({vendor or 'vendor unknown'}; docs/engines.md)")
     else:
