@@ -452,6 +452,8 @@ def _medoid(results: list[ClassicalCalibration]) -> ClassicalCalibration:
     """The result whose horizon heights at the left and right borders are nearest (in the larger of the
     two differences, the benchmarks' horizon error) to the results' median heights; the first on ties
     (or when no horizon crosses both side borders: a camera rolled by 90°)."""
+    if len(results) == 1:
+        return results[0]
     lines = np.array([r.horizon for r in results], np.float64)                      # [R, 3], b ≥ 0
     width = float(results[0].image_size[0])
     crossing = lines[:, 1] > 1e-9

@@ -66,7 +66,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from runtime.classical.vanishing import ManhattanFit, VPParams, log10_nfa, segment_geometry, sin2_to_points
+from runtime.classical.vanishing import (ManhattanFit, VPParams, log10_nfa, msac_gain, segment_geometry,
+                                        sin2_to_points)
 
 
 KNOWN_FOCAL_SIGMA = 0.01           # σ(log f) of a focal the caller gives (a lens calibration's, about 1 %)
@@ -152,13 +153,19 @@ def point_from_lines(lines_unit: np.ndarray, weight: np.ndarray,
     return v, cov
 
 
-def _segment_residuals(vps: np.ndarray, label: np.ndarray, geo: dict) -> tuple[np.ndarray, np.ndarray]:
-    """Signed ``sin θ`` ``[K]`` of segments to the VP ``vps[label]`` and ``∂ sin θ/∂vp`` ``[K, 3]``
-    (the formula of ``vanishing.residuals``)."""
-    v = vps[label]
+def _cross3(a: np.ndarray, b) -> np.ndarray:
+    """``a × b`` of two 3-vectors (``np.cross``'s products, without its per-call overhead)."""
+    a0, a1, a2 = (float(x) for x in a)
+    b0, b1, b2 = (float(x) for x in b)
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
+def _segment_residuals(v: np.ndarray, geo: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Signed ``sin θ`` ``[K]`` of segments to the VP ``v`` (``[3]``, or ``[K, 3]``: one per segment) and
+    ``∂ sin θ/∂vp`` ``[K, 3]`` (the formula of ``vanishing.residuals``)."""
     lines, m, t = geo["lines"], geo["mid"], geo["length"]
     num = (lines * v).sum(1)
-    a, b = v[:, 0] - m[:, 0] * v[:, 2], v[:, 1] - m[:, 1] * v[:, 2]
+    a, b = v[..., 0] - m[:, 0] * v[..., 2], v[..., 1] - m[:, 1] * v[..., 2]
     q = np.maximum(np.hypot(a, b), 1e-12)
     g = np.stack([a, b, -a * m[:, 0] - b * m[:, 1]], axis=1)
     return num / (t * q), (lines - (num / (q * q))[:, None] * g) / (t * q)[:, None]
@@ -170,13 +177,12 @@ def point_from_segments(v0: np.ndarray, geo: dict, weight: np.ndarray, noise: fl
     Gauss–Newton from ``v0`` on the sphere, and its covariance ``[3, 3]`` (tangent plane, σ from the
     residuals, at least ``noise``)."""
     v = _unit(v0)
-    label = np.zeros(len(weight), np.int64)
     ws = np.sqrt(weight / weight.mean())
     cov = np.zeros((3, 3))
     for it in range(iterations + 1):
-        e1 = _unit(np.cross(v, [1.0, 0.0, 0.0] if abs(v[0]) < 0.9 else [0.0, 1.0, 0.0]))
-        e2 = np.cross(v, e1)
-        r, dr = _segment_residuals(v[None], label, geo)
+        e1 = _unit(_cross3(v, (1.0, 0.0, 0.0) if abs(v[0]) < 0.9 else (0.0, 1.0, 0.0)))
+        e2 = _cross3(v, e1)
+        r, dr = _segment_residuals(v, geo)
         J = np.stack([dr @ e1, dr @ e2], axis=1) * ws[:, None]
         rw = r * ws
         H = J.T @ J + 1e-12 * np.eye(2)
@@ -230,11 +236,7 @@ def horizontal_vps(geo: dict, zenith: np.ndarray | None, tau2: float, vp: VPPara
     hyp = np.concatenate([hyp, *(s[None] for s in seeds)]) if seeds else hyp
     norms = np.linalg.norm(hyp, axis=1)
     hyp = hyp[norms > 1e-12] / norms[norms > 1e-12, None]
-    gain = sin2_to_points(hyp, sub, fast=True)        # → length·max(0, 1 − sin²/τ²), in place
-    gain *= np.float32(-1.0 / tau2)
-    gain += 1
-    np.maximum(gain, 0, out=gain)
-    gain *= length.astype(np.float32)
+    gain = msac_gain(hyp, sub, tau2)
     alive = np.ones(len(idx), bool)
     n_used = len(idx)
     noise = math.sin(math.radians(hp.noise_floor_deg))
@@ -319,12 +321,7 @@ def line_support(offsets: np.ndarray, n: np.ndarray, geo: dict, tau2: float, pea
     top = np.argsort(-geo["length"], kind="stable")[:points]
     horizons = np.stack([np.full(len(offsets), n[0]), np.full(len(offsets), n[1]), -offsets], axis=1)
     pts = np.cross(geo["lines"][top][None, :, :], horizons[:, None, :]).reshape(-1, 3)
-    gain = sin2_to_points(pts, geo, fast=True)        # → length·max(0, 1 − sin²/τ²), in place
-    gain *= np.float32(-1.0 / tau2)
-    gain += 1
-    np.maximum(gain, 0, out=gain)
-    gain *= length
-    gain = gain.reshape(len(offsets), len(top), -1)
+    gain = msac_gain(pts, geo, tau2).reshape(len(offsets), len(top), -1)
     alive = np.ones((len(offsets), len(length)), np.float32)
     rows = np.arange(len(offsets))
     out = np.zeros(len(offsets))

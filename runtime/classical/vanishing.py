@@ -44,9 +44,12 @@ from dataclasses import dataclass
 import numpy as np
 
 _TINY = 1e-12
-_CROSS = np.array([[[0, 0, 0], [0, 0, -1], [0, 1, 0]],          # _CROSS[k] @ u = e_k × u
-                   [[0, 0, 1], [0, 0, 0], [-1, 0, 0]],
-                   [[0, -1, 0], [1, 0, 0], [0, 0, 0]]], np.float64)
+_CHUNK_ELEMENTS = 1 << 18                # float32 elements: 1 MB
+# e_k × u = _CROSS_SIGN[k] · u[_CROSS_AXIS[k]]: (0, −u₂, u₁), (u₂, 0, −u₀), (−u₁, u₀, 0)
+_CROSS_AXIS = np.array([[0, 2, 1], [2, 0, 0], [1, 0, 0]])
+_CROSS_SIGN = np.array([[0.0, -1.0, 1.0], [1.0, 0.0, -1.0], [-1.0, 1.0, 0.0]])
+_EYE3 = np.eye(3)
+_EYE3.setflags(write=False)
 
 
 @dataclass(frozen=True)
@@ -135,7 +138,7 @@ def sin2_to_points(vps: np.ndarray, geo: dict[str, np.ndarray], fast: bool = Fal
     np.square(num, out=num)
     np.maximum(den, tiny, out=den)
     num /= den
-    num[degenerate] = 1.0
+    np.copyto(num, 1.0, where=degenerate)
     return num
 
 
@@ -167,9 +170,9 @@ def _rotvec(w: np.ndarray) -> np.ndarray:
     angle = float(np.linalg.norm(w))
     if angle < 1e-12:
         return np.eye(3)
-    k = w / angle
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + math.sin(angle) * kx + (1 - math.cos(angle)) * (kx @ kx)
+    k0, k1, k2 = (float(x) / angle for x in w)
+    kx = np.array([[0.0, -k2, k1], [k2, 0.0, -k0], [-k1, k0, 0.0]])
+    return _EYE3 + math.sin(angle) * kx + (1 - math.cos(angle)) * (kx @ kx)
 
 
 # --------------------------------------------------------------------------- hypotheses
@@ -221,30 +224,64 @@ def hypotheses(geo: dict[str, np.ndarray], params: VPParams, rng: np.random.Gene
     return frames[ok], focal[ok]
 
 
+def _chunk_rows(n_cols: int, per_row: int = 1) -> int:
+    """Rows of ``per_row`` points each per chunk, so that a chunk's ``[rows·per_row, n_cols]`` float32
+    temporaries stay near the size of a core's L2 cache: one pass over arrays of several MB ran at
+    0.6× the speed in chunks (RANSAC's 1024 hypotheses × 3 VPs × 400 segments: 4.7 against 2.9 ms)."""
+    return max(1, _CHUNK_ELEMENTS // max(1, n_cols * per_row))
+
+
+def msac_gain(points: np.ndarray, geo: dict[str, np.ndarray], tau2: float) -> np.ndarray:
+    """``[P, N]`` float32 MSAC gains ``length·max(0, 1 − sin²θ/τ²)`` of every segment for every point
+    ``[P, 3]`` (float32 ``sin2_to_points``)."""
+    n = len(geo["length"])
+    length = geo["length"].astype(np.float32)
+    out = np.empty((len(points), n), np.float32)
+    step = _chunk_rows(n)
+    for i in range(0, len(points), step):
+        gain = sin2_to_points(points[i:i + step], geo, fast=True)
+        gain *= np.float32(-1.0 / tau2)               # 1 − sin²/τ², clipped at 0, in place
+        gain += 1
+        np.maximum(gain, 0, out=gain)
+        np.multiply(gain, length, out=out[i:i + step])
+    return out
+
+
 def score_frames(frames: np.ndarray, focal: np.ndarray, geo: dict[str, np.ndarray], tau2: float) -> np.ndarray:
     """MSAC score ``[M]`` of each frame: Σ length·max(0, 1 − sin²θ/τ²), θ to the nearest of its three VPs."""
-    m = len(frames)
+    m, n = len(frames), len(geo["length"])
     vps = vps_of(frames, focal).reshape(3 * m, 3)
-    gain = sin2_to_points(vps, geo, fast=True).reshape(m, 3, -1).min(axis=1)
-    gain *= np.float32(-1.0 / tau2)                   # 1 − sin²/τ², clipped at 0, in place
-    gain += 1
-    np.maximum(gain, 0, out=gain)
-    return (gain @ geo["length"].astype(np.float32)).astype(np.float64)
+    length = geo["length"].astype(np.float32)
+    out = np.empty(m)
+    step = _chunk_rows(n, 3)
+    for i in range(0, m, step):
+        gain = sin2_to_points(vps[3 * i:3 * (i + step)], geo, fast=True).reshape(-1, 3, n).min(axis=1)
+        gain *= np.float32(-1.0 / tau2)               # 1 − sin²/τ², clipped at 0, in place
+        gain += 1
+        np.maximum(gain, 0, out=gain)
+        out[i:i + step] = gain @ length
+    return out
 
 
 # --------------------------------------------------------------------------- refinement
 
+def _cross_pick(label: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What ``residuals`` needs of a labelling ``[K]`` to form ``e_k × u`` row by row (the labels stay
+    fixed through a refinement, so this is made once for all its steps)."""
+    return np.arange(len(label))[:, None], _CROSS_AXIS[label], _CROSS_SIGN[label]
+
+
 def residuals(base: np.ndarray, focal_n: float, label: np.ndarray, geo: dict, w_sqrt: np.ndarray,
-              with_focal: bool = True) -> tuple[np.ndarray, np.ndarray]:
+              with_focal: bool = True, pick: tuple | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Signed, weighted ``sin θ`` ``[K]`` of each labelled segment to its VP, and the Jacobian ``[K, 3|4]``.
 
     ``base`` ``[3, 3]`` has the directions as columns; the parameters are a rotation
     ``ω`` applied on the right (``d_k = base·R(ω)·e_k``, so ``∂d_k/∂ω = −base·[e_k]×``)
-    and ``log f`` (the last column, when ``with_focal``), all at zero.
+    and ``log f`` (the last column, when ``with_focal``), all at zero. ``pick``: ``_cross_pick(label)``.
     """
     f = focal_n
-    d = base.T[label]                                 # [K, 3] each segment's own direction
-    vp = np.stack([f * d[:, 0], f * d[:, 1], d[:, 2]], axis=1)
+    scale = np.array([f, f, 1.0])
+    vp = base.T[label] * scale                        # [K, 3] each segment's own VP
     lines, m, t = geo["lines"], geo["mid"], geo["length"]
     num = (lines * vp).sum(1)
     a, b = vp[:, 0] - m[:, 0] * vp[:, 2], vp[:, 1] - m[:, 1] * vp[:, 2]
@@ -253,9 +290,9 @@ def residuals(base: np.ndarray, focal_n: float, label: np.ndarray, geo: dict, w_
     # ∂r/∂vp = (l − (num/q²)·g) / (|t|·q), g = ∂(q²/2)/∂vp = (a, b, −a·m_x − b·m_y)
     g = np.stack([a, b, -a * m[:, 0] - b * m[:, 1]], axis=1)
     dr_dvp = (lines - (num / (q * q))[:, None] * g) / (t * q)[:, None]
-    dr_dd = dr_dvp * np.array([f, f, 1.0])
-    u = dr_dd @ base                                  # the gradient in the frame's own axes
-    cols = [np.matmul(_CROSS[label], u[:, :, None])[:, :, 0]]     # e_k × u
+    u = (dr_dvp * scale) @ base                       # the gradient in the frame's own axes
+    rows, axis, sign = pick if pick is not None else _cross_pick(label)
+    cols = [sign * u[rows, axis]]                     # e_k × u
     if with_focal:
         cols.append((dr_dvp[:, :2] * vp[:, :2]).sum(1, keepdims=True))
     return w_sqrt * r, w_sqrt[:, None] * np.concatenate(cols, axis=1)
@@ -276,14 +313,17 @@ def refine(frame: np.ndarray, focal_n: float, label: np.ndarray, geo: dict, weig
     f = float(fixed_focal if fixed_focal is not None else focal_n)
     with_focal = fixed_focal is None
     w_sqrt = np.sqrt(weight)
-    r, J = residuals(base, f, label, geo, w_sqrt, with_focal)
+    pick = _cross_pick(label)
+    r, J = residuals(base, f, label, geo, w_sqrt, with_focal, pick)
     cost, mu = float(r @ r), 1e-3
     for _ in range(iterations):
         H, g = J.T @ J, J.T @ r
-        step = np.linalg.solve(H + mu * np.diag(np.diag(H) + 1e-12), -g)
+        damped = H.copy()
+        damped.flat[::len(H) + 1] += mu * (H.diagonal() + 1e-12)
+        step = np.linalg.solve(damped, -g)
         base_new = base @ _rotvec(step[:3])
         f_new = f * math.exp(step[3]) if with_focal else f
-        r_new, J_new = residuals(base_new, f_new, label, geo, w_sqrt, with_focal)
+        r_new, J_new = residuals(base_new, f_new, label, geo, w_sqrt, with_focal, pick)
         c_new = float(r_new @ r_new)
         if c_new < cost:
             done = cost - c_new < 1e-10 * max(cost, 1e-30)
@@ -312,21 +352,31 @@ def _log_binomial_coefficients(n: int) -> np.ndarray:
     return out
 
 
-def log10_binomial_tail(n: int, k: np.ndarray, p: float | np.ndarray) -> np.ndarray:
-    """``log10 P[Binomial(n, p) ≥ k]`` for each ``k`` ``[V]``; for probabilities ``p`` ``[P]`` (in (0, 1)),
-    ``[P, V]`` with ``k`` ``[V]`` or ``[P, V]``. Vectorised over the tail terms. ``k > n`` is clipped to ``n``
-    (conservative: ``P[X = n]``, not −∞)."""
-    k = np.asarray(k, np.int64)
-    ps = np.atleast_1d(np.asarray(p, np.float64))
+@functools.lru_cache(maxsize=64)
+def _log_tail_table(n: int, ps: tuple[float, ...]) -> np.ndarray:
+    """``ln P[Binomial(n, p) ≥ k]`` ``[P, n + 1]`` for k = 0…n, each p of ``ps`` (read-only: one fit tests the
+    same n and precisions for every labelling, so only the counts change)."""
+    p = np.asarray(ps, np.float64)
     j = np.arange(n + 1)
-    logpmf = (_log_binomial_coefficients(n)[None] + j[None] * np.log(ps)[:, None]
-              + (n - j)[None] * np.log1p(-ps)[:, None])                       # [P, n + 1]
+    logpmf = (_log_binomial_coefficients(n)[None] + j[None] * np.log(p)[:, None]
+              + (n - j)[None] * np.log1p(-p)[:, None])                        # [P, n + 1]
     # tail[k] = log Σ_{j ≥ k} pmf(j), a reversed log-cumulative-sum
     top = np.maximum.accumulate(logpmf[:, ::-1], axis=1)[:, ::-1]
     peak = logpmf.max(axis=1, keepdims=True)
     with np.errstate(divide="ignore"):
         tail = np.log(np.cumsum(np.exp(logpmf - peak)[:, ::-1], axis=1)[:, ::-1]) + peak
     tail = np.maximum(tail, top)                      # guard the far tail against underflow to -inf
+    tail.setflags(write=False)
+    return tail
+
+
+def log10_binomial_tail(n: int, k: np.ndarray, p: float | np.ndarray) -> np.ndarray:
+    """``log10 P[Binomial(n, p) ≥ k]`` for each ``k`` ``[V]``; for probabilities ``p`` ``[P]`` (in (0, 1)),
+    ``[P, V]`` with ``k`` ``[V]`` or ``[P, V]``. ``k > n`` is clipped to ``n`` (conservative: ``P[X = n]``,
+    not −∞)."""
+    k = np.asarray(k, np.int64)
+    ps = np.atleast_1d(np.asarray(p, np.float64))
+    tail = _log_tail_table(int(n), tuple(float(x) for x in ps))
     kk = np.broadcast_to(k, (len(ps), k.shape[-1]))
     out = np.where(kk <= 0, 0.0, np.take_along_axis(tail, np.clip(kk, 0, n), axis=1) / math.log(10))
     return out[0] if np.ndim(p) == 0 else out
