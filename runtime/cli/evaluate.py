@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 from pathlib import Path
@@ -112,6 +113,17 @@ def _check_dataset_camera(args: argparse.Namespace) -> str | None:
     return None
 
 
+def _unwritable(out: Path) -> str | None:
+    """Why the results cannot be written into the folder ``out`` (made if missing), or None."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        return f"--out {out}: cannot make the folder ({exc.strerror or exc})"
+    if not os.access(out, os.W_OK | os.X_OK):
+        return f"--out {out}: the folder is not writable"
+    return None
+
+
 def _run_one(args: argparse.Namespace, out: Path, summary_out: dict | None = None) -> int:
     """One evaluation with ``args`` (``args.seed``) into ``out``; its summary also into ``summary_out``."""
     from runtime.evaluation.datasets import read_dataset
@@ -121,11 +133,16 @@ def _run_one(args: argparse.Namespace, out: Path, summary_out: dict | None = Non
     if (why := check_ensemble(args) or check_camera(args) or check_engine(args)
             or _check_dataset_camera(args)) is not None:
         return error_exit(PROG, why)
+    if args.limit is not None and args.limit < 1:
+        return error_exit(PROG, f"--limit must be at least 1 (got {args.limit}); leave it out for every image")
     protocol = args.protocol or DEFAULT_PROTOCOL[args.dataset]
     try:
         items, split = read_dataset(args.dataset, args.root, args.split)
+        if args.official_lines and any(item.lines is None for item in items):
+            return error_exit(PROG, f"--official-lines: the {args.dataset} layout ships no line files; leave it out "
+                                    "(LSD detects the segments)")
         if args.limit is not None:
-            items = items[: max(0, args.limit)]
+            items = items[:args.limit]
         extra = {k: v for k, v in classical_options(args).items() if k != "lines"} if args.model == "classical" else {
             "providers": args.provider, "threads": args.threads, "protocol": protocol,
             "selection": args.selection, "seed": args.seed, "engine": args.engine}
@@ -136,6 +153,8 @@ def _run_one(args: argparse.Namespace, out: Path, summary_out: dict | None = Non
             print(f"{PROG}: engine {engine} ({reason})", file=sys.stderr)
     except SofiEdgeError as exc:
         return error_exit(PROG, exc)
+    if (why := _unwritable(out)) is not None:          # found now, not after hours of calibration
+        return error_exit(PROG, why)
     show = args.progress if args.progress is not None else sys.stderr.isatty()
     progress = Progress(len(items), show)
     run_ = evaluate(items, predictor, official_lines=args.official_lines, progress=progress.step, camera=args.camera)
@@ -157,7 +176,7 @@ def _run_one(args: argparse.Namespace, out: Path, summary_out: dict | None = Non
     for name, msg in run_.failures:
         print(f"{PROG}: {printable(name)}: {printable(str(msg))}; skipped", file=sys.stderr)
     _print_summary(summary, paths)
-    return 1 if run_.failures else 0
+    return 2 if not run_.rows else 1 if run_.failures else 0
 
 
 def register(subparsers) -> None:
@@ -172,7 +191,8 @@ def register(subparsers) -> None:
                     "of the image height) by the official formulas; mean/median/max and the horizon AUC at "
                     "0.10/0.15/0.25 (an image that fails counts as a miss); writes per_image.csv, summary.json "
                     "and cumulative_errors.png. "
-                    "Exit status 1 if some images failed (listed in the summary), 2 if nothing could run.")
+                    "Exit status 1 if some images failed (listed in the summary), 2 if nothing could run (every "
+                    "image failed, or the data, model or --out folder cannot be used).")
     p.add_argument("--dataset", required=True, choices=DATASETS)
     p.add_argument("--root", required=True, metavar="DIR", help="dataset folder (see the README for each layout)")
     p.add_argument("--model", required=True, metavar="MODEL.onnx",

@@ -34,6 +34,7 @@ import csv
 import io
 import math
 import os
+import warnings
 import zipfile
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -120,6 +121,12 @@ class Item:
                                                         # image is then a failure of the run, not evaluated
 
 
+# Bounds on an annotation's numbers: beyond them a file is not an image's annotation, and the errors would
+# overflow (a focal of 1e308 px made f_n = inf and the errors NaN).
+MAX_FOCAL_PX = 1e7                  # a 0.0001° field of view across a 2000 px side
+MIN_FOCAL_PX = 1e-3
+MAX_COORDINATE_PX = 1e7             # a point (horizon, principal point) this far from the image
+
 MAX_SPLIT_BYTES = 1 << 24           # 16 MiB: the largest official split (GSV, HLW) is under 1 MB; csv takes ~10× in memory
 
 
@@ -196,8 +203,9 @@ def read_gsv(root: Path, split: Path) -> list[Item]:
     items = []
     for n, row in enumerate(_rows(split), 1):
         v = [_float(row, i, split, n) for i in range(2, 10)]
-        if not (0 < v[0] < 180 and v[3] > 0):
-            raise DatasetError(f"{split}:{n}: FoV {v[0]:g}° and focal {v[3]:g} px must be positive (FoV below 180°).")
+        if not (0 < v[0] < 180 and 0 < v[3] <= MAX_FOCAL_PX):
+            raise DatasetError(f"{split}:{n}: FoV {v[0]:g}° and focal {v[3]:g} px must be positive (FoV below 180°, "
+                               f"the focal at most {MAX_FOCAL_PX:g} px).")
         gt = GroundTruth(pitch=v[1], roll=v[2], focal_px=v[3], hvps=np.array(v[4:8]).reshape(2, 2))
         problem = _outside(root, row[0], f"{split}:{n}") or _outside(root, row[1], f"{split}:{n}")
         items.append(Item(row[0], root / row[0], root / row[1], GroundTruth() if problem else gt, problem=problem))
@@ -212,7 +220,13 @@ def read_hlw(root: Path, split: Path) -> list[Item]:
         problem = _outside(root, row[0], f"{split}:{n}")
         if hl[:2] == hl[2:]:
             problem = problem or f"{split}:{n}: the horizon's two points coincide ({hl[0]:g}, {hl[1]:g}); no line."
-        items.append(Item(row[0], root / row[0], root / row[0].replace(".jpg", "_line.csv"),
+        if max(abs(v) for v in hl) > MAX_COORDINATE_PX:
+            problem = problem or (f"{split}:{n}: the horizon's points {hl} lie beyond {MAX_COORDINATE_PX:g} px of "
+                                  "the centre; they are not an image's.")
+        # The official layout: images/x.jpg's segments are images/x_line.csv (the name's suffix replaced).
+        suffix = Path(row[0]).suffix
+        line_file = root / ((row[0][: -len(suffix)] if suffix else row[0]) + "_line.csv")
+        items.append(Item(row[0], root / row[0], line_file,
                           GroundTruth() if problem else GroundTruth(horizon_hlw=hl), problem=problem))
     return items
 
@@ -304,8 +318,11 @@ def read_ecd(root: Path, split: Path) -> list[Item]:
                 line = tuple(float(row[k]) for k in ("hor_a", "hor_b", "hor_c"))
             except (TypeError, ValueError):
                 raise DatasetError(f"{split}:{n}: hor_a/hor_b/hor_c are not numbers ({vals!r}).") from None
-            if not all(math.isfinite(v) for v in line) or line[0] == 0 and line[1] == 0:
-                raise DatasetError(f"{split}:{n}: the horizon {line} is not a line.")
+            norm = math.hypot(line[0], line[1])
+            unit = tuple(v / norm for v in line) if math.isfinite(norm) and norm > 0 else ()
+            if not (unit and all(math.isfinite(v) for v in unit)):
+                raise DatasetError(f"{split}:{n}: the horizon {line} is not a line a·x + b·y + c = 0.")
+            line = unit                                 # the same line with a unit normal, as the metric takes it
             if not (row.get("file") or "").strip():
                 raise DatasetError(f"{split}:{n}: no image in the file column ({vals!r}).")
             problem = _outside(root, row["file"], f"{split}:{n}")
@@ -389,6 +406,14 @@ def read_yud(root: Path, split: Path) -> list[Item]:
     pp = matfile.numbers(cam, "pp", (2,), split) - 1.0  # MATLAB's 1-based pixel centres → 0-based
     if not (focal_mm > 0 and pixel_mm > 0):
         raise DatasetError(f"{split}: focal {focal_mm} and pixelSize {pixel_mm} must be positive.")
+    with np.errstate(over="ignore"):
+        focal_px = focal_mm / pixel_mm
+    if not (MIN_FOCAL_PX <= focal_px <= MAX_FOCAL_PX):
+        raise DatasetError(f"{split}: focal {focal_mm:g} mm over pixelSize {pixel_mm:g} mm is {focal_px:g} px, not "
+                           f"a camera's ({MIN_FOCAL_PX:g}–{MAX_FOCAL_PX:g} px; York Urban's is 674.9).")
+    if not (np.abs(pp) <= MAX_COORDINATE_PX).all():
+        raise DatasetError(f"{split}: the principal point pp {tuple(float(v) + 1 for v in pp)} lies beyond "
+                           f"{MAX_COORDINATE_PX:g} px; it is in pixels of the images (York Urban's: 307.6, 251.3).")
     names = _yud_names(root)
     subsets = _yud_subsets(root, len(names))
     items = []
@@ -405,7 +430,7 @@ def read_yud(root: Path, split: Path) -> list[Item]:
         if up[1] > 0:
             up = -up                                    # the world's up: up_y < 0 in the image frame
         items.append(Item(name, image, None, GroundTruth(
-            focal_px=focal_mm / pixel_mm, up=tuple(float(v) for v in up), yud_vp=vp,
+            focal_px=focal_px, up=tuple(float(v) for v in up), yud_vp=vp,
             principal_point=(float(pp[0]), float(pp[1]))), subset=subset))
     return items
 
@@ -433,8 +458,10 @@ def read_dataset(dataset: str, root: str | Path, split: str | Path | None = None
 MAX_LINE_FILE_BYTES = 1 << 24       # 16 MiB: ~300 000 segments; np.loadtxt takes ~8× a file's size in memory
 
 
-def read_segments(path: Path) -> np.ndarray:
-    """A line file (``x1,y1,x2,y2[,…]`` per row) → float64 ``[N, 4]`` px."""
+def read_segments(path: Path | None) -> np.ndarray:
+    """A line file (``x1,y1,x2,y2[,…]`` per row; UTF-8, a byte-order mark allowed) → float64 ``[N, 4]`` px."""
+    if path is None:
+        raise DatasetError("this dataset ships no line files; drop --official-lines to detect segments with LSD.")
     if not Path(path).is_file():
         raise DatasetError(f"line file {path} not found; drop --official-lines to detect segments with LSD.")
     size = Path(path).stat().st_size
@@ -444,6 +471,13 @@ def read_segments(path: Path) -> np.ndarray:
         raise DatasetError(f"{path} is {size} bytes, more than a line file's {MAX_LINE_FILE_BYTES} (the official ones "
                            "hold a few hundred segments); drop --official-lines to use LSD.")
     try:
-        return np.loadtxt(path, delimiter=",", usecols=range(4), ndmin=2, dtype=np.float64)
+        with _open_text(path, newline=None) as fh, warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)        # "input contained no data": zero segments
+            segs = np.loadtxt(fh, delimiter=",", usecols=range(4), ndmin=2, dtype=np.float64)
+    except UnicodeDecodeError:
+        raise DatasetError(f"{path} is not UTF-8 text; expected rows x1,y1,x2,y2.") from None
     except ValueError:
         raise DatasetError(f"{path}: expected rows x1,y1,x2,y2; drop --official-lines to use LSD.") from None
+    if not np.isfinite(segs).all() or (np.abs(segs) > MAX_COORDINATE_PX).any():
+        raise DatasetError(f"{path}: a segment's endpoint is not a finite number within {MAX_COORDINATE_PX:g} px.")
+    return segs

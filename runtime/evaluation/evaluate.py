@@ -173,7 +173,13 @@ def evaluate(items: list[Item], predictor, *, official_lines: bool = False,
             cal = use.calibrate(image, segments, **hint)
             seconds = time.perf_counter() - t0
             h, w = image.shape[:2]
-            row = {"filename": str(Path(item.name).with_suffix("")), **image_errors(cal, item, w, h),
+            errors = image_errors(cal, item, w, h)
+            if bad := sorted(k for k, v in errors.items() if not math.isfinite(v)):
+                # An annotation or a result beyond what the formulas hold; a NaN would poison every statistic.
+                what = "is not a finite number" if len(bad) == 1 else "are not finite numbers"
+                raise EvaluationError(f"{item.name}: {', '.join(bad)} {what} (the annotation or the result is out "
+                                      "of range); the image is counted as a miss.")
+            row = {"filename": str(Path(item.name).with_suffix("")), **errors,
                    "num-segs": int(len(cal.segments)), "seconds": seconds, "subset": item.subset}
             if hasattr(cal, "confidence"):              # the classical calibrator's quality fields
                 row.update({"confidence": float(cal.confidence), "reliable": int(bool(cal.reliable)),
@@ -225,12 +231,12 @@ def summarize(run: EvalRun, auc_rule: str = "step", **meta) -> dict:
 def subset_aucs(rows: list[dict], auc_rule: str = "step") -> dict[str, dict]:
     """Horizon AUC@0.25 and image count per named subset (e.g. ECD's Lezama train/test split); a row with
     an infinite error (a failed image) counts, as a miss."""
-    names = sorted({r.get("subset", "") for r in rows} - {""})
-    out = {}
-    for name in names:
-        hl = np.array([r["hl-err"] for r in rows if r.get("subset") == name])
-        out[name] = {"images": int(len(hl)), "auc@0.25": M.AUC_RULES[auc_rule](hl, 0.25)}
-    return out
+    groups: dict[str, list[float]] = {}
+    for r in rows:                                    # one pass: a crafted split may name a subset per row
+        if r.get("subset"):
+            groups.setdefault(r["subset"], []).append(r["hl-err"])
+    return {name: {"images": len(groups[name]), "auc@0.25": M.AUC_RULES[auc_rule](np.array(groups[name]), 0.25)}
+            for name in sorted(groups)}
 
 
 def confidence_summary(rows: list[dict], fraction: float = CONFIDENT_FRACTION, *, auc_rule: str = "step",
@@ -327,11 +333,23 @@ def plot_cumulative(rows: list[dict], summary: dict, path: Path, misses: int = 0
         raise EvaluationError(f"cannot write {path}; check the --out folder.")
 
 
+def _json_numbers(value):
+    """``value`` with every float that is not finite (NaN, ±inf) as None, in nested dicts and lists."""
+    if isinstance(value, dict):
+        return {k: _json_numbers(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_numbers(v) for v in value]
+    if isinstance(value, (float, np.floating)):
+        return float(value) if math.isfinite(value) else None
+    return value
+
+
 def write_outputs(run: EvalRun, summary: dict, out: Path) -> dict[str, Path]:
     """``per_image.csv``, ``summary.json`` and ``cumulative_errors.png`` under ``out``."""
     out.mkdir(parents=True, exist_ok=True)
     paths = {"csv": out / CSV_NAME, "summary": out / SUMMARY_NAME, "plot": out / PLOT_NAME}
     write_csv(run.rows, paths["csv"])
-    paths["summary"].write_text(json.dumps(summary, indent=1, allow_nan=True))
+    # Strict JSON: an undefined figure (an AUC over no image) is null, not NaN, which JSON parsers refuse.
+    paths["summary"].write_text(json.dumps(_json_numbers(summary), indent=1, allow_nan=False))
     plot_cumulative(run.rows, summary, paths["plot"], misses=len(run.failures))
     return paths

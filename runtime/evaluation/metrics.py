@@ -108,8 +108,14 @@ def horizon_y_normalised(hl: np.ndarray, width: int, height: int) -> np.ndarray:
 
 
 def horizon_y_pixels(line: np.ndarray, width: int, height: int) -> np.ndarray:
-    """Same as ``horizon_y_normalised`` for a pixel line ``a·x + b·y + c = 0`` (image spans [0, W] × [0, H])."""
+    """Same as ``horizon_y_normalised`` for a pixel line ``a·x + b·y + c = 0`` (image spans [0, W] × [0, H]),
+    scaled first to a unit normal ``(a, b)``: the line, not how it is written, sets the result (the clamp of
+    ``b`` is on a unit normal's)."""
     a, b, c = (float(v) for v in line)
+    norm = math.hypot(a, b)
+    if not (math.isfinite(norm) and norm > 0 and math.isfinite(c)):
+        raise ValueError(f"the horizon ({a:g}, {b:g}, {c:g}) is not a line a·x + b·y + c = 0.")
+    a, b, c = a / norm, b / norm, c / norm
     s = min(width, height) / 2
     return horizon_y_normalised(np.array([a, b, (c + a * width / 2 + b * height / 2) / s]), width, height)
 

@@ -456,3 +456,127 @@ def test_yud_reader_names_what_is_wrong(tmp_path):
         read_dataset("yud", root)
     with pytest.raises(DatasetError, match="YUD folder"):
         read_dataset("yud", tmp_path)
+
+
+def test_a_pixel_horizon_scores_the_same_however_it_is_written(tmp_path):
+    # y = 60 in a 320x240 image, written with a unit normal and scaled down: the official b clamp (1e-6)
+    # used to act on the written b, so (0, 1e-7, -6e-6) read as y = 6 and (0, 1e-9, -6e-8) as y = 0.06.
+    for scale in (1.0, 1e-7, 1e-9, 1e6):
+        assert M.horizon_y_pixels(np.array([0.0, scale, -60.0 * scale]), 320, 240) == pytest.approx([-60, -60])
+    with pytest.raises(ValueError, match="is not a line"):
+        M.horizon_y_pixels(np.array([0.0, 0.0, 1.0]), 320, 240)
+    # The reader stores the unit-normal line (1e307·(1, −1, 0), NaN errors before, is y = x); one whose
+    # c overflows when the normal is made unit is refused, named.
+    _write_ecd(tmp_path / "a", [(0.0, 1e-9, -6e-8)])
+    assert read_dataset("ecd", tmp_path / "a")[0][0].gt.horizon_px == pytest.approx((0.0, 1.0, -60.0))
+    run = evaluate(read_dataset("ecd", tmp_path / "a")[0], LevelCentre())
+    assert run.rows[0]["hl-err"] == pytest.approx(60 / 240)
+    _write_ecd(tmp_path / "b", [(1e307, -1e307, 0.0)])
+    assert read_dataset("ecd", tmp_path / "b")[0][0].gt.horizon_px == pytest.approx((0.5 ** 0.5, -0.5 ** 0.5, 0.0))
+    _write_ecd(tmp_path / "c", [(5e-324, 0.0, 1.0)])
+    with pytest.raises(DatasetError, match=r"gt.csv:2: the horizon \(5e-324, 0.0, 1.0\) is not a line"):
+        read_dataset("ecd", tmp_path / "c")
+
+
+def test_annotation_numbers_beyond_an_images_are_refused_and_no_nan_reaches_the_summary(tmp_path):
+    # HLW points at 1e200 px overflowed the cross product into NaN errors; the image is now a named failure.
+    root = tmp_path / "hlw"
+    (root / "images").mkdir(parents=True)
+    for name in ("a", "b"):
+        cv2.imwrite(str(root / "images" / f"{name}.jpg"), synth.sample(3, 1, 320, 240).image)
+    (root / "hlw_test.csv").write_text("images/a.jpg,1e200,1e200,2e200,2e200\nimages/b.jpg,-160,10,160,10\n")
+    items, _ = read_dataset("hlw", root)
+    assert "lie beyond 1e+07 px of the centre" in items[0].problem and not items[1].problem
+    assert items[1].lines == root / "images" / "b_line.csv"
+    run = evaluate(items, LevelCentre())
+    assert [r["filename"] for r in run.rows] == ["images/b"] and len(run.failures) == 1
+    # A GSV-layout focal of 1e308 px (f_n = inf, then inf·0 = NaN) is refused with its row.
+    (tmp_path / "g").mkdir()
+    (tmp_path / "g" / "gsv.csv").write_text("x.jpg,x_line.csv,60,0,0,1e308,0,0,0,0\n")
+    with pytest.raises(DatasetError, match=r"gsv.csv:1: FoV 60° and focal 1e\+308 px .* at most 1e\+07 px"):
+        read_dataset("gsv", tmp_path / "g", tmp_path / "g" / "gsv.csv")
+    # Strict JSON: every image failing leaves the AUC over the ones that ran undefined, written as null.
+    summary = summarize(evaluate(items[:1], LevelCentre()), auc_rule="trapezoid", dataset="hlw")
+    assert math.isnan(summary["auc_ran"]["0.25"])
+    paths = write_outputs(evaluate(items[:1], LevelCentre()), summary, tmp_path / "out")
+    saved = json.loads(paths["summary"].read_text(), parse_constant=lambda c: pytest.fail(f"{c} in the JSON"))
+    assert saved["auc_ran"]["0.25"] is None and saved["auc"]["0.25"] == 0.0
+
+
+def test_non_finite_errors_make_the_image_a_miss_not_a_nan(tmp_path):
+    # A backstop below the readers' bounds: a result whose errors are not finite (here a NaN FoV on a
+    # camera-annotated set) is that image's failure, and the statistics stay numbers.
+    root = tmp_path / "yud"
+    cams = [_yud_camera(0.0, 0.0, 10.0), _yud_camera(2.0, 1.0, 20.0)]
+    _write_yud(root, cams, ["P1", "P2"])
+
+    class Broken(LevelCentre):
+        calls = 0
+
+        def calibrate(self, image, segments=None, **kw):
+            cal = super().calibrate(image, segments, **kw)
+            Broken.calls += 1
+            if Broken.calls == 1:
+                object.__setattr__(cal, "vfov", math.nan)
+            return cal
+
+    run = evaluate(read_dataset("yud", root)[0], Broken())
+    assert [r["filename"] for r in run.rows] == ["P2"]
+    assert run.failures == [("P1", "P1: fovy-err, pred-fovy are not finite numbers (the annotation or the result "
+                                   "is out of range); the image is counted as a miss.")]
+    summary = summarize(run, auc_rule="trapezoid", dataset="yud")
+    # (one image left: its std is undefined, as pandas' ddof=1 gives it)
+    assert all(math.isfinite(stats[k]) for stats in summary["errors"].values() for k in ("mean", "median", "max"))
+
+
+def test_yud_camera_parameters_beyond_a_cameras_are_refused(tmp_path):
+    root = tmp_path / "yud"
+    _write_yud(root, [_yud_camera(0.0, 0.0, 10.0)], ["P1"])
+    cam = root / "cameraParameters.mat"
+    for fields, cause in (({"pixelSize": 1e-310}, r"is inf px, not a camera's \(0.001–1e\+07 px"),
+                          ({"focal": 1e-300}, r"px, not a camera's"),
+                          ({"pp": np.array([[1e300, 1e300]])}, r"the principal point pp \(1e\+300, 1e\+300\) lies beyond")):
+        savemat(cam, {"focal": YUD_FOCAL_MM, "pixelSize": YUD_PIXEL_MM, "pp": np.array([YUD_PP]), **fields})
+        with pytest.raises(DatasetError, match=re.escape(str(cam)) + ": .*" + cause):
+            read_dataset("yud", root)
+
+
+def test_eval_cli_refuses_what_cannot_run_before_the_first_image(tmp_path, capsys):
+    _write_ecd(tmp_path / "ecd", [_line_through(0, 108, 320, 108)])
+    base = ["eval", "--dataset", "ecd", "--root", str(tmp_path / "ecd"), "--model", "classical"]
+    # ECD ships no line files: --official-lines used to raise TypeError on the first image, writing nothing.
+    assert cli.main([*base, "--official-lines", "--out", str(tmp_path / "o1")]) == 2
+    assert "--official-lines: the ecd layout ships no line files" in capsys.readouterr().err
+    assert not (tmp_path / "o1").exists()
+    assert cli.main([*base, "--limit", "0", "--out", str(tmp_path / "o2")]) == 2
+    assert "--limit must be at least 1 (got 0)" in capsys.readouterr().err
+    # An --out that is a file is found before any image is calibrated (it used to be after all of them).
+    (tmp_path / "o3").write_text("a file")
+    assert cli.main([*base, "--out", str(tmp_path / "o3")]) == 2
+    err = capsys.readouterr().err
+    assert "--out " + str(tmp_path / "o3") + ": cannot make the folder" in err and "Traceback" not in err
+    # Every image failing is "nothing could run": exit 2, and the summary is still written (strict JSON).
+    (tmp_path / "ecd" / "images" / "001.jpg").write_bytes(b"not a JPEG")
+    assert cli.main([*base, "--out", str(tmp_path / "o4")]) == 2
+    assert json.loads((tmp_path / "o4" / "summary.json").read_text())["auc_ran"]["0.25"] is None
+
+
+def test_line_files_take_a_bom_and_empty_ones_are_zero_segments_quietly(tmp_path, recwarn):
+    path = tmp_path / "x_line.csv"
+    path.write_bytes(b"\xef\xbb\xbf1,2,3,4\n5,6,7,8\n")
+    np.testing.assert_array_equal(datasets.read_segments(path), [[1, 2, 3, 4], [5, 6, 7, 8]])
+    path.write_text("\n\n")
+    assert datasets.read_segments(path).shape == (0, 4) and not recwarn.list
+    path.write_text("1,2,3,nan\n")
+    with pytest.raises(DatasetError, match="a segment's endpoint is not a finite number"):
+        datasets.read_segments(path)
+    with pytest.raises(DatasetError, match="this dataset ships no line files"):
+        datasets.read_segments(None)
+
+
+def test_subset_aucs_group_in_one_pass():
+    from runtime.evaluation.evaluate import subset_aucs
+
+    rows = [{"hl-err": 0.0, "subset": f"s{i % 500}"} for i in range(1000)] + [{"hl-err": 0.1, "subset": ""}]
+    out = subset_aucs(rows, "trapezoid")
+    assert len(out) == 500 and out["s7"] == {"images": 2, "auc@0.25": pytest.approx(100.0)}
