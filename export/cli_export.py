@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import argparse
 
-from runtime.archs import ARCHS, AUX_LAYERS, aux_name
+from runtime.archs import ARCHS, aux_name
 from runtime.constants import DEFAULT_OPSET
 from runtime.cli.common import error_exit
 from runtime.errors import SofiEdgeError
@@ -40,7 +40,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="deformable attention as standard GridSample ops, or one sofi_edge::MSDeformAttn node")
     p.add_argument("--opset", type=int, default=DEFAULT_OPSET)
     p.add_argument("--aux", action="store_true",
-                   help=f"also output decoder layers 0-{AUX_LAYERS - 1} as {aux_name('KEY', 'I')}")
+                   help=f"also output the heads of every decoder layer before the last as {aux_name('KEY', 'I')} (I from 0)")
     p.add_argument("--batch", type=int, default=None, help="fixed batch size (default: dynamic)")
     p.add_argument("--no-verify", dest="verify", action="store_false",
                    help="skip the onnxruntime-vs-torch check (max abs diff <= 1e-4)")

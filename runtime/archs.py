@@ -16,7 +16,6 @@ from runtime.errors import UnknownArchError
 BATCH = "batch"                                  # the symbolic (dynamic) batch axis of every tensor
 MAX_BATCH = 1024                                 # the largest batch an export takes (its Dim's max), and the
                                                  # largest fixed batch the runtime pads a call to
-AUX_LAYERS = 5                                   # decoder layers before the last one, output as KEY_auxI
 
 
 @dataclass(frozen=True)
@@ -80,6 +79,19 @@ def aux_name(key: str, layer: int) -> str:
 
 
 @dataclass(frozen=True)
+class TransformerDims:
+    """The official configuration's transformer sizes. The torch models are built from these; the runtime
+    reads only ``layers`` (through ``ArchSpec.num_aux``)."""
+
+    hidden: int = 256
+    heads: int = 8
+    layers: int = 6          # encoder layers, and as many decoder layers: each has the heads, the last is the output
+    ffn: int = 2048
+    enc_points: int = 0      # deformable attention's sampling points per head and level (SOFI's encoder, decoder)
+    dec_points: int = 0
+
+
+@dataclass(frozen=True)
 class CheckpointSignature:
     """How an official checkpoint of this architecture is recognised from its state-dict keys.
 
@@ -108,12 +120,17 @@ class ArchSpec:
     semantics: dict[str, str]               # zvp / fovy / hl: how decode reads the camera heads
     has_msda: bool                          # deformable attention (exported as GridSample or a custom node)
     checkpoint: CheckpointSignature
-    num_aux: int = AUX_LAYERS
+    dims: TransformerDims = TransformerDims()
     outputs: tuple[TensorSpec, ...] = field(init=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "outputs", CAMERA_OUTPUTS + self.line_heads)
         object.__setattr__(self, "semantics", {**self.semantics, "line_logits": line_logits_kind(self.line_heads)})
+
+    @property
+    def num_aux(self) -> int:
+        """The decoder layers before the last one: an export with ``aux`` outputs each one's heads as KEY_auxI."""
+        return self.dims.layers - 1
 
     @property
     def input_names(self) -> tuple[str, ...]:
@@ -140,7 +157,8 @@ ARCH_SPECS: dict[str, ArchSpec] = {
         {"zvp": "raw_homogeneous", "fovy": "radians", "hl": "raw_homogeneous"}, has_msda=True,
         # level_embed alone is any Deformable-DETR's: with it, a key only SOFI's line branch has.
         checkpoint=CheckpointSignature((("transformer.level_embed", "input_line_geometric_proj."),
-                                        ("transformer.level_embed", "line_class_embed.")), priority=1)),
+                                        ("transformer.level_embed", "line_class_embed.")), priority=1),
+        dims=TransformerDims(enc_points=32, dec_points=8)),
     "ctrlc": ArchSpec(
         "ctrlc", "CTRL-C", (IMAGE, LINES, LINE_MASK), VERTICAL_HORIZONTAL_LINES, _CTRLC_SEMANTICS, has_msda=False,
         checkpoint=CheckpointSignature((("input_line_proj.weight", "transformer.decoder.norm.weight"),))),

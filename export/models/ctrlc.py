@@ -4,6 +4,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from runtime.archs import TransformerDims, get_arch
 from runtime.constants import INPUT_SIZE
 
 from .attention import key_padding_bias
@@ -28,11 +29,11 @@ class CTRLC(nn.Module):
     ``return_stages`` lets MSCC take layer3 from the same backbone.
     """
 
-    def __init__(self, hidden_dim: int = 256, n_heads: int = 8, num_layers: int = 6,
-                 input_size: int = INPUT_SIZE, half_pixel_pos: bool = False,
-                 return_stages: tuple[str, ...] = ("layer4",)) -> None:
+    def __init__(self, dims: TransformerDims = get_arch("ctrlc").dims, input_size: int = INPUT_SIZE,
+                 half_pixel_pos: bool = False, return_stages: tuple[str, ...] = ("layer4",)) -> None:
         super().__init__()
-        self.transformer = DetrTransformer(hidden_dim, n_heads, num_layers, num_layers, 2048)
+        hidden_dim = dims.hidden
+        self.transformer = DetrTransformer(hidden_dim, dims.heads, dims.layers, dims.layers, dims.ffn)
         add_ctrlc_heads(self, hidden_dim)
         self.input_proj = nn.Conv2d(2048, hidden_dim, 1)
         self.query_embed = nn.Embedding(3, hidden_dim)

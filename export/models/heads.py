@@ -5,7 +5,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from runtime.archs import FOVY, HL, VERTICAL_HORIZONTAL_LINES, ZVP
+from runtime.archs import FOVY, HL, VERTICAL_HORIZONTAL_LINES, ZVP, TensorSpec
 
 
 def shared_linear(in_features: int, out_features: int, times: int) -> nn.ModuleList:
@@ -23,15 +23,17 @@ def split_layers(per_layer: dict[str, torch.Tensor], aux: bool) -> dict:
     return out
 
 
-# CTRL-C / MSCC heads as (attribute, outputs), in the official registration order (= state-dict key order).
-CTRLC_HEADS: tuple[tuple[str, int], ...] = (("zvp_embed", 3), ("fovy_embed", 1), ("hl_embed", 3),
-                                             ("vline_class_embed", 1), ("hline_class_embed", 1))
+# CTRL-C / MSCC heads as (attribute, the output it makes), in the official registration order (= state-dict
+# key order); each Linear's width is its output's last axis.
+CTRLC_HEADS: tuple[tuple[str, TensorSpec], ...] = (("zvp_embed", ZVP), ("fovy_embed", FOVY), ("hl_embed", HL),
+                                                    ("vline_class_embed", VERTICAL_HORIZONTAL_LINES[0]),
+                                                    ("hline_class_embed", VERTICAL_HORIZONTAL_LINES[1]))
 
 
 def add_ctrlc_heads(module: nn.Module, hidden_dim: int) -> None:
     """Register the five CTRL-C / MSCC prediction heads on ``module`` (official names and order)."""
-    for name, out_features in CTRLC_HEADS:
-        setattr(module, name, nn.Linear(hidden_dim, out_features))
+    for name, output in CTRLC_HEADS:
+        setattr(module, name, nn.Linear(hidden_dim, output.shape[-1]))
 
 
 def ctrlc_heads(hs: torch.Tensor, module: nn.Module) -> dict[str, torch.Tensor]:

@@ -8,6 +8,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from runtime.archs import TransformerDims, get_arch
 from runtime.constants import INPUT_SIZE
 
 from .ctrlc import CTRLC, line_padding_bias
@@ -19,13 +20,13 @@ from .position import sine_position_encoding
 class MSCC(nn.Module):
     """forward(image [B,3,512,512], lines [B,N,3], line_mask [B,N,1]) → official dict."""
 
-    def __init__(self, hidden_dim: int = 256, n_heads: int = 8, num_layers: int = 6,
-                 input_size: int = INPUT_SIZE) -> None:
+    def __init__(self, dims: TransformerDims = get_arch("mscc").dims, input_size: int = INPUT_SIZE) -> None:
         super().__init__()
-        self.ctrlc = CTRLC(hidden_dim, n_heads, num_layers, input_size, half_pixel_pos=True,
-                           return_stages=("layer3", "layer4"))
+        hidden_dim = dims.hidden
+        # The coarse stage is a CTRL-C of the same sizes, with SOFI's half-pixel sine encoding.
+        self.ctrlc = CTRLC(dims, input_size, half_pixel_pos=True, return_stages=("layer3", "layer4"))
         self.backbone = self.ctrlc.backbone          # registered twice, as in the official module
-        self.transformer = DetrTransformer(hidden_dim, n_heads, num_layers, num_layers, 2048)
+        self.transformer = DetrTransformer(hidden_dim, dims.heads, dims.layers, dims.layers, dims.ffn)
         add_ctrlc_heads(self, hidden_dim)
         self.input_proj = nn.Conv2d(1024, hidden_dim, 1)
         side = input_size // 16

@@ -4,7 +4,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from runtime.archs import FOVY, HL, SCORE_CLASS_LINES, ZVP
+from runtime.archs import FOVY, HL, SCORE_CLASS_LINES, ZVP, TransformerDims, get_arch
 from runtime.constants import INPUT_SIZE, NUM_LINES, SAMPLES_PER_SEGMENT
 
 from .attention import key_padding_bias
@@ -21,24 +21,24 @@ STRIDES = (8, 16)
 class SOFI(nn.Module):
     """forward(image [B,3,512,512], lines [B,N,3], line_mask [B,N,1], segs [B,N,4]) → official dict."""
 
-    def __init__(self, hidden_dim: int = 256, n_heads: int = 8, num_layers: int = 6,
-                 enc_n_points: int = 32, dec_n_points: int = 8, num_classes: int = 3,
-                 input_size: int = INPUT_SIZE, samples_per_segment: int = SAMPLES_PER_SEGMENT) -> None:
+    def __init__(self, dims: TransformerDims = get_arch("sofi").dims, input_size: int = INPUT_SIZE,
+                 samples_per_segment: int = SAMPLES_PER_SEGMENT) -> None:
         super().__init__()
-        levels = len(STAGES)
+        hidden_dim, layers, levels = dims.hidden, dims.layers, len(STAGES)
+        score, cls = SCORE_CLASS_LINES
         self.samples_per_segment = samples_per_segment
-        self.transformer = DeformableTransformer(hidden_dim, n_heads, num_layers, num_layers, 2048, levels,
-                                                 enc_n_points, dec_n_points)
-        self.zvp_embed = shared_linear(hidden_dim, 3, num_layers)
-        self.fovy_embed = shared_linear(hidden_dim, 1, num_layers)
-        self.hl_embed = shared_linear(hidden_dim, 3, num_layers)
-        self.line_class_embed = shared_linear(hidden_dim, num_classes, num_layers)
-        self.line_score_embed = shared_linear(hidden_dim, 1, num_layers)
+        self.transformer = DeformableTransformer(hidden_dim, dims.heads, layers, layers, dims.ffn, levels,
+                                                 dims.enc_points, dims.dec_points)
+        self.zvp_embed = shared_linear(hidden_dim, ZVP.shape[-1], layers)
+        self.fovy_embed = shared_linear(hidden_dim, FOVY.shape[-1], layers)
+        self.hl_embed = shared_linear(hidden_dim, HL.shape[-1], layers)
+        self.line_class_embed = shared_linear(hidden_dim, cls.shape[-1], layers)
+        self.line_score_embed = shared_linear(hidden_dim, score.shape[-1], layers)
         self.input_line_geometric_proj = nn.Linear(6, hidden_dim)
         self.line_features_proj = nn.Conv2d(levels * samples_per_segment, 1, 1, bias=False)
         self.query_embed = nn.Embedding(3, hidden_dim * 2)
         self.input_proj = nn.ModuleList([
-            nn.Sequential(nn.Conv2d(c, hidden_dim, 1), nn.GroupNorm(hidden_dim // n_heads, hidden_dim))
+            nn.Sequential(nn.Conv2d(c, hidden_dim, 1), nn.GroupNorm(hidden_dim // dims.heads, hidden_dim))
             for c in (512, 1024)])
         self.backbone = Backbone(STAGES)
         self.spatial_shapes = [(input_size // s, input_size // s) for s in STRIDES]

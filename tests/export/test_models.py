@@ -34,6 +34,40 @@ def test_ties_are_one_parameter(arch):
     assert len(unique) == len(list(model.parameters()))
 
 
+@pytest.mark.parametrize("arch", ARCHS)
+def test_models_are_built_from_the_spec_dims(arch):
+    # The sizes are declared once (runtime/archs.py); a model of other dims follows them everywhere.
+    from dataclasses import replace
+
+    from export.build import _CLASSES
+    from runtime.archs import get_arch
+
+    spec = get_arch(arch)
+    dims = replace(spec.dims, hidden=32, heads=4, layers=2, ffn=48)
+    model = _CLASSES[arch](dims).eval()
+    sd = model.state_dict()
+    transformer = model.transformer
+    assert len(transformer.decoder.layers) == len(transformer.encoder.layers) == 2
+    assert sd["query_embed.weight" if arch != "mscc" else "ctrlc.query_embed.weight"].shape[-1] == 32 * (
+        2 if arch == "sofi" else 1)
+    assert transformer.decoder.layers[0].linear1.weight.shape == (48, 32)
+    heads = {"pred_zvp": "zvp_embed", "pred_fovy": "fovy_embed", "pred_hl": "hl_embed"}
+    for out in spec.outputs[:3]:
+        key = heads[out.name] + (".0" if arch == "sofi" else "") + ".weight"
+        assert sd[key].shape == (out.shape[-1], 32)
+    if arch == "sofi":
+        assert transformer.encoder.layers[0].self_attn.n_points == spec.dims.enc_points == 32
+        assert transformer.decoder.layers[0].cross_attn.n_points == spec.dims.dec_points == 8
+    n = 4
+    inputs = {"image": torch.zeros(1, 3, 512, 512), "lines": torch.zeros(1, n, 3), "line_mask": torch.ones(1, n, 1),
+              "segs": torch.zeros(1, n, 4)}
+    with torch.no_grad():
+        out = model(*(inputs[name] for name in spec.input_names), aux=True)
+    assert len(out["aux_outputs"]) == dims.layers - 1 and spec.num_aux == spec.dims.layers - 1 == 5
+    assert {k: tuple(v.shape) for k, v in out.items() if k != "aux_outputs"} == {
+        t.name: (1, *(n if d == 512 else d for d in t.shape[1:])) for t in spec.outputs}
+
+
 def test_resnet50_parameter_count_matches_torchvision():
     from export.models.backbone import Backbone
     body = Backbone(("layer4",))[0].body
