@@ -12,8 +12,14 @@ import argparse
 import os
 import sys
 
-from runtime.cli.common import attach_pair_values, error_exit
-from runtime.cli.registry import Command, commands, missing_requirements
+# OpenCV's and FFmpeg's own log lines ("[ WARN:0@0.2] global cap.cpp:212 open VIDEOIO…", "moov atom not
+# found") would stand beside the one-line message each bad input gets; set before cv2 is first imported,
+# and only where not set already (OPENCV_LOG_LEVEL=INFO brings them back for a bug report).
+os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
+os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
+
+from runtime.cli.common import attach_pair_values, error_exit  # noqa: E402
+from runtime.cli.registry import Command, commands, missing_requirements  # noqa: E402
 
 _INSTALL = "pip install 'sofi-edge[{extra}]'"
 
@@ -60,6 +66,11 @@ def _register_unavailable(sub: argparse._SubParsersAction, command: Command, exc
 
 
 def main(argv: list[str] | None = None) -> int:
+    if sys.stdout is None:                         # started with stdout closed (>&-): every result would vanish
+        if sys.stderr is not None:
+            print("sofi-edge: standard output is closed; the results would be lost (redirect it to a file or "
+                  "/dev/null instead)", file=sys.stderr)
+        return 2
     parser = build_parser()
     args = parser.parse_args(attach_pair_values(sys.argv[1:] if argv is None else list(argv)))
     try:

@@ -55,14 +55,23 @@ def run(args: argparse.Namespace) -> int:
     except (SofiEdgeError, OSError) as exc:
         progress.clear()
         return error_exit(prog, exc)
+    except MemoryError:
+        progress.clear()
+        return error_exit(prog, f"out of memory rendering {width}x{height} images (a render holds ~60 bytes a "
+                                "pixel while drawn); use a smaller --size")
     except KeyboardInterrupt:
         progress.clear()
         print(f"{prog}: interrupted; {args.out} holds no ground truth (synthetic.csv) until a run completes",
               file=sys.stderr)
         return 130
     progress.clear()
-    print(f"wrote {stats['n']} images ({width}x{height}) to {args.out} in {stats['seconds']:.1f} s "
-          f"({stats['images_per_s']:.2f} images/s, LSD included); ground truth in {stats['csv']}")
+    try:
+        print(f"wrote {stats['n']} images ({width}x{height}) to {args.out} in {stats['seconds']:.1f} s "
+              f"({stats['images_per_s']:.2f} images/s, LSD included); ground truth in {stats['csv']}", flush=True)
+    except BrokenPipeError:
+        raise                                        # main() ends quietly, as for every command
+    except OSError as exc:                           # a full disk behind stdout: the set itself is written
+        return error_exit(prog, f"the set is written, but standard output failed ({exc.strerror or exc})")
     if stats["few_segments"]:
         print(f"{prog}: {stats['few_segments']} of them have fewer than 12 segments after 20 cameras (bare views "
               "at these ranges and size); synthetic.json lists each image's count", file=sys.stderr)

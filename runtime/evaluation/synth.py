@@ -26,10 +26,14 @@ texture and noise. ``write_dataset`` writes the Google Street View layout.
 """
 from __future__ import annotations
 
+import contextlib
+import errno
+import io
 import json
 import math
 import os
 import re
+import tempfile
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -677,7 +681,27 @@ def csv_row(camera: SynthCamera, image_rel: str, lines_rel: str) -> list[str]:
 
 def write_lines(path: Path, segments: np.ndarray) -> None:
     """A line file as the official tools write it: ``x1,y1,x2,y2`` per row."""
-    np.savetxt(path, np.asarray(segments, np.float64).reshape(-1, 4), fmt="%.6f", delimiter=",")
+    text = io.StringIO()
+    np.savetxt(text, np.asarray(segments, np.float64).reshape(-1, 4), fmt="%.6f", delimiter=",")
+    _write_file(path, text.getvalue().encode())
+
+
+def _write_file(path: Path, data: bytes) -> None:
+    """``data`` as the file ``path``: written under a fresh temporary name beside it, then renamed over it.
+    Whatever is at ``path`` in a folder used before is replaced, never written through: a symlink there
+    used to be followed (a file outside ``--out`` overwritten) and a FIFO blocked the run; a folder there
+    is an error naming it."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name[:64]}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        if path.is_dir() and not path.is_symlink():
+            raise IsADirectoryError(errno.EISDIR, "a folder is in the way of the file", str(path))
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
 
 
 def write_dataset(out: str | Path, n: int, seed: int = 0, width: int = 640, height: int = 640,
@@ -695,6 +719,9 @@ def write_dataset(out: str | Path, n: int, seed: int = 0, width: int = 640, heig
     from runtime.pipeline.lines import detect_segments
 
     _check_scene(scene)
+    _check_view(ranges, width, height)
+    if not str(out).strip():
+        raise InvalidOptionError("the output folder's name is empty; give one (it would be the current folder).")
     root = Path(out)
     (root / "images").mkdir(parents=True, exist_ok=True)
     (root / "lines").mkdir(exist_ok=True)
@@ -723,7 +750,7 @@ def write_dataset(out: str | Path, n: int, seed: int = 0, width: int = 640, heig
         render_s += time.perf_counter() - t0
         name = f"synth_{i:06d}"
         image_rel, lines_rel = f"images/{name}.jpg", f"lines/{name}_line.csv"
-        buf.tofile(str(root / image_rel))
+        _write_file(root / image_rel, buf.tobytes())
         write_lines(root / lines_rel, segs)
         rows.append(",".join(csv_row(s.camera, image_rel, lines_rel)))
         extras.append({"image": image_rel, "sample_index": index, "yaw": s.camera.yaw,
@@ -733,7 +760,8 @@ def write_dataset(out: str | Path, n: int, seed: int = 0, width: int = 640, heig
             progress(name)
     for folder, pattern in (("images", r"synth_(\d{6,})\.jpg"), ("lines", r"synth_(\d{6,})_line\.csv")):
         for old in (root / folder).iterdir():
-            if (found := re.fullmatch(pattern, old.name)) and int(found.group(1)) >= n:
+            if (found := re.fullmatch(pattern, old.name)) and int(found.group(1)) >= n and not (
+                    old.is_dir() and not old.is_symlink()):           # ours are files; a folder is left alone
                 old.unlink()
     elapsed = time.perf_counter() - start
     meta = {"n": n, "seed": seed, "size": [width, height], "scene": scene, "ranges": asdict(ranges),
@@ -745,6 +773,18 @@ def write_dataset(out: str | Path, n: int, seed: int = 0, width: int = 640, heig
 
 
 def _write_atomically(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    _write_file(path, text.encode())
+
+
+MAX_VFOV_DEG = 170.0       # beyond it the renders' near geometry no longer fills the view (holes of background)
+
+
+def _check_view(ranges: SynthRanges, width: int, height: int) -> None:
+    """Refuse ranges whose widest horizontal FoV gives a vertical one over ``MAX_VFOV_DEG`` at this size (a
+    16x2048 room at 100° left half of each image uncovered)."""
+    top = ranges.hfov[1]
+    vfov = math.degrees(2 * math.atan(math.tan(math.radians(top) / 2) * height / width))
+    if vfov > MAX_VFOV_DEG:
+        raise InvalidOptionError(f"a horizontal FoV of {top:g}° on {width}x{height} images is a vertical FoV of "
+                                 f"{vfov:.1f}°, more than the renders cover ({MAX_VFOV_DEG:g}°); narrow --hfov or "
+                                 "give the images a wider aspect.")

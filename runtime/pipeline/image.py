@@ -32,7 +32,7 @@ import numpy as np
 
 from runtime import constants as C
 from runtime.errors import ImageReadError, InputTooLargeError, InvalidOptionError
-from runtime.pipeline.image_header import JpegMarkersError, declared_size, late_size
+from runtime.pipeline.image_header import MAX_JPEG_SCANS, JpegMarkersError, declared_size, jpeg_scans_over, late_size
 
 PROTOCOLS: tuple[str, ...] = ("crop", "resize")
 MAX_PIXELS: int = C.MAX_IMAGE_PIXELS
@@ -44,6 +44,7 @@ HEADER_BYTES: int = 65536        # the head the size probes read first; a TIFF's
 # 16 MiB of metadata. A 1.2 GB file of junk was read in full before "not a readable image".
 FILE_BYTES_PER_PIXEL: int = 16
 FILE_SLACK_BYTES: int = 1 << 24
+READ_CHUNK_BYTES = 1 << 20            # a file that grows while it is read is read on in these
 PROBED_FORMATS = "JPEG, PNG, TIFF, WebP, BMP, GIF, PNM/PAM/PFM, Sun raster, Radiance HDR or JPEG 2000"
 
 
@@ -78,6 +79,9 @@ def decode_image(data: np.ndarray, what: str, max_pixels: int | None = MAX_PIXEL
                                  "its size cannot be checked before decoding.") from None
     if size is not None:
         check_pixels(size[0], size[1], max_pixels, f"{what}: the image")
+        if bytes(data[:2]) == b"\xff\xd8" and jpeg_scans_over(memoryview(np.ascontiguousarray(data).reshape(-1))):
+            raise ImageReadError(f"{what}: refused: the JPEG has more than {MAX_JPEG_SCANS} scans (a photo has about "
+                                 "10; each is a pass over the whole image, so decoding would take minutes).")
     elif probe:                                   # OpenCV would decode it unchecked (its own limit is 2^30)
         raise ImageReadError(
             f"{what}: not a readable image (its header is not that of a {PROBED_FORMATS} file whose pixel size "
@@ -199,8 +203,21 @@ def _read_file(path: Path, max_pixels: int | None) -> np.ndarray:
     after a size check alone: the file may grow while it is read)."""
     limit = max_file_bytes(max_pixels)
     with open(path, "rb") as f:
-        too_long = limit is not None and os.fstat(f.fileno()).st_size > limit
-        data = b"" if too_long else f.read() if limit is None else f.read(limit + 1)
+        size = os.fstat(f.fileno()).st_size
+        too_long = limit is not None and size > limit
+        if too_long:
+            data = b""
+        elif limit is None:
+            data = f.read()
+        else:
+            # Not f.read(limit + 1): it reserves that much first (1.6 GB at the default limit), which failed
+            # small files where memory is capped; the file's size, then chunks if it grew meanwhile.
+            chunks, got, want = [], 0, size + 1
+            while got <= limit and (chunk := f.read(min(want, limit + 1 - got))):
+                chunks.append(chunk)
+                got += len(chunk)
+                want = READ_CHUNK_BYTES
+            data = b"".join(chunks) if len(chunks) != 1 else chunks[0]
     if too_long or limit is not None and len(data) > limit:
         raise InputTooLargeError(
             f"{path}: the file is over {limit} bytes, more than an image within the pixel limit of "

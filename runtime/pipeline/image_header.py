@@ -99,6 +99,21 @@ def jpeg_segments(d) -> Iterator[tuple[int, int, int]]:
         i += 2 + max(length, 2)                   # libjpeg skips a length below 2 as if it were 2
 
 
+MAX_JPEG_SCANS = 500               # a progressive photo has ~10 scans (libjpeg-turbo's advice caps them at 500)
+_SOS = re.compile(rb"\xff\xda")
+
+
+def jpeg_scans_over(d, cap: int = MAX_JPEG_SCANS) -> bool:
+    """Whether the JPEG bytes ``d`` (bytes or a buffer) hold more than ``cap`` scans. Each scan of a
+    progressive JPEG is a pass over the whole image, so a small file repeating a tiny scan decodes for
+    minutes; entropy-coded data stuffs every 0xFF, so each SOS marker found is a scan's (an embedded
+    thumbnail's count too, a few)."""
+    for n, _ in enumerate(_SOS.finditer(d), 1):
+        if n > cap:
+            return True
+    return False
+
+
 def _jpeg(d) -> tuple[int, int] | None:
     if bytes(d[:2]) != b"\xff\xd8":
         return None

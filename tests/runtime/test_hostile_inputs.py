@@ -424,6 +424,44 @@ def test_a_jpeg_cannot_hide_its_frame_header_from_the_pixel_limit(tmp_path):
     assert load_bgr(tmp_path / "tem.jpg", max_pixels=None).shape == (300, 400, 3)
 
 
+def test_a_jpeg_of_endless_scans_is_refused_before_decoding(tmp_path):
+    # Each scan of a progressive JPEG is a pass over the whole image: a 220 KB file repeating one tiny scan
+    # 20 000 times decoded for 37 s at 4000x4000. A real progressive photo (~10 scans) decodes as before.
+    image = cv2.resize(photo("brick"), (256, 192))
+    ok, jpg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])
+    jpg = jpg.tobytes()
+    scans = jpg.count(b"\xff\xda")
+    assert 2 < scans <= 20
+    path = tmp_path / "progressive.jpg"
+    path.write_bytes(jpg)
+    np.testing.assert_array_equal(load_bgr(path), cv2.imdecode(np.frombuffer(jpg, np.uint8), cv2.IMREAD_COLOR))
+    last = jpg.rindex(b"\xff\xda")                     # the last scan, repeated before the end of the image
+    bomb = jpg[:last] + jpg[last:-2] * 600 + b"\xff\xd9"
+    path.write_bytes(bomb)
+    with pytest.raises(ImageReadError, match="refused: the JPEG has more than 500 scans"):
+        load_bgr(path)
+    with pytest.raises(ImageReadError, match="more than 500 scans"):
+        decode_image(np.frombuffer(bomb, np.uint8), "bytes")
+    assert load_bgr(path, max_pixels=None).shape == (192, 256, 3)      # the limit off: a file you trust
+
+
+def test_a_small_file_is_read_without_reserving_the_limits_bytes(tmp_path):
+    # f.read(limit + 1) reserved 1.6 GB at the default 100 MP limit: with memory capped (a container, a
+    # strict-overcommit host) every small image failed as "out of memory".
+    path = tmp_path / "small.jpg"
+    cv2.imwrite(str(path), np.full((64, 64, 3), 128, np.uint8))
+    script = (
+        "import resource, sys\n"
+        "from runtime.pipeline.image import load_bgr\n"
+        "vm = int(open('/proc/self/status').read().split('VmSize:')[1].split()[0]) << 10\n"
+        "cap = vm + (1 << 30)\n"                                          # 1 GiB to spare, under the 1.6 GB
+        "resource.setrlimit(resource.RLIMIT_AS, (cap, cap))\n"
+        "print(load_bgr(sys.argv[1]).shape)\n")
+    res = subprocess.run([sys.executable, "-c", script, str(path)], capture_output=True, text=True, cwd=REPO,
+                         timeout=120)
+    assert res.returncode == 0 and res.stdout.strip() == "(64, 64, 3)", res.stderr[-2000:]
+
+
 def test_a_pnm_cannot_hide_its_size_behind_comments(tmp_path):
     # OpenCV reads a PNM's size after comments of any length; the probe does too, and a number that the
     # head's end cuts ("1000 10|00") is read where it ends, not as the smaller one the head shows.
@@ -536,6 +574,36 @@ def test_truncated_video_is_a_failed_input_with_its_frame_count(files, tmp_path)
     res = cli(["calibrate", video, "--model", files["model"], "--json", "--max-pixels", "5e4"])
     assert res.returncode == 1 and res.stdout == ""
     assert "clip.avi: each video frame is 320x240 = 0.1 MP, over the limit of 0.05 MP" in res.stderr
+
+
+def test_bad_videos_get_the_one_line_message_without_opencvs_own_logs(tmp_path):
+    # OpenCV and FFmpeg printed their own lines beside ours ("[ WARN:0@0.2] global cap.cpp:212 …", "moov atom
+    # not found", "[mjpeg @ 0x…] overread 8"); the CLI now quiets them unless OPENCV_LOG_LEVEL is set.
+    clip = write_clip(tmp_path / "clip.avi", photo("rocket"), 6, shift=5)
+    (tmp_path / "cut.avi").write_bytes(clip.read_bytes()[:clip.stat().st_size // 2])
+    (tmp_path / "junk.mp4").write_bytes(b"\x00\x00\x00\x18ftypmp42" + bytes(100))
+    res = cli(["calibrate", tmp_path / "cut.avi", tmp_path / "junk.mp4", "--json"])
+    assert res.returncode == 1
+    assert stderr_lines(res) == [
+        f"sofi-edge calibrate: {tmp_path / 'cut.avi'}: the video is truncated or corrupt: 3 of the 6 frames its "
+        "container declares could be read; skipped",
+        f"sofi-edge calibrate: {tmp_path / 'junk.mp4'}: OpenCV cannot open this video; check the file or convert it "
+        "to MP4; skipped",
+        "sofi-edge calibrate: 2 input(s) failed, 3 calibrated"], res.stderr
+    loud = cli(["calibrate", tmp_path / "junk.mp4"], OPENCV_LOG_LEVEL="INFO")
+    assert "global cap.cpp" in loud.stderr                    # a user's own setting is kept
+
+
+def test_a_closed_stdout_is_refused_not_a_silent_loss(tmp_path):
+    # With stdout closed (>&-) print() did nothing: exit 0, every result gone.
+    image = tmp_path / "rocket.jpg"
+    cv2.imwrite(str(image), photo("rocket"))
+    res = subprocess.run([sys.executable, "-m", "runtime.cli", "calibrate", str(image), "--json"],
+                         capture_output=False, stdout=None, stderr=subprocess.PIPE, text=True, cwd=REPO, timeout=180,
+                         env={**os.environ, "PYTHONPATH": str(REPO)}, preexec_fn=lambda: os.close(1))
+    assert res.returncode == 2
+    assert res.stderr.strip() == ("sofi-edge: standard output is closed; the results would be lost (redirect it to a "
+                                  "file or /dev/null instead)")
 
 
 # --------------------------------------------------------------------------- names, folders, --draw

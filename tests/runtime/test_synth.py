@@ -315,3 +315,65 @@ def test_a_rerun_into_a_folder_leaves_only_its_own_files_and_truth(tmp_path, cap
             main(["synth", "--out", str(tmp_path / "bad"), "--n", "1", *flags])
         assert cause in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()
+
+
+def test_entries_found_in_the_output_folder_are_replaced_never_written_through(tmp_path):
+    # A symlink at an image's or line file's name was followed (a file outside --out overwritten), a FIFO
+    # there (or at the CSV's temporary name) blocked the run, and a folder at a stale name lost it at cleanup.
+    import os
+
+    out = tmp_path / "set"
+    (out / "images").mkdir(parents=True)
+    (out / "lines").mkdir()
+    victim = tmp_path / "victim.txt"
+    victim.write_text("not yours")
+    (out / "lines" / "synth_000001_line.csv").symlink_to(victim)
+    os.mkfifo(out / "images" / "synth_000000.jpg")
+    os.mkfifo(out / f".{synth.CSV_NAME}.tmp")
+    (out / "lines" / "synth_000005_line.csv").mkdir()              # beyond this run's n: left alone
+    synth.write_dataset(out, 2, seed=5, width=64, height=48)
+    assert victim.read_text() == "not yours"
+    for path in (out / "images" / "synth_000000.jpg", out / "lines" / "synth_000001_line.csv"):
+        assert path.is_file() and not path.is_symlink()
+    assert cv2.imread(str(out / "images" / "synth_000000.jpg")).shape == (48, 64, 3)
+    assert (out / "lines" / "synth_000005_line.csv").is_dir()
+    assert len(read_dataset("synthetic", out)[0]) == 2
+    assert not [p for p in out.rglob("*.tmp") if not p.name.startswith(f".{synth.CSV_NAME}.tmp")]
+    # A folder at a name this run writes is named in the error.
+    (out / "lines" / "synth_000000_line.csv").unlink()
+    (out / "lines" / "synth_000000_line.csv").mkdir()
+    with pytest.raises(IsADirectoryError, match="a folder is in the way of the file: .*synth_000000_line.csv"):
+        synth.write_dataset(out, 1, seed=5, width=64, height=48)
+
+
+def test_synth_refuses_an_empty_out_and_views_the_renders_do_not_cover(tmp_path, capsys, monkeypatch):
+    from runtime.cli.main import main
+
+    monkeypatch.chdir(tmp_path)
+    assert main(["synth", "--out", "", "--n", "1", "--no-progress"]) == 2
+    assert "the output folder's name is empty" in capsys.readouterr().err and not list(tmp_path.iterdir())
+    # A 16x2048 room at 100° is a vertical FoV of 179.2°: half of each image was left uncovered.
+    assert main(["synth", "--out", "tall", "--n", "1", "--scene", "room", "--hfov", "100", "--size", "16x2048",
+                 "--no-progress"]) == 2
+    assert "is a vertical FoV of 179.2°, more than the renders cover (170°)" in capsys.readouterr().err
+    assert not (tmp_path / "tall").exists()
+
+
+def test_synth_out_of_memory_names_the_size(tmp_path):
+    # An 8192x8192 render needs ~4 GB: with less, a traceback (numpy's _ArrayMemoryError) lost the message.
+    import os
+    import subprocess
+    import sys
+
+    from tests.support import REPO
+
+    script = ("import resource, sys\n"
+              "cap = 2500 << 20\n"
+              "resource.setrlimit(resource.RLIMIT_AS, (cap, cap))\n"
+              "from runtime.cli.main import main\n"
+              "sys.exit(main(sys.argv[1:]))\n")
+    res = subprocess.run([sys.executable, "-c", script, "synth", "--out", str(tmp_path / "big"), "--n", "1",
+                          "--size", "8192x8192", "--no-progress"], capture_output=True, text=True, cwd=REPO,
+                         timeout=300, env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert res.returncode == 2 and "Traceback" not in res.stderr, res.stderr[-3000:]
+    assert "out of memory rendering 8192x8192 images" in res.stderr
