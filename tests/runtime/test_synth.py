@@ -336,6 +336,10 @@ def test_entries_found_in_the_output_folder_are_replaced_never_written_through(t
     for path in (out / "images" / "synth_000000.jpg", out / "lines" / "synth_000001_line.csv"):
         assert path.is_file() and not path.is_symlink()
     assert cv2.imread(str(out / "images" / "synth_000000.jpg")).shape == (48, 64, 3)
+    umask = os.umask(0)
+    os.umask(umask)
+    for path in (out / "images" / "synth_000000.jpg", out / synth.CSV_NAME):     # modes as open() gives them
+        assert path.stat().st_mode & 0o777 == 0o666 & ~umask
     assert (out / "lines" / "synth_000005_line.csv").is_dir()
     assert len(read_dataset("synthetic", out)[0]) == 2
     assert not [p for p in out.rglob("*.tmp") if not p.name.startswith(f".{synth.CSV_NAME}.tmp")]
