@@ -231,6 +231,14 @@ def _chunk_rows(n_cols: int, per_row: int = 1) -> int:
     return max(1, _CHUNK_ELEMENTS // max(1, n_cols * per_row))
 
 
+def _msac(sin2: np.ndarray, tau2: float) -> np.ndarray:
+    """``max(0, 1 − sin²/τ²)`` of float32 ``sin2``, computed in place (and returned)."""
+    sin2 *= np.float32(-1.0 / tau2)
+    sin2 += 1
+    np.maximum(sin2, 0, out=sin2)
+    return sin2
+
+
 def msac_gain(points: np.ndarray, geo: dict[str, np.ndarray], tau2: float) -> np.ndarray:
     """``[P, N]`` float32 MSAC gains ``length·max(0, 1 − sin²θ/τ²)`` of every segment for every point
     ``[P, 3]`` (float32 ``sin2_to_points``)."""
@@ -239,11 +247,7 @@ def msac_gain(points: np.ndarray, geo: dict[str, np.ndarray], tau2: float) -> np
     out = np.empty((len(points), n), np.float32)
     step = _chunk_rows(n)
     for i in range(0, len(points), step):
-        gain = sin2_to_points(points[i:i + step], geo, fast=True)
-        gain *= np.float32(-1.0 / tau2)               # 1 − sin²/τ², clipped at 0, in place
-        gain += 1
-        np.maximum(gain, 0, out=gain)
-        np.multiply(gain, length, out=out[i:i + step])
+        np.multiply(_msac(sin2_to_points(points[i:i + step], geo, fast=True), tau2), length, out=out[i:i + step])
     return out
 
 
@@ -255,11 +259,8 @@ def score_frames(frames: np.ndarray, focal: np.ndarray, geo: dict[str, np.ndarra
     out = np.empty(m)
     step = _chunk_rows(n, 3)
     for i in range(0, m, step):
-        gain = sin2_to_points(vps[3 * i:3 * (i + step)], geo, fast=True).reshape(-1, 3, n).min(axis=1)
-        gain *= np.float32(-1.0 / tau2)               # 1 − sin²/τ², clipped at 0, in place
-        gain += 1
-        np.maximum(gain, 0, out=gain)
-        out[i:i + step] = gain @ length
+        sin2 = sin2_to_points(vps[3 * i:3 * (i + step)], geo, fast=True).reshape(-1, 3, n).min(axis=1)
+        out[i:i + step] = _msac(sin2, tau2) @ length
     return out
 
 

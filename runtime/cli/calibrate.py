@@ -10,7 +10,8 @@ from pathlib import Path
 import cv2
 
 from runtime.cli.common import (Progress, add_camera_flags, add_lines_flags, add_progress_flag, add_session_flags,
-                                check_camera, check_engine, check_ensemble, classical_options, error_exit)
+                                StdoutError, check_camera, check_engine, check_ensemble, classical_options, error_exit,
+                                print_out)
 from runtime.errors import ImageReadError, InputTooLargeError, InvalidOptionError, ModelRunError, SofiEdgeError
 from runtime.collection.inputs import input_key
 from runtime.pipeline.image import load_bgr, save_image
@@ -41,10 +42,6 @@ def _short_stem(stem: str) -> str:
     if is_utf8(stem):
         return raw[:NAME_BYTES].decode("utf-8", "ignore")
     return os.fsdecode(raw[:NAME_BYTES])
-
-
-class StdoutError(Exception):
-    """stdout cannot take the results (a full disk, an I/O error): the run stops (exit 2)."""
 
 
 class DrawWriter:
@@ -153,12 +150,7 @@ class _Batch:
             self.exif_reading = exif_reading
 
     def out(self, text: str) -> None:
-        try:
-            print(text, flush=True)
-        except BrokenPipeError:                   # the reader left (`| head`): main() stops quietly
-            raise
-        except OSError as exc:
-            raise StdoutError(f"cannot write the results to stdout ({exc.strerror or exc})") from None
+        print_out(text)
 
     def emit(self, text: str) -> None:
         self.progress.clear()

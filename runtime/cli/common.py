@@ -156,6 +156,21 @@ def classical_options(args: argparse.Namespace) -> dict:
     return opts
 
 
+class StdoutError(Exception):
+    """stdout cannot take the results (a full disk, an I/O error): the command stops (exit 2)."""
+
+
+def print_out(text: str) -> None:
+    """``text`` on stdout, flushed; a write that fails is a ``StdoutError`` (BrokenPipeError is left to
+    ``main``, which ends quietly when the reader has left, ``| head``)."""
+    try:
+        print(text, flush=True)
+    except BrokenPipeError:
+        raise
+    except OSError as exc:
+        raise StdoutError(f"cannot write the results to stdout ({exc.strerror or exc})") from None
+
+
 def check_engine(args: argparse.Namespace) -> str | None:
     """Why ``--engine`` / ``--provider`` cannot run as given (asked of the classical calibrator), or None."""
     given = [f"--{key} {getattr(args, key)}" for key in ("engine", "provider")

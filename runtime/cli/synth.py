@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from runtime.cli.common import Progress, add_progress_flag, error_exit, nonnegative_int
+from runtime.cli.common import Progress, StdoutError, add_progress_flag, error_exit, nonnegative_int, print_out
 from runtime.errors import SofiEdgeError
 
 MAX_SIDE = 8192          # a render holds ~60 bytes a pixel while drawn: 8192² is ~4 GB (JPEG's own limit: 65500)
@@ -66,12 +66,10 @@ def run(args: argparse.Namespace) -> int:
         return 130
     progress.clear()
     try:
-        print(f"wrote {stats['n']} images ({width}x{height}) to {args.out} in {stats['seconds']:.1f} s "
-              f"({stats['images_per_s']:.2f} images/s, LSD included); ground truth in {stats['csv']}", flush=True)
-    except BrokenPipeError:
-        raise                                        # main() ends quietly, as for every command
-    except OSError as exc:                           # a full disk behind stdout: the set itself is written
-        return error_exit(prog, f"the set is written, but standard output failed ({exc.strerror or exc})")
+        print_out(f"wrote {stats['n']} images ({width}x{height}) to {args.out} in {stats['seconds']:.1f} s "
+                  f"({stats['images_per_s']:.2f} images/s, LSD included); ground truth in {stats['csv']}")
+    except StdoutError as exc:                       # a full disk behind stdout: the set itself is written
+        return error_exit(prog, f"the set is written, but {exc}")
     if stats["few_segments"]:
         print(f"{prog}: {stats['few_segments']} of them have fewer than 12 segments after 20 cameras (bare views "
               "at these ranges and size); synthetic.json lists each image's count", file=sys.stderr)
