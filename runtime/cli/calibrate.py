@@ -10,8 +10,8 @@ from pathlib import Path
 import cv2
 
 from runtime.cli.common import (Progress, add_camera_flags, add_lines_flags, add_progress_flag, add_session_flags,
-                                StdoutError, check_camera, check_engine, check_ensemble, classical_options, error_exit,
-                                print_out)
+                                StdoutError, check_camera, check_engine, check_ensemble, check_unread,
+                                classical_options, error_exit, print_out, protocol, selection)
 from runtime.errors import ImageReadError, InputTooLargeError, InvalidOptionError, ModelRunError, SofiEdgeError
 from runtime.collection.inputs import input_key
 from runtime.pipeline.image import load_bgr, save_image
@@ -50,6 +50,8 @@ class DrawWriter:
     def __init__(self, folder: str | None) -> None:
         self.folder = Path(folder) if folder else None
         self.used: set[str] = set()
+        if folder is not None and not folder:
+            raise InvalidOptionError("--draw needs a folder name (it was empty)")
         if self.folder:
             try:
                 self.folder.mkdir(parents=True, exist_ok=True)
@@ -84,10 +86,15 @@ def run(args: argparse.Namespace) -> int:
 
     prog = "sofi-edge calibrate"
     from runtime.cli import calibrate_ray
-    if (why := check_ensemble(args) or check_camera(args) or check_engine(args)) is not None:
+    if (why := check_ensemble(args) or check_camera(args) or check_engine(args) or check_unread(args)) is not None:
         return error_exit(prog, why)
     if calibrate_ray.wants_ray(args):
         return calibrate_ray.run(args)
+    if (why := calibrate_ray.unread_without_ray(args)) is not None:
+        return error_exit(prog, why)
+    if args.include_lines and not args.json:
+        return error_exit(prog, "--include-lines adds the segments to --json's objects; the table has no room "
+                                "for them (add --json)")
     if args.every < 1:
         return error_exit(prog, "--every must be >= 1")
     try:
@@ -98,8 +105,8 @@ def run(args: argparse.Namespace) -> int:
             # Per image, "no reliable vanishing points" is then reported and skipped like any failure.
             calibrator = ClassicalCalibrator(**classical_options(args), on_unreliable="raise")
         else:
-            calibrator = Calibrator(args.model, args.provider, threads, protocol=args.protocol,
-                                    selection=args.selection, seed=args.seed, lines=args.lines,
+            calibrator = Calibrator(args.model, args.provider, threads, protocol=protocol(args),
+                                    selection=selection(args), seed=args.seed, lines=args.lines,
                                     engine=args.engine, max_pixels=max_pixels)
             print(f"{prog}: engine {calibrator.engine} ({calibrator.engine_reason})", file=sys.stderr)
     except SofiEdgeError as exc:
@@ -231,8 +238,9 @@ def register(subparsers) -> None:
                    help=f"refuse images and video frames of more pixels, before decoding them "
                         f"(default {C.MAX_IMAGE_PIXELS:.0e} = {C.MAX_IMAGE_PIXELS // 10**6} MP; 0: no limit)")
     p.add_argument("--every", type=int, default=1, metavar="K", help="videos: use every K-th frame (default 1)")
-    p.add_argument("--protocol", choices=PROTOCOLS, default="crop",
-                   help="crop: centre square for the network (official HLW protocol, default); resize: stretch")
+    p.add_argument("--protocol", choices=PROTOCOLS, default=None,
+                   help="network models only: crop: centre square for the network (official HLW protocol, "
+                        "default); resize: stretch")
     add_lines_flags(p)
     add_camera_flags(p)
     add_progress_flag(p, "when stderr is a terminal and there are many inputs")

@@ -11,7 +11,7 @@ import argparse
 import logging
 import sys
 
-from runtime.cli.common import classical_options, error_exit
+from runtime.cli.common import classical_options, error_exit, protocol, selection
 from runtime.errors import SofiEdgeError
 from runtime.pipeline.sources import is_utf8, printable
 
@@ -30,15 +30,28 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--out", metavar="RESULTS.parquet",
                    help="with --ray: output folder of part files (*.parquet or *.jsonl); rerunning resumes it")
     g.add_argument("--actors", type=int, metavar="N", help="calibrator actors (default: cluster CPUs // T)")
-    g.add_argument("--threads-per-actor", type=int, default=1, metavar="T",
+    g.add_argument("--threads-per-actor", type=int, default=None, metavar="T",
                    help="CPUs each actor reserves and gives to onnxruntime/OpenCV (default 1)")
     g.add_argument("--batch-size", type=int, metavar="B", help="images per model call (default: the model's fixed "
                                                                "batch, else 8)")
-    g.add_argument("--gpus-per-actor", type=float, default=0, metavar="G", help="GPUs each actor reserves")
+    g.add_argument("--gpus-per-actor", type=float, default=None, metavar="G",
+                   help="GPUs each actor reserves (default 0)")
     g.add_argument("--ship-model", action=argparse.BooleanOptionalAction, default=None,
                    help="send the model file to the workers through Ray's object store (default: when <= 1 GiB); "
                         "--no-ship-model: it must be at the same path on every node")
-    g.add_argument("--part-rows", type=int, default=256, metavar="R", help="rows per part file (default 256)")
+    g.add_argument("--part-rows", type=int, default=None, metavar="R", help="rows per part file (default 256)")
+
+
+_RAY_ONLY = ("actors", "threads_per_actor", "batch_size", "gpus_per_actor", "ship_model", "part_rows")
+
+
+def unread_without_ray(args: argparse.Namespace) -> str | None:
+    """Why options of ``--ray`` runs were given to a single-process run (which would ignore them), or None."""
+    given = ["--" + ("no-" if key == "ship_model" and getattr(args, key) is False else "") + key.replace("_", "-")
+             for key in _RAY_ONLY if getattr(args, key, None) is not None]
+    if given:
+        return f"{' and '.join(given)} {'is' if len(given) == 1 else 'are'} for --ray runs (add --ray and --out)"
+    return None
 
 
 def wants_ray(args: argparse.Namespace) -> bool:
@@ -48,7 +61,7 @@ def wants_ray(args: argparse.Namespace) -> bool:
 def _options(args: argparse.Namespace) -> dict:
     if args.model in (None, "classical"):
         return classical_options(args)
-    return {"providers": args.provider, "protocol": args.protocol, "selection": args.selection,
+    return {"providers": args.provider, "protocol": protocol(args), "selection": selection(args),
             "seed": args.seed, "lines": args.lines, "engine": getattr(args, "engine", "auto")}
 
 
@@ -84,9 +97,11 @@ def run(args: argparse.Namespace) -> int:
     try:
         summary = calibrate_dataset(
             args.paths, None if args.model in (None, "classical") else args.model, out=args.out,
-            actors=args.actors, threads_per_actor=args.threads_per_actor, batch_size=args.batch_size,
-            options=_options(args), include_lines=args.include_lines, gpus_per_actor=args.gpus_per_actor,
-            ship_model="auto" if args.ship_model is None else args.ship_model, part_rows=args.part_rows,
+            actors=args.actors, batch_size=args.batch_size,
+            options=_options(args), include_lines=args.include_lines,
+            ship_model="auto" if args.ship_model is None else args.ship_model,
+            **{key: getattr(args, key) for key in ("threads_per_actor", "gpus_per_actor", "part_rows")
+               if getattr(args, key) is not None},             # left out: calibrate_dataset's defaults
             progress=args.progress is not False, max_pixels=max_pixels)
     except SofiEdgeError as exc:
         return error_exit(PROG, exc)

@@ -74,9 +74,9 @@ def add_lines_flags(p: argparse.ArgumentParser) -> None:
     from runtime.pipeline.queries import SELECTIONS
 
     p.add_argument("--lines", choices=("auto",) + BACKENDS, default="auto", help="line-detector (LSD) backend")
-    p.add_argument("--selection", choices=SELECTIONS, default="longest",
-                   help="longest: the 512 longest segments (default, deterministic); official: 512 drawn by "
-                        "length from --seed")
+    p.add_argument("--selection", choices=SELECTIONS, default=None,
+                   help="network models only: longest: the 512 longest segments (default, deterministic); "
+                        "official: 512 drawn by length from --seed")
     p.add_argument("--seed", type=seed_type, default=0,
                    help="seed of --selection official; with the classical calibrator, of its RANSAC (0 to 2^32 - 32)")
     p.add_argument("--ensemble", type=int, default=1, metavar="N",
@@ -178,6 +178,39 @@ def check_engine(args: argparse.Namespace) -> str | None:
     if given and args.model in (None, "classical"):
         return (f"{' and '.join(given)} choose how a network model runs (--model MODEL.onnx); the classical "
                 "calibrator runs no inference engine")
+    return None
+
+
+DEFAULT_SELECTION = "longest"         # --selection left out: deterministic
+DEFAULT_PROTOCOL = "crop"             # calibrate's --protocol left out: the official HLW protocol (eval's follows
+                                      # each dataset's official one)
+
+
+def selection(args: argparse.Namespace) -> str:
+    """The network's segment selection: ``--selection``, else the deterministic default."""
+    return args.selection or DEFAULT_SELECTION
+
+
+def protocol(args: argparse.Namespace) -> str:
+    """calibrate's network input protocol: ``--protocol``, else centre crop."""
+    return args.protocol or DEFAULT_PROTOCOL
+
+
+def check_unread(args: argparse.Namespace) -> str | None:
+    """Why a flag was given that this run would not read, or None: a flag quietly ignored would let a user
+    believe it took effect (``--selection official`` with the classical calibrator, ``--seed`` with the
+    deterministic selection)."""
+    if args.model in (None, "classical"):
+        given = [f"--{key}" for key in ("protocol", "selection", "threads") if getattr(args, key, None) is not None]
+        if given:
+            return (f"{' and '.join(given)} {'is' if len(given) == 1 else 'are'} for a network model "
+                    "(--model MODEL.onnx): the classical calibrator takes the whole image, all of its segments "
+                    "and one thread")
+        return None
+    seeded = "--seeds" if getattr(args, "seeds", None) is not None else "--seed" if args.seed != 0 else None
+    if seeded and selection(args) != "official":
+        return (f"{seeded} draws the segments of --selection official; with --selection "
+                f"{selection(args)} a network model draws nothing (add --selection official)")
     return None
 
 

@@ -8,7 +8,8 @@ import sys
 from pathlib import Path
 
 from runtime.cli.common import (Progress, add_camera_flags, add_lines_flags, add_progress_flag, add_session_flags,
-                                check_camera, check_engine, check_ensemble, classical_options, error_exit, seed_type)
+                                check_camera, check_engine, check_ensemble, check_unread, classical_options, error_exit,
+                                seed_type, selection)
 from runtime.errors import SofiEdgeError
 
 
@@ -69,6 +70,8 @@ def _seed_spread(per_seed: dict[int, dict]) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
+    if (why := check_unread(args)) is not None:
+        return error_exit(PROG, why)
     if args.seeds is None:
         return _run_one(args, Path(args.out or f"eval-{args.dataset}"))
     # Each seed is a whole evaluation in OUT/seed-S; then the spread of the AUCs (docs/evaluation.md).
@@ -145,7 +148,7 @@ def _run_one(args: argparse.Namespace, out: Path, summary_out: dict | None = Non
             items = items[:args.limit]
         extra = {k: v for k, v in classical_options(args).items() if k != "lines"} if args.model == "classical" else {
             "providers": args.provider, "threads": args.threads, "protocol": protocol,
-            "selection": args.selection, "seed": args.seed, "engine": args.engine}
+            "selection": selection(args), "seed": args.seed, "engine": args.engine}
         predictor = load_predictor(args.model, args.layer, lines=args.lines, **extra)
         engine = getattr(getattr(predictor, "calibrator", predictor), "engine", None)
         if engine:
@@ -162,7 +165,8 @@ def _run_one(args: argparse.Namespace, out: Path, summary_out: dict | None = Non
     lines = "official line files" if args.official_lines else f"LSD ({predictor.lines_backend})"
     meta = {"dataset": args.dataset, "root": str(args.root), "split": str(split), "model": args.model,
             "layer": args.layer, "protocol": protocol if args.model != "classical" else "none",
-            "lines": lines, "selection": args.selection, "seed": args.seed, "ensemble": args.ensemble,
+            "lines": lines, "selection": selection(args) if args.model != "classical" else "none",
+            "seed": args.seed, "ensemble": args.ensemble,
             "focal_px": args.focal_px, "focal_sigma": args.focal_sigma, "principal_point": args.principal_point,
             "camera": args.camera, "exif": args.exif if args.model == "classical" else None}
     summary = summarize(run_, auc_rule=args.auc or DEFAULT_AUC[args.dataset], **meta)

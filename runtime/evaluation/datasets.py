@@ -187,9 +187,17 @@ def find_split(dataset: str, root: Path, split: str | Path | None) -> Path:
     raise DatasetError(f"no {dataset} split file found (tried {tried}); {fix}.")
 
 
+def number(text: str) -> float:
+    """A split file's number, as the official readers (pandas, numpy) read it: Python's ``float`` alone also
+    takes ``1_0`` as 10, which no CSV means."""
+    if "_" in text:
+        raise ValueError(f"{text!r} is not a number")
+    return float(text)
+
+
 def _float(row: list[str], i: int, path: Path, line: int) -> float:
     try:
-        value = float(row[i])
+        value = number(row[i])
     except (IndexError, ValueError):
         raise DatasetError(f"{path}:{line}: column {i} is not a number ({row!r}); is this a {path.stem} file "
                            "in the official layout (reference/sofi.md §8)?") from None
@@ -307,15 +315,20 @@ def read_ecd(root: Path, split: Path) -> list[Item]:
     """Eurasian Cities ``gt.csv`` (header): ``file``, ``hor_a, hor_b, hor_c`` (px, y down), ``lezama_split``."""
     with _reading_csv(split), _open_text(split) as fh:
         reader = csv.DictReader(fh)
-        missing = {"file", "hor_a", "hor_b", "hor_c"} - set(reader.fieldnames or ())
+        wanted = ("file", "hor_a", "hor_b", "hor_c", "lezama_split")
+        missing = set(wanted[:4]) - set(reader.fieldnames or ())
         if missing:
             raise DatasetError(f"{split} lacks the column(s) {sorted(missing)}; expected the ECD gt.csv "
                                "(file, hor_a, hor_b, hor_c, ...).")
+        twice = sorted({k for k in wanted if (reader.fieldnames or []).count(k) > 1})
+        if twice:                                       # DictReader would take the last one's values silently
+            raise DatasetError(f"{split} has the column(s) {twice} more than once in its header; which one "
+                               "holds the annotation?")
         items = []
         for n, row in enumerate(reader, 2):
             vals = list(row.values())
             try:
-                line = tuple(float(row[k]) for k in ("hor_a", "hor_b", "hor_c"))
+                line = tuple(number(row[k]) for k in ("hor_a", "hor_b", "hor_c"))
             except (TypeError, ValueError):
                 raise DatasetError(f"{split}:{n}: hor_a/hor_b/hor_c are not numbers ({vals!r}).") from None
             norm = math.hypot(line[0], line[1])

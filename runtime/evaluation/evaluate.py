@@ -258,12 +258,29 @@ def confidence_summary(rows: list[dict], fraction: float = CONFIDENT_FRACTION, *
             "unreliable": int(sum(not r["reliable"] for r in rows))}
 
 
+FORMULA_STARTS = ("=", "+", "-", "@", "\t", "\r")   # a cell a spreadsheet runs as a formula (OWASP's list)
+
+
+def spreadsheet_text(text: str) -> str:
+    """``text`` as a CSV cell that a spreadsheet shows and never evaluates: one that starts like a formula
+    (a dataset's file name ``=HYPERLINK(…)``) gets a leading ``'``, which spreadsheets hide."""
+    return "'" + text if text.startswith(FORMULA_STARTS) else text
+
+
+def _cell(value: object) -> object:
+    if isinstance(value, float):
+        return repr(value)
+    return spreadsheet_text(value) if isinstance(value, str) else value
+
+
 def write_csv(rows: list[dict], path: Path) -> None:
+    """``per_image.csv``: floats written exactly (``repr``), text cells safe to open in a spreadsheet (the
+    names come from the dataset's files, which the user did not write)."""
     with open(path, "w", newline="") as fh:
         writer = csv.writer(fh)
         writer.writerow(CSV_COLUMNS)
         for r in rows:
-            writer.writerow([r.get(c, "") if not isinstance(r.get(c), float) else repr(r[c]) for c in CSV_COLUMNS])
+            writer.writerow([_cell(r.get(c, "")) for c in CSV_COLUMNS])
 
 
 # --------------------------------------------------------------------------- plot (OpenCV only)

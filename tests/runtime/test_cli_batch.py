@@ -149,3 +149,46 @@ def test_an_image_whose_write_fails_at_close_leaves_no_file(tmp_path):
                          cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, preexec_fn=_file_size_limit(500))
     assert res.stdout.strip() == "OSError File too large", res.stderr
     assert not (tmp_path / "small.png").exists()
+
+
+def test_options_the_run_would_not_read_are_refused_before_any_input(tmp_path, capsys):
+    """A flag quietly ignored lets a user believe it took effect: each of these was accepted and had no
+    effect. Each is now refused (exit 2, one line naming it) before the model or any input is opened: the
+    model below does not exist and the photo is never read."""
+    from runtime.cli.main import main
+
+    image, model = str(tmp_path / "never-read.jpg"), str(tmp_path / "missing.onnx")
+    refused = [
+        ([image, "--selection", "official"], "--selection is for a network model"),
+        ([image, "--protocol", "resize", "--threads", "2"], "--protocol and --threads are for a network model"),
+        ([image, "--model", model, "--seed", "3"], "--seed draws the segments of --selection official"),
+        ([image, "--model", model, "--selection", "longest", "--seed", "3"], "with --selection longest"),
+        ([image, "--include-lines"], "--include-lines adds the segments to --json's objects"),
+        ([image, "--actors", "2", "--part-rows", "8"], "--actors and --part-rows are for --ray runs"),
+        ([image, "--no-ship-model"], "--no-ship-model is for --ray runs"),
+        ([image, "--threads-per-actor", "1"], "--threads-per-actor is for --ray runs"),
+        ([image, "--draw", ""], "--draw needs a folder name"),
+    ]
+    for args, cause in refused:
+        assert main(["calibrate", *args, "--no-progress"]) == 2, args
+        out, err = capsys.readouterr()
+        assert out == "" and err.count("\n") == 1 and err.startswith(f"{PROG}: error: ") and cause in err, (args, err)
+    # What they are for still runs: the seed with the official selection gets as far as the missing model.
+    assert main(["calibrate", image, "--model", model, "--selection", "official", "--seed", "3",
+                 "--no-progress"]) == 2
+    assert "missing.onnx" in capsys.readouterr().err
+    assert not (tmp_path / "never-read.jpg").exists()
+
+
+def test_eval_refuses_options_the_run_would_not_read(tmp_path, capsys):
+    from runtime.cli.main import main
+
+    base = ["eval", "--dataset", "synthetic", "--root", str(tmp_path), "--out", str(tmp_path / "out")]
+    for args, cause in ((["--model", "classical", "--selection", "official"], "--selection is for a network model"),
+                        (["--model", "classical", "--threads", "1"], "--threads is for a network model"),
+                        (["--model", "m.onnx", "--seeds", "0-2"], "--seeds draws the segments of --selection official"),
+                        (["--model", "m.onnx", "--seed", "1"], "--seed draws the segments")):
+        assert main(base + args) == 2, args
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and cause in err, (args, err)
+    assert not (tmp_path / "out").exists()

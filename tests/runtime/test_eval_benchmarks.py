@@ -166,6 +166,16 @@ def test_ecd_reader_rejects_other_files(tmp_path):
         read_dataset("ecd", tmp_path)
     (tmp_path / "gt.csv").write_bytes(b"\xef\xbb\xbffile,hor_a,hor_b,hor_c\nimages/001.jpg,0,1,5\n")
     assert read_dataset("ecd", tmp_path)[0][0].gt.horizon_px == (0.0, 1.0, 5.0)
+    # A column named twice (DictReader took the last silently) and Python's "1_0" (= 10) are refused.
+    (tmp_path / "gt.csv").write_text("file,hor_a,hor_b,hor_c,hor_c\nimages/001.jpg,0,1,5,-50\n")
+    with pytest.raises(DatasetError, match=r"has the column\(s\) \['hor_c'\] more than once"):
+        read_dataset("ecd", tmp_path)
+    (tmp_path / "gt.csv").write_text("file,hor_a,hor_b,hor_c\nimages/001.jpg,0,1,1_0\n")
+    with pytest.raises(DatasetError, match=r"gt.csv:2: hor_a/hor_b/hor_c are not numbers"):
+        read_dataset("ecd", tmp_path)
+    (tmp_path / "hlw.csv").write_text("a.jpg,1_0,2,3,4\n")
+    with pytest.raises(DatasetError, match=r"hlw.csv:1: column 1 is not a number"):
+        read_dataset("hlw", tmp_path, tmp_path / "hlw.csv")
     (tmp_path / "gt.csv").write_text("hor_a,hor_b,hor_c,file\n0,1,-100\n")      # the row's file is missing
     with pytest.raises(DatasetError, match=r"gt.csv:2: no image in the file column"):
         read_dataset("ecd", tmp_path)
@@ -580,3 +590,24 @@ def test_subset_aucs_group_in_one_pass():
     rows = [{"hl-err": 0.0, "subset": f"s{i % 500}"} for i in range(1000)] + [{"hl-err": 0.1, "subset": ""}]
     out = subset_aucs(rows, "trapezoid")
     assert len(out) == 500 and out["s7"] == {"images": 2, "auc@0.25": pytest.approx(100.0)}
+
+
+def test_per_image_csv_never_hands_a_spreadsheet_a_formula(tmp_path):
+    """A dataset's file names reach per_image.csv; one that starts like a formula ("=HYPERLINK(…)", "@SUM",
+    "-2+3") would run when the CSV is opened in a spreadsheet. Such cells get a leading ', which spreadsheets
+    hide; the numbers (negative ones too) and the other names are written as they are."""
+    _write_ecd(tmp_path, [_line_through(0, 72, 320, 144)] * 4)
+    names = ['=HYPERLINK("x","y").jpg', "@SUM(A1).jpg", "-2+3.jpg", "plain=name.jpg"]
+    rows = list(csv.reader((tmp_path / "gt.csv").open()))
+    for row, name in zip(rows[1:], names):
+        (tmp_path / row[0]).rename(tmp_path / name)
+        row[0] = name
+    with open(tmp_path / "gt.csv", "w", newline="") as fh:
+        csv.writer(fh).writerows(rows)
+    run = evaluate(read_dataset("ecd", tmp_path)[0], LevelCentre())
+    stems = [n[:-4] for n in names]                        # the rows name an image by its stem, as SOFI's do
+    assert [r["filename"] for r in run.rows] == stems and not run.failures
+    write_outputs(run, summarize(run, dataset="ecd"), tmp_path / "out")
+    written = list(csv.DictReader((tmp_path / "out" / "per_image.csv").open()))
+    assert [r["filename"] for r in written] == ["'" + n for n in stems[:3]] + stems[3:]
+    assert [float(r["hl-err"]) for r in written] == [r["hl-err"] for r in run.rows]     # exact, as before
