@@ -116,6 +116,21 @@ def _check_dataset_camera(args: argparse.Namespace) -> str | None:
     return None
 
 
+def _warn_repeated(items: list, split: Path) -> None:
+    """Say so on stderr when the split lists an image more than once: each listing is scored (as the official
+    scripts, which walk the rows, score it), so such an image weighs more in every AUC."""
+    from collections import Counter
+
+    from runtime.pipeline.sources import printable
+
+    repeated = {name: n for name, n in Counter(item.name for item in items).items() if n > 1}
+    if repeated:
+        name, n = next(iter(repeated.items()))
+        print(f"{PROG}: {len(repeated)} image(s) are listed more than once in {printable(str(split))} "
+              f"({printable(name)} {n} times{', …' if len(repeated) > 1 else ''}); each listing is scored",
+              file=sys.stderr)
+
+
 def _unwritable(out: Path) -> str | None:
     """Why the results cannot be written into the folder ``out`` (made if missing), or None."""
     try:
@@ -146,6 +161,7 @@ def _run_one(args: argparse.Namespace, out: Path, summary_out: dict | None = Non
                                     "(LSD detects the segments)")
         if args.limit is not None:
             items = items[:args.limit]
+        _warn_repeated(items, split)
         extra = {k: v for k, v in classical_options(args).items() if k != "lines"} if args.model == "classical" else {
             "providers": args.provider, "threads": args.threads, "protocol": protocol,
             "selection": selection(args), "seed": args.seed, "engine": args.engine}

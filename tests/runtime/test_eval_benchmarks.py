@@ -611,3 +611,19 @@ def test_per_image_csv_never_hands_a_spreadsheet_a_formula(tmp_path):
     written = list(csv.DictReader((tmp_path / "out" / "per_image.csv").open()))
     assert [r["filename"] for r in written] == ["'" + n for n in stems[:3]] + stems[3:]
     assert [float(r["hl-err"]) for r in written] == [r["hl-err"] for r in run.rows]     # exact, as before
+
+
+def test_an_image_listed_twice_is_scored_twice_and_said_so(tmp_path, capsys):
+    """The official scripts walk the split's rows, so a repeated row is scored again (it weighs double in
+    the AUC); eval does the same, and says on stderr that the split repeats images."""
+    _write_ecd(tmp_path, [_line_through(0, 108, 320, 108)] * 2)
+    rows = list(csv.reader((tmp_path / "gt.csv").open()))
+    with open(tmp_path / "gt.csv", "w", newline="") as fh:
+        csv.writer(fh).writerows(rows + [rows[1]])               # images/001.jpg again, as row 4
+    assert cli.main(["eval", "--dataset", "ecd", "--root", str(tmp_path), "--model", "classical",
+                     "--out", str(tmp_path / "out"), "--no-progress"]) in (0, 1)
+    err = capsys.readouterr().err
+    assert f"1 image(s) are listed more than once in {tmp_path / 'gt.csv'} (images/001.jpg 2 times)" in err
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    scored = [r["filename"] for r in csv.DictReader((tmp_path / "out" / "per_image.csv").open())]
+    assert scored == ["images/001", "images/002", "images/001"] and summary["images"] == 3
