@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Mapping, Set as AbstractSet
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
@@ -59,9 +60,9 @@ from runtime.errors import InvalidOptionError, NoVanishingPointsError, SofiEdgeE
 from runtime.pipeline.exif import ExifError, ExifFocal, exif_reading
 from runtime.pipeline.image import load_bgr, out_of_memory_is_this_inputs
 from runtime.pipeline.limits import finite_float
-from runtime.pipeline.lines import detect_segments, filter_segments, resolve_backend
+from runtime.pipeline.lines import check_segments, detect_segments, resolve_backend
 from runtime.classical.horizon import KNOWN_FOCAL_SIGMA, KNOWN_PP_SIGMA, HorizonParams, fit_horizon
-from runtime.classical.vanishing import ManhattanFit, VPParams, fit_manhattan, vps_of
+from runtime.classical.vanishing import MIN_FIT_SEGMENTS, ManhattanFit, VPParams, fit_manhattan, vps_of
 
 ARCH = "classical"
 PROTOCOL = "none"                  # no network input: the whole image (principal point at its centre unless given)
@@ -120,10 +121,7 @@ def _finite(values) -> list[float | None]:
 
 def long_segments(segments: np.ndarray) -> np.ndarray:
     """Given segments ``[N, ≥4]`` longer than ``MIN_LINE_LENGTH`` (as ``filter_segments``), kept in float64."""
-    raw = np.asarray(segments, np.float64)
-    if raw.size == 0:
-        return np.zeros((0, 4))
-    filter_segments(raw[:1], C.MIN_LINE_LENGTH)         # the same shape check and message
+    raw = check_segments(segments)                      # every row: the same checks and messages
     return raw[np.hypot(raw[:, 2] - raw[:, 0], raw[:, 3] - raw[:, 1]) > C.MIN_LINE_LENGTH, :4]
 
 
@@ -226,6 +224,10 @@ class ClassicalCalibrator:
         self.exif = exif
         self.ensemble = ensemble
         self.lines_backend = resolve_backend(lines)
+        for value, kind, name in ((params, VPParams, "params"), (horizon, HorizonParams, "horizon")):
+            if value is not None and not isinstance(value, kind):
+                raise InvalidOptionError(f"{name} must be a {kind.__name__} (or None for the defaults), "
+                                         f"got {type(value).__name__}.")
         self.params = params or VPParams()
         self._horizon_given = horizon or HorizonParams()
         self.horizon_params = self._horizon_given
@@ -276,8 +278,7 @@ class ClassicalCalibrator:
         # A known principal point: the fit runs on the segments moved so that it lies at the image centre
         # (where the method assumes it), and the image-space results are moved back.
         fitted = segs + np.tile(shift, 2) if shift is not None else segs
-        members = [self._from_fit(fit_manhattan(fitted, w, h, replace(self.params, seed=self.params.seed + k), held),
-                                  fitted, w, h, backend, known, sigma, source, exif_note)
+        members = [self._member(k, fitted, w, h, held, backend, known, sigma, source, exif_note)
                    for k in range(self.ensemble)]
         if shift is not None:
             members = [_moved(m, -shift, segs) for m in members]
@@ -331,11 +332,25 @@ class ClassicalCalibrator:
         readings = iter(exif)
         return per_image(images, segments, errors, lambda image, segs: self.calibrate(image, segs, next(readings)))
 
+    def _member(self, k: int, segs: np.ndarray, w: int, h: int, held: float | None, *args) -> ClassicalCalibration:
+        """The result of the ensemble's ``k``-th seed (``args``: ``_from_fit``'s after ``backend``)."""
+        try:
+            fit = fit_manhattan(segs, w, h, replace(self.params, seed=self.params.seed + k), held)
+            return self._from_fit(fit, segs, w, h, *args)
+        except (np.linalg.LinAlgError, OverflowError, FloatingPointError, ZeroDivisionError) as exc:
+            # Segments that pass every check can still make the fit's equations singular or overflow
+            # (crafted ones, thousands of pixels long on a tiny image): no structure the method can use.
+            return self._from_fit(None, segs, w, h, *args, failure=f"the fit failed numerically ({exc})")
+
     def _from_fit(self, fit: ManhattanFit | None, segs: np.ndarray, w: int, h: int, backend: str | None,
                   known: float | None = None, sigma: float | None = None, source: str = "given",
-                  exif_note: str = "") -> ClassicalCalibration:
+                  exif_note: str = "", failure: str = "") -> ClassicalCalibration:
         if fit is None:
-            ok, evidence, why = False, 0.0, f"only {len(segs)} segment(s) longer than {C.MIN_LINE_LENGTH:g} px"
+            ok, evidence = False, 0.0
+            why = failure or (f"only {len(segs)} segment(s) longer than {C.MIN_LINE_LENGTH:g} px"
+                              if len(segs) < MIN_FIT_SEGMENTS else
+                              f"no valid vanishing-point hypothesis from the {len(segs)} segments (they are "
+                              "parallel, or a few segments far longer than the image hold all the weight)")
         else:
             ok, evidence, why = _up_evidence(fit)
         hz = None
@@ -421,6 +436,8 @@ def _focal_sigma(value) -> float:
 def _point(value) -> tuple[float, float]:
     """``value`` as two finite floats ``(cx, cy)``, or InvalidOptionError."""
     try:
+        if isinstance(value, (AbstractSet, Mapping)):    # no order: {100, 200} unpacked as (200, 100)
+            raise TypeError
         cx, cy = value
     except (TypeError, ValueError):
         raise InvalidOptionError(f"principal_point must be two numbers (cx, cy) in pixels, got {value!r}.") from None

@@ -66,6 +66,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from runtime.classical.checks import check_fields
 from runtime.classical.vanishing import (ManhattanFit, VPParams, log10_nfa, msac_gain, segment_geometry,
                                         sin2_to_points)
 
@@ -95,6 +96,18 @@ class HorizonParams:
     refine_steps: int = 21           # then the offset: the best supported of this many lines within its 1-σ
     refine_fine_steps: int = 11      # and of this many between that line's neighbours (a 0.1σ grid alone
                                      # leaves exact data up to 0.05σ off)
+
+    def __post_init__(self) -> None:
+        check_fields(self, _HORIZON_RANGES)
+
+
+_HORIZON_RANGES: dict[str, tuple[type, str]] = {
+    "pair_segments": (int, "[2, 4096]"), "max_vps": (int, "[1, 64]"), "vertical_exclusion_deg": (float, "[0, 90)"),
+    "evidence_cap": (float, "(0, inf)"), "level_deg": (float, "[0, 90)"), "min_focal_sigma": (float, "[0, inf)"),
+    "pp_sigma": (float, "[0, inf)"), "outlier_density": (float, "(0, inf)"), "consensus_sigmas": (float, "(0, inf)"),
+    "noise_floor_deg": (float, "[0, 90)"), "line_peaks": (int, "[0, 64]"), "refine_steps": (int, "[1, 1001]"),
+    "refine_fine_steps": (int, "[1, 1001]"),
+}
 
 
 @dataclass

@@ -43,10 +43,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from runtime.classical.checks import check_fields
+from runtime.errors import InvalidOptionError
+
 _TINY = 1e-12
 _CHUNK_ELEMENTS = 1 << 18                # float32 elements: 1 MB
 # e_k × u = _CROSS_SIGN[k] · u[_CROSS_AXIS[k]]: (0, −u₂, u₁), (u₂, 0, −u₀), (−u₁, u₀, 0)
 _CROSS_AXIS = np.array([[0, 2, 1], [2, 0, 0], [1, 0, 0]])
+MIN_FIT_SEGMENTS = 4                    # a frame hypothesis takes four segments (two VPs and the focal)
 _CROSS_SIGN = np.array([[0.0, -1.0, 1.0], [1.0, 0.0, -1.0], [-1.0, 1.0, 0.0]])
 _EYE3 = np.eye(3)
 _EYE3.setflags(write=False)
@@ -74,12 +78,38 @@ class VPParams:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if not 0.0 < self.threshold_deg < 90.0:
-            raise ValueError(f"threshold_deg must be an angle in (0, 90) degrees, not {self.threshold_deg!r}")
-        fracs = tuple(float(x) for x in self.nfa_precisions)
+        check_fields(self, _VP_RANGES)
+        lo, hi = _pair(self.fov_range_deg, "fov_range_deg")
+        if not 0.0 < lo < hi < 180.0:
+            raise InvalidOptionError(f"VPParams.fov_range_deg must be two FoVs 0 < narrow < wide < 180 degrees, "
+                                     f"got {self.fov_range_deg!r}.")
+        try:
+            fracs = tuple(float(x) for x in self.nfa_precisions)
+        except (TypeError, ValueError):
+            fracs = ()
         if not fracs or not all(0.0 < x <= 1.0 for x in fracs):
-            raise ValueError(f"nfa_precisions must be fractions of the threshold in (0, 1], not {self.nfa_precisions!r}")
+            raise InvalidOptionError(f"VPParams.nfa_precisions must be fractions of the threshold in (0, 1], "
+                                     f"got {self.nfa_precisions!r}.")
+        object.__setattr__(self, "fov_range_deg", (lo, hi))
         object.__setattr__(self, "nfa_precisions", fracs)
+
+
+MAX_HYPOTHESES = 1 << 16                # 64× the default: each is scored against every segment
+_VP_RANGES: dict[str, tuple[type, str]] = {
+    "threshold_deg": (float, "(0, 90)"), "hypotheses": (int, f"[2, {MAX_HYPOTHESES}]"),
+    "max_segments": (int, f"[{MIN_FIT_SEGMENTS}, 1000000]"), "prior_fov_deg": (float, "(0, 180)"),
+    "prior_focal_sigma": (float, "(0, inf)"), "focal_sigma_max": (float, "(0, inf)"),
+    "noise_floor_deg": (float, "[0, 90)"), "min_inliers": (int, "[1, 1000000]"), "nfa_max": (float, "(0, inf)"),
+    "candidates": (int, "[1, 1024]"), "rounds": (int, "[1, 100]"), "seed": (int, "[0, inf)"),
+}
+
+
+def _pair(value, name: str) -> tuple[float, float]:
+    try:
+        lo, hi = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise InvalidOptionError(f"VPParams.{name} must be two numbers, got {value!r}.") from None
+    return lo, hi
 
 
 @dataclass
@@ -499,7 +529,7 @@ def fit_manhattan(segments: np.ndarray, width: int, height: int, params: VPParam
     ``focal_n``: the camera's known focal (normalised), held (and reported as observed, σ 0)."""
     seg = np.asarray(segments, np.float64).reshape(-1, 4)
     n_all = len(seg)
-    if n_all < 4:
+    if n_all < MIN_FIT_SEGMENTS:
         return None
     geo_all = segment_geometry(seg, width, height)
     order = np.argsort(-geo_all["length"], kind="stable")[:params.max_segments]

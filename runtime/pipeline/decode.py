@@ -29,6 +29,7 @@ A predicted ``fovy`` outside (0, π) (SOFI's raw head can give one) is clipped t
 from __future__ import annotations
 
 import math
+import numbers
 
 import numpy as np
 
@@ -38,6 +39,8 @@ from runtime.errors import InvalidOptionError, ModelOutputError, OutputValueErro
 from runtime.geometry import focal_from_fov, fov_from_focal, intrinsics, pixel_points
 from runtime.pipeline.calibration import Calibration
 from runtime.pipeline.image import PROTOCOLS
+
+MAX_IMAGE_SIDE = 2**31 - 1           # px: OpenCV's int32 dimensions; a size is a count, not an array or NaN
 
 _SOFI_LINES = line_logits_kind(SCORE_CLASS_LINES)
 _CTRLC_LINES = line_logits_kind(VERTICAL_HORIZONTAL_LINES)
@@ -54,6 +57,8 @@ def _pick(outputs: dict, key: str, index: int, tail: tuple[int, ...]) -> np.ndar
         raise ModelOutputError(f"network outputs lack {key!r} (have {sorted(outputs)}); re-export the model.")
     arr = np.asarray(outputs[key], dtype=np.float64)
     if arr.ndim == len(tail) + 1:
+        if not -len(arr) <= index < len(arr):
+            raise InvalidOptionError(f"index {index} is outside the batch of {len(arr)} in {key!r}.")
         arr = arr[index]
     return arr.reshape(tail)
 
@@ -146,6 +151,10 @@ def decode_outputs(arch: str, outputs: dict, width: int, height: int, *, protoco
     class and a score); ``layer=i`` decodes the auxiliary outputs ``KEY_aux{i}``;
     ``semantics`` overrides ``OUTPUT_SEMANTICS[arch]`` (the model's metadata).
     """
+    for name, size in (("width", width), ("height", height)):
+        if isinstance(size, bool) or not isinstance(size, numbers.Integral) or not 1 <= size <= MAX_IMAGE_SIDE:
+            raise InvalidOptionError(f"{name} must be the image's size in pixels, an integer from 1 to "
+                                     f"{MAX_IMAGE_SIDE}, got {size!r}.")
     if arch not in OUTPUT_SEMANTICS and semantics is None:
         raise UnknownArchError(f"unknown arch {arch!r}; expected one of {tuple(OUTPUT_SEMANTICS)}.")
     sem = {**OUTPUT_SEMANTICS.get(arch, {}), **(semantics or {})}

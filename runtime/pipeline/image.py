@@ -155,6 +155,8 @@ def load_bgr(image: np.ndarray | str | Path, max_pixels: int | None = MAX_PIXELS
         raise ImageReadError("the image is None; pass a path or a uint8 BGR array (cv2.imread returns None for a "
                              "file it cannot read).")
     arr = np.asarray(image)
+    if arr.ndim == 0:                                # ascontiguousarray would make it [1] and the message wrong
+        raise ImageReadError(f"image array has shape (): a single {arr.dtype} value, not an image.")
     if arr.ndim == 3 and arr.shape[2] == 1:          # [H, W, 1]: gray with its channel axis kept
         arr = arr[:, :, 0]
     # OpenCV's binding dereferences NULL when it cannot copy a strided view (under a memory limit); a

@@ -210,19 +210,19 @@ _RUN = {"native": lsd_native, "pylsd": lsd_pylsd, "opencv": lsd_opencv}
 MAX_SEGMENT_COORD: float = 1e7     # px; float32 still holds whole pixels exactly, and far beyond any image
 
 
-def filter_segments(raw: np.ndarray, min_length: float = C.MIN_LINE_LENGTH) -> np.ndarray:
-    """Rows of ``raw`` ``[N, ≥4]`` longer than ``min_length`` (strict), first 4 columns, as float32 ``[M, 4]``.
+def check_segments(raw) -> np.ndarray:
+    """Segments a caller passes in (e.g. read from a file) as float64 ``[N, ≥4]``, every row checked.
 
     Raises InvalidSegmentsError (a ValueError) for anything but a numeric ``[N, ≥4]`` array of finite
-    coordinates within ±MAX_SEGMENT_COORD: segments a caller passes in (e.g. read from a file) feed
-    the network's line queries, where one NaN or inf would spread to every output.
+    coordinates within ±MAX_SEGMENT_COORD: they feed the network's line queries, where one NaN or inf would
+    spread to every output, and the classical fit, whose sampling they would skew.
     """
     try:
         raw = np.asarray(raw, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, OverflowError) as exc:   # ragged lists, a dict, an int beyond float64
         raise InvalidSegmentsError(f"segments must be a numeric [N, 4] array (x1, y1, x2, y2): {exc}") from None
     if raw.size == 0:
-        return np.zeros((0, 4), np.float32)
+        return np.zeros((0, 4))
     if raw.ndim != 2 or raw.shape[1] < 4:
         raise InvalidSegmentsError(f"segments must be [N, 4] (x1, y1, x2, y2), got shape {raw.shape}.")
     coords = raw[:, :4]
@@ -231,6 +231,13 @@ def filter_segments(raw: np.ndarray, min_length: float = C.MIN_LINE_LENGTH) -> n
         row = int(np.argmax(bad))
         raise InvalidSegmentsError(f"segment {row} has coordinates {coords[row].tolist()}: every coordinate "
                                    f"must be finite and within ±{MAX_SEGMENT_COORD:g} px ({int(bad.sum())} such rows).")
+    return raw
+
+
+def filter_segments(raw: np.ndarray, min_length: float = C.MIN_LINE_LENGTH) -> np.ndarray:
+    """Rows of ``raw`` ``[N, ≥4]`` longer than ``min_length`` (strict), first 4 columns, as float32 ``[M, 4]``;
+    ``raw`` is checked by ``check_segments`` first."""
+    raw = check_segments(raw)
     length = np.hypot(raw[:, 2] - raw[:, 0], raw[:, 3] - raw[:, 1])
     return raw[length > min_length, :4].astype(np.float32)
 

@@ -16,6 +16,7 @@ from runtime.archs import LINE_MASK, LINES, SEGS
 from runtime.errors import InvalidOptionError
 
 SELECTIONS: tuple[str, ...] = ("longest", "official")
+MAX_SEED = 2**32 - 1                # numpy's RandomState takes 0 … 2^32 − 1
 
 
 @dataclass(frozen=True)

@@ -10,8 +10,9 @@ import pytest
 
 from runtime.evaluation import metrics
 from runtime.classical.calibrator import UNRELIABLE, ClassicalCalibration, ClassicalCalibrator
-from runtime.errors import NoVanishingPointsError
+from runtime.errors import InvalidOptionError, NoVanishingPointsError
 from runtime.evaluation.synth import JPEG_QUALITY, sample
+from runtime.classical.horizon import HorizonParams
 from runtime.classical.vanishing import VPParams, fit_manhattan, log10_binomial_tail, segment_geometry, sin2_to_points
 
 from tests.support.manhattan import BLANK, manhattan_frame, project_segments, random_segments
@@ -152,8 +153,68 @@ def test_nfa_precisions_are_fractions_of_the_threshold(bad):
         VPParams(nfa_precisions=bad)
     assert VPParams(nfa_precisions=[0.5, 1]).nfa_precisions == (0.5, 1.0)
     for angle in (0.0, 90.0, -1.5):
-        with pytest.raises(ValueError, match="threshold_deg must be an angle in"):
+        with pytest.raises(ValueError, match=r"threshold_deg must be a finite number in \(0, 90\)"):
             VPParams(threshold_deg=angle)
+
+
+def test_tuning_out_of_range_is_refused_when_built_not_on_the_first_image():
+    """Each of these used to fail on the first image (ZeroDivisionError, a math domain error, a reshape
+    ValueError, a TypeError) or run silently wrong (a prior FoV of −55° gave a 0.006° camera)."""
+    bad_vp = [{"prior_fov_deg": 0}, {"prior_fov_deg": -55}, {"prior_fov_deg": math.inf}, {"nfa_max": 0},
+              {"candidates": 0}, {"seed": -1}, {"seed": None}, {"hypotheses": 2.5}, {"hypotheses": 10**8},
+              {"max_segments": 0}, {"rounds": True}, {"fov_range_deg": (0, 180)}, {"fov_range_deg": (90, 30)},
+              {"fov_range_deg": 5}]
+    for kwargs in bad_vp:
+        with pytest.raises(InvalidOptionError, match=r"VPParams\.(\w+) must be") as info:
+            VPParams(**kwargs)
+        assert next(iter(kwargs)) in str(info.value), kwargs
+    for kwargs in ({"pair_segments": 0}, {"max_vps": 0}, {"level_deg": -1}, {"refine_steps": 0},
+                   {"outlier_density": math.nan}):
+        with pytest.raises(InvalidOptionError, match=rf"HorizonParams\.{next(iter(kwargs))} must be"):
+            HorizonParams(**kwargs)
+    with pytest.raises(InvalidOptionError, match="params must be a VPParams"):
+        ClassicalCalibrator(params={"seed": 1})
+    # In range, they still build; a seed beyond float's range is an integer like any other.
+    assert VPParams(seed=10**30, fov_range_deg=[20, 100]).fov_range_deg == (20.0, 100.0)
+    assert HorizonParams(line_peaks=0, pp_sigma=0.0).line_peaks == 0
+
+
+def test_segments_that_break_the_fits_equations_give_a_flagged_result_not_a_traceback():
+    """Segments within every check can still make the fit singular (multiples of 12 000 px on a 320x240
+    image) or overflow it (±30 px segments on a 2x2 image): LinAlgError / OverflowError used to escape,
+    and lose a calibrate_batch(errors="return") batch. Now the result is flagged, its status says why."""
+    singular = np.array([
+        3, -2, -1, 0, 3, 1, 0, -3, 0, 0, 2, 0, -2, -3, 0, 2, 3, 3, -3, -2, -3, -1, 1, -3, 3, 0, 0, 3, 3, -1, -1,
+        1, 3, 3, -2, 1, 2, 2, -1, 1, 2, -3, -3, 0, -1, 1, 3, -1, -2, 2, -2, -3, -3, 1, 1, -2, 3, 2, -3, -2, -2,
+        2, 0, -2, 1, 3, -3, -2, 3, 3, -3, 1, 0, -3, 2, -1, 1, 0, -3, 1, 0, 2, 3, 1, -1, 1, -2, 3, 3, 3, -3, -2,
+        -1, 2, 3, 2, 3, 3, -3, 3, -3, 1, 0, -3, -2, -1, -1, 0, 0, 0, -1, 2, 1, 1, 0, 3, -1, 0, 2, 0, -1, -2, 1,
+        -1, 2, 1, -1, 3, 2, 1, 2, 2, 1, -2, -3, -1, -2, 0, 3, 3, 0, -3, 0, 3, 3, 0, 3, -1, -2, 1, 2, -3, 2, -1,
+        2, -2, 3, -3, 2, -3, -2, 0, 1, 2, 0, -1, 3, -3, -3, -2, -2, -1, 3, 0, 1, -1, -2, 0, 1, 3, 1, -1, -1, -1,
+        -3, -3, 1, -2, 1, 2, -3, -3, 0, 2, -2, -1, -1, -1, 2, -3, 1, -2, -1, -2, 2, -2, -2, 0, 1, 2, -1, 3, 1,
+        -3, 1, 1, 1, 3, 2, 1, 2, 1, 3, 3, 1, -1, -2, -3, -3, -1, -2, 0, 0, -2, 1, 3, 3, 2, 3, -2
+    ], float).reshape(-1, 4)
+    singular = singular * 12000 + [160, 120, 160, 120]   # within ±1e7 px, as every check asks
+    overflowing = np.array([
+        -20, 20, -20, -20, -20, 0, -10, 20, -20, 20, -10, -30, 0, 10, 20, 10, -30, -20, 0, 0, 10, 0, -10, -30,
+        -30, 20, -10, -30, 20, 0, 0, -30, -20, 10, 0, -30, 10, -30, 20, 0, 0, 10, 0, -30, -30, 20, -20, -10,
+        -10, 10, 10, 20, 0, 10, 0, -30, 10, 10, -20, -10, 0, 0, -20, -30, 20, 0, -20, 0, 0, 10, 20, 10, 10, 10,
+        -20, -10, 0, -10, -20, 10, -30, 20, 0, -30, -30, 0, -30, -30, 10, 20, 10, 0, -20, 20, 10, 20, -10, 0,
+        10, 10, -20, 0, 0, 10, 10, -10, -10, -10, 10, 20, -30, -20, -30, 0, 20, -10, 0, 20, 20, -10
+    ], float).reshape(-1, 4)
+    for segs, size, cause in ((singular, (240, 320, 3), "Singular matrix"), (overflowing, (2, 2, 3), "math range error")):
+        image = np.zeros(size, np.uint8)
+        results = ClassicalCalibrator().calibrate_batch([image, image], [segs, segs[:3]], errors="return")
+        assert [r.reliable for r in results] == [False, False]
+        assert results[0].status == f"{UNRELIABLE}: the fit failed numerically ({cause})"
+        assert results[1].status == f"{UNRELIABLE}: only 3 segment(s) longer than 10 px"
+        assert np.isfinite(results[0].K).all() and len(results[0].segments) == len(segs)
+        with pytest.raises(NoVanishingPointsError, match="the fit failed numerically"):
+            ClassicalCalibrator(on_unreliable="raise").calibrate(image, segs)
+    # Segments a few times longer than the image, all parallel: no hypothesis, and the status says so (it
+    # said "only 1000 segment(s) longer than 10 px").
+    flagged = ClassicalCalibrator().calibrate(np.zeros((240, 320, 3), np.uint8), [[0, 0, 100, 50]] * 1000)
+    assert flagged.status == (f"{UNRELIABLE}: no valid vanishing-point hypothesis from the 1000 segments (they are "
+                              "parallel, or a few segments far longer than the image hold all the weight)")
 
 
 def test_rendered_room_scenes():

@@ -22,7 +22,7 @@ import onnx
 import pytest
 from onnx import helper, numpy_helper
 
-from runtime import Calibrator
+from runtime import Calibrator, ClassicalCalibrator
 from runtime import constants as C
 from runtime.archs import ARCHS
 from runtime.errors import (InvalidOptionError, ImageReadError, InputTooLargeError, InvalidSegmentsError, ModelLoadError,
@@ -537,6 +537,29 @@ def test_jpeg_with_a_huge_exif_block_and_absurd_orientation_decodes_normally(tmp
 
 # --------------------------------------------------------------------------- options
 
+def test_seed_sizes_and_principal_point_are_checked_where_they_are_given(files):
+    """A seed numpy would refuse failed per image, at calibrate time, only with --selection official;
+    decode_outputs took a width of 0 (ZeroDivisionError) or −320 (a negative focal, silently); a set as
+    the principal point was unpacked in its own order ({100, 200} → (200, 100))."""
+    from runtime import decode_outputs
+
+    for seed in (-1, 2**32, 1.5, "x", True):
+        with pytest.raises(InvalidOptionError, match=r"seed must be None or an integer from 0 to 2\^32 - 1"):
+            Calibrator(files["model"], selection="official", seed=seed)
+    assert Calibrator(files["model"], selection="official", seed=2**32 - 1).seed == 2**32 - 1
+    good = {"pred_zvp": [[0.05, -1, 0.1]], "pred_fovy": [[1.0]], "pred_hl": [[0, -1, 0.1]]}
+    for w, h in ((0, 240), (-320, 240), (float("nan"), 240), (320.5, 240), (320, True)):
+        with pytest.raises(InvalidOptionError, match=r"(width|height) must be the image's size in pixels"):
+            decode_outputs("sofi", good, w, h)
+    with pytest.raises(InvalidOptionError, match=r"index 5 is outside the batch of 1 in 'pred_zvp'"):
+        decode_outputs("sofi", good, 320, 240, index=5)
+    assert decode_outputs("sofi", good, np.int64(320), 240).image_size == (320, 240)
+    for point in ({100, 200}, {100: 1, 200: 2}):
+        with pytest.raises(InvalidOptionError, match="principal_point must be two numbers"):
+            ClassicalCalibrator(principal_point=point)
+    assert ClassicalCalibrator(principal_point=np.array([100, 200])).principal_point == (100.0, 200.0)
+
+
 def test_threads_and_pixel_limit_are_range_checked(files):
     assert check_threads(None) is None and check_threads(0) is None and check_threads(2) == 2
     for bad in (-1, max_threads() + 1, 100000, 1.5, True, "4"):
@@ -735,13 +758,21 @@ def test_an_image_file_longer_than_the_pixel_limit_allows_is_not_read(files, tmp
     (np.zeros((2, 2, 4)), r"must be \[N, 4\]"),
     ([["a", "b", "c", "d"]], r"must be a numeric \[N, 4\] array"),
     ([[1, 2, 3, 4], [1, 2]], r"must be a numeric \[N, 4\] array"),
+    ([[10, 10, 100, 10], [10**400, 0, 0, 0]], r"must be a numeric \[N, 4\] array.*int too large"),  # JSON's ints
+    ({"x1": 0}, r"must be a numeric \[N, 4\] array"),
+    (5, r"must be \[N, 4\] .*got shape \(\)"),
+    ([[10, 10, 100, 10]] * 3 + [[0, 0, 1e300, 0]], r"segment 3 has coordinates"),
 ])
-def test_crafted_segments_are_refused_per_image(segments, why, files, tmp_path):
-    # Segments read from a JSON file a user was given: one NaN or inf would reach every output.
+@pytest.mark.parametrize("kind", ["network", "classical"])
+def test_crafted_segments_are_refused_per_image(segments, why, kind, files, tmp_path):
+    # Segments read from a JSON file a user was given: one NaN or inf would reach every output. The
+    # classical calibrator checked only the first row: a later inf raised a bare "Probabilities contain
+    # NaN" ValueError that lost the batch, a later 1e300 gave a flagged prior camera with inf segments.
     path = tmp_path / "segments.json"
-    path.write_text(json.dumps(segments if isinstance(segments, list) else segments.tolist()).replace("Infinity", "1e999"))
+    path.write_text(json.dumps(segments.tolist() if isinstance(segments, np.ndarray) else segments)
+                    .replace("Infinity", "1e999"))
     loaded = json.loads(path.read_text())
-    calibrator = Calibrator(files["model"], threads=1)
+    calibrator = Calibrator(files["model"], threads=1) if kind == "network" else ClassicalCalibrator()
     good = [[10.0, 10.0, 300.0, 12.0], [50.0, 20.0, 52.0, 400.0]]
     bad, ok = calibrator.calibrate_batch([files["rocket"]] * 2, segments=[loaded, good], errors="return")
     assert isinstance(bad, InvalidSegmentsError) and isinstance(bad, ValueError)
@@ -971,7 +1002,7 @@ _OOM = """
 import resource, sys
 from pathlib import Path
 import cv2, numpy as np
-from runtime import Calibrator
+from runtime import Calibrator, ClassicalCalibrator
 from tests.support.photos import photo
 from tests.support.runtime_models import toy_model
 big = Path(sys.argv[2])

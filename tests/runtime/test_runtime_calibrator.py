@@ -63,7 +63,7 @@ def test_a_bad_input_does_not_lose_the_rest_of_the_batch(calibrator, tmp_path):
     broken = tmp_path / "broken.jpg"
     broken.write_text("not an image")
     flat = np.full((200, 300, 3), 80, np.uint8)
-    empty = [np.zeros((0, 0, 3), np.uint8), np.zeros((5, 0, 4), np.uint8)]
+    empty = [np.zeros((0, 0, 3), np.uint8), np.zeros((5, 0, 4), np.uint8), np.uint8(7)]
     images = [photo("rocket"), broken, flat, photo("camera"), *empty]
     with pytest.raises(SofiEdgeError):
         calibrator.calibrate_batch(images)
@@ -71,7 +71,8 @@ def test_a_bad_input_does_not_lose_the_rest_of_the_batch(calibrator, tmp_path):
     assert isinstance(out[1], ImageReadError) and "broken.jpg" in str(out[1])
     assert isinstance(out[2], NoSegmentsError)
     assert [str(o) for o in out[4:]] == ["image array has shape (0, 0, 3): it holds no pixels.",
-                                         "image array has shape (5, 0, 4): it holds no pixels."]
+                                         "image array has shape (5, 0, 4): it holds no pixels.",
+                                         "image array has shape (): a single uint8 value, not an image."]
     for i in (0, 3):
         alone = calibrator.calibrate(images[i])
         assert isinstance(out[i], Calibration) and out[i].pitch == pytest.approx(alone.pitch, abs=1e-5)
