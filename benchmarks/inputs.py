@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from runtime.archs import IMAGE, get_arch
+from runtime.errors import SofiEdgeError
 from runtime.evaluation import synth
 from runtime.pipeline.image import network_input
 from runtime.pipeline.lines import detect_segments
@@ -43,9 +44,12 @@ def _fixture_case(folder: Path, name: str) -> Case | None:
     path = folder / f"sofi.{name}.npz"          # SOFI's file has all four inputs; the others share them
     if not path.is_file():
         return None
-    with np.load(path) as data:
-        feeds = {k: np.ascontiguousarray(data[v]) for k, v in _TENSORS.items()}
-        return Case(name, data["image_bgr"], data["selected_segments_px"].astype(np.float32), feeds)
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            feeds = {k: np.ascontiguousarray(data[v]) for k, v in _TENSORS.items()}
+            return Case(name, data["image_bgr"], data["selected_segments_px"].astype(np.float32), feeds)
+    except (OSError, KeyError, ValueError) as exc:    # a file of another layout, or no .npz at all
+        raise SofiEdgeError(f"{path} is not an official fixture case ({exc}); check --fixtures.") from None
 
 
 def _synth_case(name: str, seed: int) -> Case:
@@ -58,8 +62,11 @@ def _synth_case(name: str, seed: int) -> Case:
 
 def load_cases(folder: Path | None = None) -> list[Case]:
     """The fixture cases from ``folder`` (default ``tests/fixtures/official``), else two synthetic street scenes."""
+    given = folder is not None
     folder = Path(folder) if folder else FIXTURES
     cases = [c for c in (_fixture_case(folder, n) for n in CASES) if c is not None]
+    if not cases and given:                     # a folder the user named: not quietly replaced by renders
+        raise SofiEdgeError(f"--fixtures {folder} holds none of the cases {', '.join(f'sofi.{n}.npz' for n in CASES)}.")
     return cases or [_synth_case(f"synth{i}", i) for i in range(2)]
 
 

@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 
 from runtime.archs import ARCH_SPECS
+from runtime.pipeline.files import encoded_image, replace_file
 from runtime.pipeline.image import save_image
 
 from .bench_models import BACKENDS as BACKEND_ORDER
@@ -275,10 +276,11 @@ def write_outputs(res: dict, folder: Path, stem: str = "bench") -> dict[str, Pat
     """``stem.json``, ``stem.md`` and ``stem.png`` in ``folder``."""
     folder.mkdir(parents=True, exist_ok=True)
     paths = {"json": folder / f"{stem}.json", "md": folder / f"{stem}.md", "png": folder / f"{stem}.png"}
-    paths["json"].write_text(json.dumps(res, indent=1) + "\n")
-    paths["md"].write_text(markdown(res))
-    if not save_image(paths["png"], chart(res)):
-        raise OSError(f"could not write {paths['png']}")
+    # Each under a temporary name, then renamed: a symlink at a name was written through (a file outside
+    # the folder overwritten), a FIFO hung the run, a killed run left half a file.
+    replace_file(paths["json"], (json.dumps(res, indent=1) + "\n").encode())
+    replace_file(paths["md"], markdown(res).encode())
+    replace_file(paths["png"], encoded_image(paths["png"], chart(res)))
     return paths
 
 

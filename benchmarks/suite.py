@@ -128,9 +128,9 @@ def run_suite(opts: Options, log=_log_default) -> dict:
                               "parts": list(opts.parts), "opset": opts.opset,
                               "pytorch": torch is not None},
                  "paper_gpu_fps": PAPER_GPU_FPS}
+    cases = load_cases(opts.fixtures)                  # first: a bad --fixtures is said before the exports
     models, notes = prepare_models(opts, log)
     out["exports"] = {**notes, "files": {a: {b: Path(p).name for b, p in m.items()} for a, m in models.items()}}
-    cases = load_cases(opts.fixtures)
     out["inputs"] = [{"name": c.name, "size": list(c.size), "segments": int(len(c.segments)), "source": c.source}
                      for c in cases]
     flops = {arch: count_flops(next(iter(m.values())), 1) for arch, m in models.items()}

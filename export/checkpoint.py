@@ -25,6 +25,7 @@ from torch import nn
 
 from runtime.archs import ARCH_SPECS, guess_arch
 from runtime.errors import SofiEdgeError
+from runtime.pipeline.sources import printable
 from runtime.provenance import file_sha256  # noqa: F401 - re-exported: onnx_export and callers use it here
 
 from .models.backbone import FrozenBatchNorm2d
@@ -71,8 +72,8 @@ def _torch_load(path: Path, trust_pickle: bool):
         raise CheckpointError(
             f"{path} pickles objects beyond tensors and plain data ({_first_line(exc)}). This is usually the "
             "training config (CTRL-C stores a yacs CfgNode); unpickling it can run code from the file. "
-            "If you trust the file, load it with trust_pickle=True (CLI: --trust-checkpoint), or convert it "
-            "once with `sofi-edge convert --trust-checkpoint CKPT OUT.npz` and use the .npz from then on."
+            "If you trust the file, load it with trust_pickle=True (export and convert: --trust-checkpoint), or "
+            "convert it once with `sofi-edge convert --trust-checkpoint CKPT OUT.npz` and use the .npz from then on."
         ) from None
 
 
@@ -87,8 +88,9 @@ def _first_line(exc: Exception) -> str:
 def read_state_dict(path: str | Path, trust_pickle: bool = False) -> dict[str, torch.Tensor]:
     """The raw ``{key: tensor}`` of a checkpoint file, in float32, prefixes stripped."""
     path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"checkpoint not found: {path}")
+    if not path.is_file():                      # a FIFO would block the read, a folder is no file
+        raise CheckpointError(f"checkpoint not found: {path}" if not path.exists() else
+                              f"checkpoint {path} is not a regular file (a folder, FIFO or device); name the file")
     if path.suffix == ".npz":
         try:
             with np.load(path, allow_pickle=False) as data:
@@ -99,7 +101,10 @@ def read_state_dict(path: str | Path, trust_pickle: bool = False) -> dict[str, t
         except Exception as exc:
             raise CheckpointError(f"cannot read {path} as a .npz tensor file: {exc}") from None
     else:
-        _check_torch_zip(path)
+        try:
+            _check_torch_zip(path)
+        except OSError as exc:                  # EIO, EACCES: /proc/self/mem raised a traceback
+            raise CheckpointError(f"cannot read {path} ({exc.strerror or exc}).") from None
         try:
             obj = _torch_load(path, trust_pickle)
         except CheckpointError:
@@ -274,7 +279,8 @@ def _fill_aliases(model: nn.Module, sd: dict[str, torch.Tensor]) -> dict[str, to
 
 
 def _listing(keys: list[str], limit: int = 12) -> str:
-    shown = ", ".join(keys[:limit])
+    # Printable: a key holding a newline made the error two lines, its second a forged "wrote ..." line.
+    shown = ", ".join(printable(k) for k in keys[:limit])
     return shown + (f", … ({len(keys) - limit} more)" if len(keys) > limit else "")
 
 
@@ -356,6 +362,9 @@ def convert_checkpoint(src: str | Path, dst: str | Path, trust_pickle: bool = Fa
     return dst
 
 
+MAX_MEMBER_NAME_BYTES = 0xFFFF       # a zip member's name length is 16 bits (70 000 chars raised struct.error)
+
+
 def _write_npz(fh, arrays: dict[str, np.ndarray]) -> None:
     """``arrays`` as the ``.npy`` members of an uncompressed zip, as ``np.savez`` writes them, each key one
     member (``np.savez`` takes them as keywords, so a parameter named ``file`` clashed and one named
@@ -363,10 +372,14 @@ def _write_npz(fh, arrays: dict[str, np.ndarray]) -> None:
     at a NUL (a duplicate that overwrote another key), numpy reads a key ending in ``.npy`` as another one,
     and a path (``../x``) is a member some unzip tools write outside the folder."""
     for key in arrays:
-        if (not key or "\0" in key or "/" in key or "\\" in key or key.startswith(".")
-                or key.endswith(".npy")):
-            raise CheckpointError(f"the checkpoint's key {key!r} cannot be a .npz member name; it is no parameter "
-                                  "name of the models.")
+        try:
+            encoded = key.encode("utf-8")       # a name holding a lone surrogate raised UnicodeEncodeError
+        except UnicodeEncodeError:
+            encoded = b""
+        if (not encoded or "\0" in key or "/" in key or "\\" in key or key.startswith(".")
+                or key.endswith(".npy") or len(encoded) + 4 > MAX_MEMBER_NAME_BYTES):
+            raise CheckpointError(f"the checkpoint's key '{printable(key[:200])}' cannot be a .npz member name; it "
+                                  "is no parameter name of the models.")
     with zipfile.ZipFile(fh, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as archive:
         for key, value in arrays.items():
             with archive.open(f"{key}.npy", "w", force_zip64=True) as member:

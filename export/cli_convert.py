@@ -2,8 +2,9 @@
 from __future__ import annotations
 
 import argparse
+import os
 
-from export.cli_export import import_export
+from export.cli_export import import_export, untrusted_pickle_flag
 from runtime.cli.common import error_exit
 from runtime.errors import SofiEdgeError
 
@@ -19,10 +20,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if (why := untrusted_pickle_flag(args.trust_checkpoint, args.checkpoint)) is not None:
+        return error_exit("sofi-edge convert", why)
+    replacing = os.path.lexists(args.out)
     try:
         export = import_export("convert")
         path = export.convert_checkpoint(args.checkpoint, args.out, trust_pickle=args.trust_checkpoint)
     except SofiEdgeError as exc:
         return error_exit("sofi-edge convert", exc)
-    print(f"wrote {path}")
+    print(f"wrote {path}" + ("; it replaced the file that was there" if replacing else ""))
     return 0

@@ -2,8 +2,9 @@
 from __future__ import annotations
 
 import argparse
+import os
 
-from runtime.archs import ARCHS, aux_name
+from runtime.archs import ARCHS, aux_name, get_arch
 from runtime.constants import DEFAULT_OPSET
 from runtime.cli.common import error_exit
 from runtime.errors import SofiEdgeError
@@ -49,7 +50,22 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def untrusted_pickle_flag(trust: bool, checkpoint: str | None) -> str | None:
+    """Why ``--trust-checkpoint`` would not be read (no checkpoint, or a pickle-free .npz), or None."""
+    if trust and (checkpoint is None or str(checkpoint).endswith(".npz")):
+        return ("--trust-checkpoint allows unpickling a .pth checkpoint; "
+                + ("--random-init reads none" if checkpoint is None else "a .npz holds no pickle"))
+    return None
+
+
 def run(args: argparse.Namespace) -> int:
+    spec = get_arch(args.arch)
+    if args.msda == "custom" and not spec.has_msda:        # accepted, and the file said msda=none
+        return error_exit("sofi-edge export", f"--msda custom emits SOFI's deformable attention as one node; "
+                                              f"{spec.display} has none (leave --msda out)")
+    if (why := untrusted_pickle_flag(args.trust_checkpoint, args.checkpoint)) is not None:
+        return error_exit("sofi-edge export", why)
+    replacing = os.path.lexists(args.out)
     try:
         export = import_export("export")
         result = export.export_onnx(
@@ -62,5 +78,6 @@ def run(args: argparse.Namespace) -> int:
     check = "not verified" if result.max_abs_diff is None else f"verified, max abs diff {result.max_abs_diff:.2e}"
     weights = "RANDOM weights" if result.spec.random_weights else f"checkpoint sha256 {result.spec.checkpoint_sha256[:12]}"
     print(f"wrote {result.path} ({size_mb:.1f} MiB, {result.spec.arch}, msda={result.spec.msda}, "
-          f"opset {result.spec.opset}, {weights}) in {result.seconds:.1f} s; {check}")
+          f"opset {result.spec.opset}, {weights}) in {result.seconds:.1f} s; {check}"
+          + ("; it replaced the file that was there" if replacing else ""))
     return 0

@@ -225,7 +225,7 @@ def register(subparsers) -> None:
         "calibrate", help="estimate pitch, roll, FoV and horizon of images and videos",
         description="Calibrate images, folders of images (recursively) and videos (every K-th frame) with an "
                     "ONNX model written by `sofi-edge export`, or without weights from vanishing points (the "
-                    "default). Angles in degrees; see the README for the sign conventions. Unreadable inputs are reported and skipped; the exit status is 1 if any failed.")
+                    "default). Angles in degrees; see docs/conventions.md for the sign conventions. Unreadable inputs are reported and skipped; the exit status is 1 if any failed.")
     p.add_argument("paths", nargs="+", metavar="PATH", help="image files, folders or video files")
     p.add_argument("--model", default=None, metavar="MODEL.onnx",
                    help="exported model, or 'classical' (the default: weight-free vanishing points)")

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
 import sys
 from pathlib import Path
@@ -131,20 +130,10 @@ def _warn_repeated(items: list, split: Path) -> None:
               file=sys.stderr)
 
 
-def _unwritable(out: Path) -> str | None:
-    """Why the results cannot be written into the folder ``out`` (made if missing), or None."""
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        return f"--out {out}: cannot make the folder ({exc.strerror or exc})"
-    if not os.access(out, os.W_OK | os.X_OK):
-        return f"--out {out}: the folder is not writable"
-    return None
-
-
 def _run_one(args: argparse.Namespace, out: Path, summary_out: dict | None = None) -> int:
     """One evaluation with ``args`` (``args.seed``) into ``out``; its summary also into ``summary_out``."""
     from runtime.evaluation.datasets import read_dataset
+    from runtime.pipeline.files import unwritable_folder
     from runtime.evaluation.evaluate import (DEFAULT_AUC, DEFAULT_PROTOCOL, evaluate, load_predictor, summarize,
                                              write_outputs)
 
@@ -172,7 +161,7 @@ def _run_one(args: argparse.Namespace, out: Path, summary_out: dict | None = Non
             print(f"{PROG}: engine {engine} ({reason})", file=sys.stderr)
     except SofiEdgeError as exc:
         return error_exit(PROG, exc)
-    if (why := _unwritable(out)) is not None:          # found now, not after hours of calibration
+    if (why := unwritable_folder(out)) is not None:          # found now, not after hours of calibration
         return error_exit(PROG, why)
     show = args.progress if args.progress is not None else sys.stderr.isatty()
     progress = Progress(len(items), show)
@@ -214,7 +203,7 @@ def register(subparsers) -> None:
                     "Exit status 1 if some images failed (listed in the summary), 2 if nothing could run (every "
                     "image failed, or the data, model or --out folder cannot be used).")
     p.add_argument("--dataset", required=True, choices=DATASETS)
-    p.add_argument("--root", required=True, metavar="DIR", help="dataset folder (see the README for each layout)")
+    p.add_argument("--root", required=True, metavar="DIR", help="dataset folder (see docs/evaluation.md for each layout)")
     p.add_argument("--model", required=True, metavar="MODEL.onnx",
                    help="model written by `sofi-edge export`, or 'classical' (weight-free vanishing points)")
     p.add_argument("--layer", choices=tuple(LAYERS), default="final",

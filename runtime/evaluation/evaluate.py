@@ -14,6 +14,7 @@ right for non-square ones). Either way the lines are normalised by the short sid
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 import time
@@ -30,7 +31,8 @@ from runtime.evaluation.datasets import Item, read_segments
 from runtime.pipeline.decode import decode_outputs
 from runtime.errors import EvaluationError, SofiEdgeError
 from runtime.pipeline.exif import exif_reading
-from runtime.pipeline.image import load_bgr, save_image
+from runtime.pipeline.files import encoded_image, replace_file
+from runtime.pipeline.image import load_bgr
 
 LAYERS: dict[str, int | None] = {"final": None, "aux4": 4}
 # ECD and YUD have no official network loader: their photos are not square (ECD's include portraits), and
@@ -276,11 +278,12 @@ def _cell(value: object) -> object:
 def write_csv(rows: list[dict], path: Path) -> None:
     """``per_image.csv``: floats written exactly (``repr``), text cells safe to open in a spreadsheet (the
     names come from the dataset's files, which the user did not write)."""
-    with open(path, "w", newline="") as fh:
-        writer = csv.writer(fh)
-        writer.writerow(CSV_COLUMNS)
-        for r in rows:
-            writer.writerow([_cell(r.get(c, "")) for c in CSV_COLUMNS])
+    text = io.StringIO(newline="")
+    writer = csv.writer(text)
+    writer.writerow(CSV_COLUMNS)
+    for r in rows:
+        writer.writerow([_cell(r.get(c, "")) for c in CSV_COLUMNS])
+    replace_file(path, text.getvalue().encode("utf-8", "surrogateescape"))   # a name's own bytes
 
 
 # --------------------------------------------------------------------------- plot (OpenCV only)
@@ -346,8 +349,10 @@ def plot_cumulative(rows: list[dict], summary: dict, path: Path, misses: int = 0
         curves = [(name, np.array([r[col] for r in rows])) for name, col in
                   (("up direction", "angle-err"), ("pitch", "pitch-err"), ("roll", "roll-err"), ("FoV", "fovy-err"))]
         panels.append(cdf_panel(curves, ANGLE_XMAX, "error (degrees)", "camera errors"))
-    if not save_image(path, np.hstack(panels)):        # not cv2.imwrite: it crashes on a name that is not UTF-8
-        raise EvaluationError(f"cannot write {path}; check the --out folder.")
+    try:                                               # not cv2.imwrite: it crashes on a name that is not UTF-8
+        replace_file(path, encoded_image(path, np.hstack(panels)))
+    except OSError as exc:
+        raise EvaluationError(f"cannot write {path} ({exc.strerror or exc}); check the --out folder.") from None
 
 
 def _json_numbers(value):
@@ -367,6 +372,6 @@ def write_outputs(run: EvalRun, summary: dict, out: Path) -> dict[str, Path]:
     paths = {"csv": out / CSV_NAME, "summary": out / SUMMARY_NAME, "plot": out / PLOT_NAME}
     write_csv(run.rows, paths["csv"])
     # Strict JSON: an undefined figure (an AUC over no image) is null, not NaN, which JSON parsers refuse.
-    paths["summary"].write_text(json.dumps(_json_numbers(summary), indent=1, allow_nan=False))
+    replace_file(paths["summary"], json.dumps(_json_numbers(summary), indent=1, allow_nan=False).encode())
     plot_cumulative(run.rows, summary, paths["plot"], misses=len(run.failures))
     return paths

@@ -26,14 +26,10 @@ texture and noise. ``write_dataset`` writes the Google Street View layout.
 """
 from __future__ import annotations
 
-import contextlib
-import errno
 import io
 import json
 import math
-import os
 import re
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -42,6 +38,7 @@ import cv2
 import numpy as np
 
 from runtime.errors import InvalidOptionError
+from runtime.pipeline.files import replace_file
 from runtime.geometry import focal_from_fov, fov_from_focal
 
 SUPERSAMPLE = 4          # rasterisation resolution factor
@@ -683,28 +680,7 @@ def write_lines(path: Path, segments: np.ndarray) -> None:
     """A line file as the official tools write it: ``x1,y1,x2,y2`` per row."""
     text = io.StringIO()
     np.savetxt(text, np.asarray(segments, np.float64).reshape(-1, 4), fmt="%.6f", delimiter=",")
-    _write_file(path, text.getvalue().encode())
-
-
-def _write_file(path: Path, data: bytes) -> None:
-    """``data`` as the file ``path``: written under a fresh temporary name beside it, then renamed over it.
-    Whatever is at ``path`` in a folder used before is replaced, never written through: a symlink there
-    used to be followed (a file outside ``--out`` overwritten) and a FIFO blocked the run; a folder there
-    is an error naming it."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name[:64]}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            umask = os.umask(0)
-            os.umask(umask)
-            os.fchmod(fh.fileno(), 0o666 & ~umask)    # the mode open() gives: mkstemp's is the owner's only
-            fh.write(data)
-        if path.is_dir() and not path.is_symlink():
-            raise IsADirectoryError(errno.EISDIR, "a folder is in the way of the file", str(path))
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
+    replace_file(path, text.getvalue().encode())
 
 
 def write_dataset(out: str | Path, n: int, seed: int = 0, width: int = 640, height: int = 640,
@@ -753,7 +729,7 @@ def write_dataset(out: str | Path, n: int, seed: int = 0, width: int = 640, heig
         render_s += time.perf_counter() - t0
         name = f"synth_{i:06d}"
         image_rel, lines_rel = f"images/{name}.jpg", f"lines/{name}_line.csv"
-        _write_file(root / image_rel, buf.tobytes())
+        replace_file(root / image_rel, buf.tobytes())
         write_lines(root / lines_rel, segs)
         rows.append(",".join(csv_row(s.camera, image_rel, lines_rel)))
         extras.append({"image": image_rel, "sample_index": index, "yaw": s.camera.yaw,
@@ -776,7 +752,7 @@ def write_dataset(out: str | Path, n: int, seed: int = 0, width: int = 640, heig
 
 
 def _write_atomically(path: Path, text: str) -> None:
-    _write_file(path, text.encode())
+    replace_file(path, text.encode())
 
 
 MAX_VFOV_DEG = 170.0       # beyond it the renders' near geometry no longer fills the view (holes of background)

@@ -11,7 +11,7 @@ most faithful first:
   LSD Gaussian sub-sampling (σ = 0.6/scale) is done here in float64, the result is
   rounded to uint8 and OpenCV's LSD runs on it at scale 1 with the NFA validation
   (``LSD_REFINE_ADV``) that LSD always applies. It does not reproduce the training
-  lines (see the README for the measured agreement).
+  lines (see docs/lsd.md for the measured agreement).
 
 ``auto`` takes the first available. Coordinates are original-image pixels as LSD gives
 them: pixel (row i, column j) has its centre at (x, y) = (j, i), so an edge between

@@ -26,6 +26,7 @@ from benchmarks.profile import summarise_trace  # noqa: E402
 from benchmarks.report import chart, markdown  # noqa: E402
 from runtime.cli import main as cli  # noqa: E402
 from runtime.constants import MSDA_DOMAIN, MSDA_OP  # noqa: E402
+from runtime.errors import SofiEdgeError  # noqa: E402
 from runtime.pipeline.engines.choice import openvino_installed  # noqa: E402
 
 TINY = ["--runs", "1", "--warmup", "0", "--min-time", "0", "--batches", "1", "--threads", "1"]
@@ -153,13 +154,23 @@ def test_gemm_limit_probes_and_the_fresh_interpreter_fallback():
     assert probes[gemm.NUMPY]().shape == (64, 64) and gemm.gemm_flops(64) == 2 * 64 ** 3
 
 
-def test_inputs_are_the_fixtures_or_synthetic_scenes(tmp_path):
+def test_inputs_are_the_fixtures_or_synthetic_scenes(tmp_path, monkeypatch):
+    from benchmarks import inputs
     from benchmarks.inputs import batch_feeds, load_cases
 
     fixture = load_cases()
     assert [(c.name, c.size, c.source) for c in fixture] == [("street", (640, 480), "fixture"),
                                                             ("mosaic", (1200, 900), "fixture")]
-    cases = load_cases(tmp_path)                    # no fixtures there: two rendered street scenes
+    # A folder the user names must hold the cases (it fell back to renders silently); a file of another
+    # layout is named (it was a KeyError traceback).
+    with pytest.raises(SofiEdgeError, match=r"holds none of the cases sofi.street.npz, sofi.mosaic.npz"):
+        load_cases(tmp_path)
+    np.savez(tmp_path / "sofi.street.npz", other=np.zeros(3))
+    with pytest.raises(SofiEdgeError, match=r"sofi.street.npz is not an official fixture case"):
+        load_cases(tmp_path)
+    (tmp_path / "sofi.street.npz").unlink()
+    monkeypatch.setattr(inputs, "FIXTURES", tmp_path)   # a checkout without its fixtures (an installed wheel)
+    cases = load_cases()                            # no fixtures there: two rendered street scenes
     assert [(c.name, c.size, c.source) for c in cases] == [("synth0", (640, 480), "synth"),
                                                           ("synth1", (640, 480), "synth")]
     for c in cases:
@@ -287,3 +298,50 @@ def test_a_benchmark_without_its_native_library_says_so(script, cause, tmp_path)
                               "SOFI_EDGE_CACHE": str(tmp_path)})
     assert res.returncode == 1 and "Traceback" not in res.stderr, res.stderr
     assert res.stderr.startswith(f"error: {cause} (C++ compiler `/nonexistent` not found")
+
+
+def test_bench_refuses_what_it_would_not_read_or_could_not_write_before_any_work(tmp_path, capsys):
+    """Each of these ran the whole benchmark and then raised a traceback, wrote through a link, hung on a
+    FIFO, or let one of two contradicting options win silently; each is now one line and exit 2, before
+    any export (the cache below stays empty)."""
+    cache, out = tmp_path / "cache", tmp_path / "out"
+    (tmp_path / "a-file").write_text("x")
+    os.mkfifo(tmp_path / "fifo.pth")
+    base = ["bench", "--arch", "ctrlc", *TINY, "--quiet", "--cache", str(cache), "--out", str(out)]
+    refused = [
+        (["--out", str(tmp_path / "a-file")], "--out"),
+        (["--cache", str(tmp_path / "a-file")], "--cache"),
+        (["--checkpoint", f"ctrlc={tmp_path / 'nope.pth'}"], "nope.pth: no such file"),
+        (["--checkpoint", f"ctrlc={tmp_path / 'fifo.pth'}"], "fifo.pth: not a regular file"),
+        (["--checkpoint", f"ctrlc={tmp_path / 'a-file'}", "--checkpoint", f"ctrlc={tmp_path / 'a-file'}"],
+         "names ctrlc more than once"),
+        (["--checkpoint", f"sofi={tmp_path / 'a-file'}"], "is for an arch this run leaves out"),
+        (["--runs", "3", "--max-runs", "1"], "--max-runs 1 is below --runs 3"),
+        (["--min-time", "30"], "--warmup 0 runs none"),
+        (["--warmup", "1", "--min-time", "nan"], "--min-time must be a finite number"),
+        (["--threads", "100000"], "threads must be between 1 and"),
+        (["--fixtures", str(tmp_path / "no-such-folder")], "no such folder"),
+    ]
+    for args, cause in refused:
+        assert cli.main(base + args) == 2, args
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and err.startswith("sofi-edge bench: error: ") and cause in err, (args, err)
+    assert not cache.exists() or not any(cache.iterdir())
+
+
+def test_bench_results_replace_links_and_fifos_at_their_names(bench_run, tmp_path):
+    """A symlink at bench.json was written through (a file outside --out overwritten) and a FIFO at
+    bench.md hung the run: each result is now written under a temporary name and renamed over the name."""
+    from benchmarks.report import write_outputs
+
+    res, _, _ = bench_run
+    out, precious = tmp_path / "out", tmp_path / "precious.txt"
+    out.mkdir()
+    precious.write_text("keep me")
+    (out / "bench.json").symlink_to(precious)
+    os.mkfifo(out / "bench.md")
+    paths = write_outputs(res, out)
+    assert precious.read_text() == "keep me"
+    assert json.loads(paths["json"].read_text()) == json.loads(json.dumps(res))
+    assert not paths["json"].is_symlink() and paths["md"].is_file() and paths["md"].read_text() == markdown(res)
+    assert sorted(p.name for p in out.iterdir()) == ["bench.json", "bench.md", "bench.png"]

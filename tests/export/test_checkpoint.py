@@ -165,6 +165,12 @@ def test_missing_unexpected_and_wrong_shapes_are_listed(tmp_path, ctrlc_weights)
     assert "missing 1 keys: hl_embed.bias" in text
     assert "unexpected 1 keys: extra.weight" in text
     assert "fovy_embed.weight (2, 256) ≠ (1, 256)" in text
+    # A key holding a newline made the error two lines, the second one forged by the file.
+    sd["evil\nsofi-edge export: wrote fake.onnx"] = torch.zeros(1)
+    torch.save({"model": sd}, tmp_path / "bad.pth")
+    with pytest.raises(CheckpointError) as err:
+        export.load_checkpoint(export.build_model("ctrlc"), tmp_path / "bad.pth")
+    assert "\n" not in str(err.value) and "evil\\x0asofi-edge export: wrote fake.onnx" in str(err.value)
 
 
 def test_foreign_checkpoint_is_recognised_as_none_of_ours(tmp_path):
@@ -186,6 +192,15 @@ def test_unreadable_and_missing_files(tmp_path):
         read_state_dict(truncated)
     with pytest.raises(CheckpointError, match="checkpoint not found"):
         read_state_dict(tmp_path / "nope.pth")
+    # A folder or a FIFO was "not found" (the path is there); a file that cannot be read is named, not an
+    # OSError traceback (/proc/self/mem: EIO).
+    import os
+    os.mkfifo(tmp_path / "fifo.pth")
+    for odd in (tmp_path, tmp_path / "fifo.pth"):
+        with pytest.raises(CheckpointError, match=r"is not a regular file \(a folder, FIFO or device\)"):
+            read_state_dict(odd)
+    with pytest.raises(CheckpointError, match=r"cannot read /proc/self/mem \("):
+        read_state_dict("/proc/self/mem")
     torch.save([1, 2, 3], tmp_path / "list.pth")
     with pytest.raises(CheckpointError, match="holds no state dict"):
         read_state_dict(tmp_path / "list.pth")
@@ -210,7 +225,9 @@ def test_convert_to_npz_roundtrip_needs_no_pickle(tmp_path, ctrlc_weights):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ctrlc.npz", "ctrlc.pth", "link.npz", "target.txt"]
     # Each key is a member's name only: np.savez took them as keywords ('file' clashed with its first
     # argument, 'allow_pickle' vanished into its own).
-    for key in ("w.npy\0x", "a.npy", "../evil", "/abs", ".hidden", "__sofi_edge_arch__"):
+    # A lone surrogate (UnicodeEncodeError) and a 70 000-character name (struct.error: zip names are 16-bit)
+    # were tracebacks.
+    for key in ("w.npy\0x", "a.npy", "../evil", "/abs", ".hidden", "__sofi_edge_arch__", "bad\udc80key", "k" * 70_000):
         torch.save({"w": torch.ones(2), key: torch.zeros(1)}, tmp_path / "bad.pth")
         with pytest.raises(CheckpointError, match=r"cannot be a .npz member name|the name convert gives the arch"):
             export.convert_checkpoint(tmp_path / "bad.pth", tmp_path / "bad.npz")

@@ -183,6 +183,31 @@ def test_cli_reports_errors_with_nonzero_exit(tmp_path, capsys):
     assert code == 2 and "opset 5 is not supported" in capsys.readouterr().err
 
 
+
+def test_flags_the_export_would_not_read_are_refused(tmp_path, capsys):
+    """--msda custom for CTRL-C (no deformable attention: the file said msda=none) and --trust-checkpoint
+    with nothing to unpickle were accepted and ignored; each is one line and exit 2, nothing written."""
+    np.savez(tmp_path / "w.npz", w=np.zeros(2))
+    out = str(tmp_path / "x.onnx")
+    for args, cause in ((["export", "--arch", "ctrlc", "--random-init", "--msda", "custom", "--out", out],
+                         "CTRL-C has none (leave --msda out)"),
+                        (["export", "--arch", "mscc", "--random-init", "--trust-checkpoint", "--out", out],
+                         "--random-init reads none"),
+                        (["export", "--arch", "sofi", "--checkpoint", str(tmp_path / "w.npz"), "--trust-checkpoint",
+                          "--out", out], "a .npz holds no pickle"),
+                        (["convert", "--trust-checkpoint", str(tmp_path / "w.npz"), str(tmp_path / "v.npz")],
+                         "a .npz holds no pickle")):
+        assert cli.main(args) == 2, args
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and cause in err, (args, err)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["w.npz"]
+    # A file already at the output is replaced, as before, and the line now says so.
+    for replaced in (False, True):
+        assert cli.main(["convert", str(tmp_path / "w.npz"), str(tmp_path / "v.npz")]) == 0
+        said = capsys.readouterr().out.strip()
+        assert said == f"wrote {tmp_path / 'v.npz'}" + ("; it replaced the file that was there" if replaced else "")
+
+
 def test_export_without_onnx_says_which_extra(tmp_path):
     # torch installed but not onnx (or onnxscript): the install hint, not a traceback from the lazy import.
     blocked = tmp_path / "blocked"

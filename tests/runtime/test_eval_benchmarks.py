@@ -8,6 +8,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
 import re
 import struct
 from pathlib import Path
@@ -627,3 +628,20 @@ def test_an_image_listed_twice_is_scored_twice_and_said_so(tmp_path, capsys):
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     scored = [r["filename"] for r in csv.DictReader((tmp_path / "out" / "per_image.csv").open())]
     assert scored == ["images/001", "images/002", "images/001"] and summary["images"] == 3
+
+
+def test_eval_results_replace_links_and_fifos_at_their_names(tmp_path):
+    """An --out used before may hold a symlink at per_image.csv (written through: a file outside the folder
+    overwritten) or a FIFO at summary.json (the run hung at its end): each result now replaces its name."""
+    _write_ecd(tmp_path / "ecd", [_line_through(0, 72, 320, 144)])
+    run = evaluate(read_dataset("ecd", tmp_path / "ecd")[0], LevelCentre())
+    out, precious = tmp_path / "out", tmp_path / "precious.txt"
+    out.mkdir()
+    precious.write_text("keep me")
+    (out / "per_image.csv").symlink_to(precious)
+    os.mkfifo(out / "summary.json")
+    paths = write_outputs(run, summarize(run, dataset="ecd"), out)
+    assert precious.read_text() == "keep me" and not paths["csv"].is_symlink()
+    assert [r["filename"] for r in csv.DictReader(paths["csv"].open())] == ["images/001"]
+    assert json.loads(paths["summary"].read_text())["images"] == 1
+    assert sorted(p.name for p in out.iterdir()) == ["cumulative_errors.png", "per_image.csv", "summary.json"]
