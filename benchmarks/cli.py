@@ -19,6 +19,8 @@ from runtime.errors import SofiEdgeError
 from benchmarks import PARTS
 
 RESULTS = Path(__file__).resolve().parent / "results"
+DEFAULT_MIN_TIME = 2.0        # s of timed rounds per setting
+DEFAULT_MAX_RUNS = 50
 
 
 def _benchmarks():
@@ -48,7 +50,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--min-time", type=float, default=None,
                    help=f"minimum seconds of timed rounds per setting, sized from the last warm-up round (default "
                         f"{DEFAULT_MIN_TIME:g}; needs --warmup >= 1: with none to size from, --runs rounds exactly)")
-    p.add_argument("--max-runs", type=int, default=50, help="at most this many timed rounds (default 50, >= --runs)")
+    p.add_argument("--max-runs", type=int, default=None,
+                   help=f"at most this many timed rounds (default {DEFAULT_MAX_RUNS}, or --runs when that is more)")
     p.add_argument("--only", nargs="+", choices=PARTS, default=list(PARTS), help="parts to run (default all)")
     p.add_argument("--checkpoint", action="append", type=_checkpoint, default=[], metavar="ARCH=PATH",
                    help="real weights for ARCH (default: random init, good for speed only)")
@@ -64,7 +67,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-DEFAULT_MIN_TIME = 2.0        # s of timed rounds per setting
 
 
 def _refused(args: argparse.Namespace) -> str | None:
@@ -73,11 +75,11 @@ def _refused(args: argparse.Namespace) -> str | None:
     from runtime.pipeline.files import unwritable_folder
     from runtime.pipeline.limits import check_threads
 
+    if min(args.threads) < 1 or min(args.batches) < 1 or args.runs < 1 or args.warmup < 0:
+        return "--threads, --batches and --runs must be >= 1 and --warmup >= 0"
     for n in args.threads:
-        check_threads(n)                                # InvalidOptionError: 1 to 4 per CPU, as calibrate
-    if min(args.batches) < 1 or args.runs < 1 or args.warmup < 0:
-        return "--batches and --runs must be >= 1 and --warmup >= 0"
-    if args.max_runs < args.runs:
+        check_threads(n)                                # InvalidOptionError: at most 4 per CPU, as calibrate
+    if args.max_runs is not None and args.max_runs < args.runs:
         return f"--max-runs {args.max_runs} is below --runs {args.runs}; raise it or lower --runs"
     if args.min_time is not None:
         if not (math.isfinite(args.min_time) and args.min_time >= 0):
@@ -114,16 +116,17 @@ def run(args: argparse.Namespace) -> int:
         opts = suite.Options(
             archs=tuple(args.arch), threads=tuple(args.threads), batches=tuple(args.batches),
             budget=Budget(args.warmup, args.runs, DEFAULT_MIN_TIME if args.min_time is None else args.min_time,
-                          args.max_runs),
+                          max(DEFAULT_MAX_RUNS, args.runs) if args.max_runs is None else args.max_runs),
             parts=tuple(args.only), cache=Path(args.cache) if args.cache else None,
             checkpoints=dict(args.checkpoint), opset=args.opset,
             fixtures=Path(args.fixtures) if args.fixtures else None, use_torch=args.use_torch,
             engine=args.engine)
         log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr, flush=True))
         results = suite.run_suite(opts, log)
-        paths = report.write_outputs(results, Path(args.out))
     except SofiEdgeError as exc:
         return error_exit("sofi-edge bench", exc)
+    try:
+        paths = report.write_outputs(results, Path(args.out))
     except OSError as exc:                              # the results cannot be written (a full disk, a folder)
         return error_exit("sofi-edge bench", f"cannot write the results into --out {args.out} ({exc})")
     print(report.markdown(results))

@@ -332,7 +332,8 @@ class ClassicalCalibrator:
         readings = iter(exif)
         return per_image(images, segments, errors, lambda image, segs: self.calibrate(image, segs, next(readings)))
 
-    def _member(self, k: int, segs: np.ndarray, w: int, h: int, held: float | None, *args) -> ClassicalCalibration:
+    def _member(self, k: int, segs: np.ndarray, w: int, h: int, held: float | None,
+                *args: object) -> ClassicalCalibration:
         """The result of the ensemble's ``k``-th seed (``args``: ``_from_fit``'s after ``backend``)."""
         try:
             fit = fit_manhattan(segs, w, h, replace(self.params, seed=self.params.seed + k), held)

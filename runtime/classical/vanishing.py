@@ -90,8 +90,8 @@ class VPParams:
         if not fracs or not all(0.0 < x <= 1.0 for x in fracs):
             raise InvalidOptionError(f"VPParams.nfa_precisions must be fractions of the threshold in (0, 1], "
                                      f"got {self.nfa_precisions!r}.")
-        object.__setattr__(self, "fov_range_deg", (lo, hi))
-        object.__setattr__(self, "nfa_precisions", fracs)
+        object.__setattr__(self, "nfa_precisions", fracs)    # fov_range_deg is kept as given: its repr is
+                                                              # part of a collection run's recorded identity
 
 
 MAX_HYPOTHESES = 1 << 16                # 64× the default: each is scored against every segment
@@ -104,7 +104,7 @@ _VP_RANGES: dict[str, tuple[type, str]] = {
 }
 
 
-def _pair(value, name: str) -> tuple[float, float]:
+def _pair(value: object, name: str) -> tuple[float, float]:
     try:
         lo, hi = (float(v) for v in value)
     except (TypeError, ValueError):

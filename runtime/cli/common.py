@@ -181,19 +181,20 @@ def check_engine(args: argparse.Namespace) -> str | None:
     return None
 
 
-DEFAULT_SELECTION = "longest"         # --selection left out: deterministic
-DEFAULT_PROTOCOL = "crop"             # calibrate's --protocol left out: the official HLW protocol (eval's follows
-                                      # each dataset's official one)
+# Left out on the command line (Calibrator's own defaults, spelled out for the collection run's record):
+NETWORK_SELECTION = "longest"         # --selection: deterministic
+CALIBRATE_PROTOCOL = "crop"           # calibrate's --protocol: the official HLW protocol (eval's follows each
+                                      # dataset's official one, evaluation.evaluate.DEFAULT_PROTOCOL)
 
 
 def selection(args: argparse.Namespace) -> str:
     """The network's segment selection: ``--selection``, else the deterministic default."""
-    return args.selection or DEFAULT_SELECTION
+    return args.selection or NETWORK_SELECTION
 
 
 def protocol(args: argparse.Namespace) -> str:
     """calibrate's network input protocol: ``--protocol``, else centre crop."""
-    return args.protocol or DEFAULT_PROTOCOL
+    return args.protocol or CALIBRATE_PROTOCOL
 
 
 def check_unread(args: argparse.Namespace) -> str | None:

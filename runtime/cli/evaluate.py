@@ -76,13 +76,16 @@ def run(args: argparse.Namespace) -> int:
     # Each seed is a whole evaluation in OUT/seed-S; then the spread of the AUCs (docs/evaluation.md).
     import json
 
+    from runtime.pipeline.files import replace_file
+
     if args.seed != 0:
         return error_exit(PROG, "give --seed S or --seeds A-B, not both")
     out = Path(args.out or f"eval-{args.dataset}")
     codes, per_seed = [], {}
     for seed in args.seeds:
         summary: dict = {}
-        codes.append(_run_one(argparse.Namespace(**{**vars(args), "seed": seed}), out / f"seed-{seed}", summary))
+        codes.append(_run_one(argparse.Namespace(**{**vars(args), "seed": seed}), out / f"seed-{seed}", summary,
+                              warn=not per_seed))        # the split's warnings once, not once per seed
         if not summary:                               # nothing could run (the data, the model): no other seed can
             return codes[-1]
         per_seed[seed] = summary
@@ -93,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
               "per_seed": {str(s): {"auc": v["auc"], "subsets": v.get("subsets", {})} for s, v in per_seed.items()}}
     try:
         out.mkdir(parents=True, exist_ok=True)
-        (out / "seeds.json").write_text(json.dumps(report, indent=2))
+        replace_file(out / "seeds.json", json.dumps(report, indent=2).encode())
     except OSError as exc:
         return error_exit(PROG, exc)
     for k, v in spread.items():
@@ -130,8 +133,9 @@ def _warn_repeated(items: list, split: Path) -> None:
               file=sys.stderr)
 
 
-def _run_one(args: argparse.Namespace, out: Path, summary_out: dict | None = None) -> int:
-    """One evaluation with ``args`` (``args.seed``) into ``out``; its summary also into ``summary_out``."""
+def _run_one(args: argparse.Namespace, out: Path, summary_out: dict | None = None, warn: bool = True) -> int:
+    """One evaluation with ``args`` (``args.seed``) into ``out``; its summary also into ``summary_out``;
+    ``warn``: say what is odd about the split (the first of several seeds' runs)."""
     from runtime.evaluation.datasets import read_dataset
     from runtime.pipeline.files import unwritable_folder
     from runtime.evaluation.evaluate import (DEFAULT_AUC, DEFAULT_PROTOCOL, evaluate, load_predictor, summarize,
@@ -150,7 +154,8 @@ def _run_one(args: argparse.Namespace, out: Path, summary_out: dict | None = Non
                                     "(LSD detects the segments)")
         if args.limit is not None:
             items = items[:args.limit]
-        _warn_repeated(items, split)
+        if warn:
+            _warn_repeated(items, split)
         extra = {k: v for k, v in classical_options(args).items() if k != "lines"} if args.model == "classical" else {
             "providers": args.provider, "threads": args.threads, "protocol": protocol,
             "selection": selection(args), "seed": args.seed, "engine": args.engine}

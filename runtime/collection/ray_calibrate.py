@@ -205,6 +205,16 @@ class _Model:
                 "model_sha256": self.digest, "options": chosen, "include_lines": bool(include_lines)}
 
 
+def comparable_identity(identity: dict[str, Any]) -> dict[str, Any]:
+    """``identity`` without what does not decide a model run's rows: the seed draws segments only for the
+    "official" selection, so a folder written with a seed and the deterministic selection (which the CLI
+    took before it refused that seed) resumes without it."""
+    options = identity.get("options")
+    if identity.get("calibrator") == "model" and isinstance(options, dict) and options.get("selection") != "official":
+        return {**identity, "options": {k: v for k, v in options.items() if k != "seed"}}
+    return identity
+
+
 def _batch_size(batch_size: int | None, model: "_Model") -> int:
     """The images per model call: ``batch_size``, else the model's fixed batch, else ``DEFAULT_BATCH``."""
     if batch_size is None:
@@ -380,7 +390,7 @@ def calibrate_dataset(inputs, model: str | Path | None = None, *, out: str | Pat
         # A row is found again by its input's path as given: from another folder, photos/x.jpg is another
         # file, and its row (the first folder's photo) was taken as done.
         identity["cwd"] = os.getcwd()
-    folder.open(identity)
+    folder.open(identity, comparable_identity)
     run = None
     try:
         run = _Run(folder, work, failed_rows, part_rows, part_seconds, progress, on_batch)

@@ -23,7 +23,7 @@ import stat
 import time
 import uuid
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable
 
 from runtime.collection.rows import KEY, record_to_row, row_to_record, rows_to_table
 from runtime.errors import CollectionError
@@ -66,8 +66,10 @@ class ResultsFolder:
         self._lock = None
 
     # ---------------------------------------------------------------- opening
-    def open(self, identity: dict[str, Any]) -> None:
-        """Create/lock the folder, refuse results of another calibrator, remove crash leftovers."""
+    def open(self, identity: dict[str, Any],
+             comparable: Callable[[dict[str, Any]], dict[str, Any]] = lambda d: d) -> None:
+        """Create/lock the folder, refuse results of another calibrator, remove crash leftovers; the record
+        held and ``identity`` are compared as ``comparable`` makes them (what decides the rows)."""
         if self.path.exists() and not self.path.is_dir():
             raise CollectionError(f"output {self.path} exists and is not a folder; choose another --out.")
         try:
@@ -78,7 +80,7 @@ class ResultsFolder:
         self._take_lock()
         meta = self.path / META_NAME
         if meta.exists() or meta.is_symlink():
-            held = self._read_meta(meta)
+            held, identity = comparable(self._read_meta(meta)), comparable(identity)
             if "cwd" not in held and {k: v for k, v in identity.items() if k != "cwd"} == held:
                 pass                    # written before the working directory was recorded: the same run
             elif held != identity:

@@ -210,7 +210,7 @@ _RUN = {"native": lsd_native, "pylsd": lsd_pylsd, "opencv": lsd_opencv}
 MAX_SEGMENT_COORD: float = 1e7     # px; float32 still holds whole pixels exactly, and far beyond any image
 
 
-def check_segments(raw) -> np.ndarray:
+def check_segments(raw: object) -> np.ndarray:
     """Segments a caller passes in (e.g. read from a file) as float64 ``[N, ≥4]``, every row checked.
 
     Raises InvalidSegmentsError (a ValueError) for anything but a numeric ``[N, ≥4]`` array of finite

@@ -320,6 +320,7 @@ def test_bench_refuses_what_it_would_not_read_or_could_not_write_before_any_work
         (["--min-time", "30"], "--warmup 0 runs none"),
         (["--warmup", "1", "--min-time", "nan"], "--min-time must be a finite number"),
         (["--threads", "100000"], "threads must be between 1 and"),
+        (["--threads", "0"], "--threads, --batches and --runs must be >= 1"),   # torch.set_num_threads(0) raised
         (["--fixtures", str(tmp_path / "no-such-folder")], "no such folder"),
     ]
     for args, cause in refused:
@@ -327,6 +328,12 @@ def test_bench_refuses_what_it_would_not_read_or_could_not_write_before_any_work
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and err.startswith("sofi-edge bench: error: ") and cause in err, (args, err)
     assert not cache.exists() or not any(cache.iterdir())
+    # A default the user did not type refuses nothing: --runs 60 raises the default --max-runs with it.
+    from benchmarks import cli as bench_cli
+    from runtime.cli.main import build_parser
+
+    args = build_parser().parse_args(base + ["--runs", "60"])
+    assert bench_cli._refused(args) is None and args.max_runs is None
 
 
 def test_bench_results_replace_links_and_fifos_at_their_names(bench_run, tmp_path):

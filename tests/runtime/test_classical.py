@@ -175,7 +175,7 @@ def test_tuning_out_of_range_is_refused_when_built_not_on_the_first_image():
     with pytest.raises(InvalidOptionError, match="params must be a VPParams"):
         ClassicalCalibrator(params={"seed": 1})
     # In range, they still build; a seed beyond float's range is an integer like any other.
-    assert VPParams(seed=10**30, fov_range_deg=[20, 100]).fov_range_deg == (20.0, 100.0)
+    assert VPParams(seed=10**30, fov_range_deg=(20, 100)).fov_range_deg == (20, 100)     # kept as given
     assert HorizonParams(line_peaks=0, pp_sigma=0.0).line_peaks == 0
 
 

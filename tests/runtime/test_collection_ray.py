@@ -589,3 +589,29 @@ def test_relative_inputs_resume_only_from_the_folder_they_were_given_in(ray_sess
     summary = calibrate_dataset([str(tmp_path / "B" / "photos")], out=tmp_path / "abs.parquet", actors=1,
                                 progress=False)
     assert summary.computed == 1 and "cwd" not in json.loads((tmp_path / "abs.parquet" / "_sofi_edge_run.json").read_text())
+
+
+def test_a_folder_written_with_a_seed_the_deterministic_selection_ignored_resumes_without_it(tmp_path):
+    """The CLI took `--model M --seed 7` with the default selection "longest" (which draws nothing) and
+    recorded seed 7; it now refuses that seed, so such a folder must resume with the seed left out. With
+    the "official" selection the seed decides the rows, and another one is still refused."""
+    from runtime.collection.ray_calibrate import comparable_identity
+    from runtime.collection.results import ResultsFolder
+
+    def identity(selection: str, seed: int) -> dict:
+        return {"version": 1, "calibrator": "model", "model_sha256": "ab" * 32, "include_lines": False,
+                "options": {"lines": "auto", "protocol": "crop", "selection": selection, "seed": seed}}
+
+    for selection, resumes in (("longest", True), ("official", False)):
+        out = tmp_path / f"{selection}.jsonl"
+        first = ResultsFolder(out)
+        first.open(identity(selection, 7), comparable_identity)
+        first.close()
+        again = ResultsFolder(out)
+        if resumes:
+            again.open(identity(selection, 0), comparable_identity)
+            again.close()
+        else:
+            with pytest.raises(CollectionError, match=r"another run configuration \(differs in options\)"):
+                again.open(identity(selection, 0), comparable_identity)
+        assert json.loads((out / "_sofi_edge_run.json").read_text())["options"]["seed"] == 7   # the record is kept

@@ -488,7 +488,11 @@ def test_cli_seeds_reports_the_spread_of_the_separate_runs(fixed_camera_set, tmp
     base = ["eval", "--dataset", "synthetic", "--root", str(fixed_camera_set), "--model", "classical",
             "--official-lines", "--no-progress"]
     out = tmp_path / "seeds"
+    out.mkdir()
+    (tmp_path / "outside.txt").write_text("keep me")
+    (out / "seeds.json").symlink_to(tmp_path / "outside.txt")     # replaced, not written through
     code = cli.main(base + ["--seeds", "1-3", "--out", str(out)])
+    assert (tmp_path / "outside.txt").read_text() == "keep me" and not (out / "seeds.json").is_symlink()
     text = capsys.readouterr().out
     report = json.loads((out / "seeds.json").read_text())
     assert report["seeds"] == [1, 2, 3] and report["ensemble"] == 1
