@@ -11,6 +11,7 @@ import numbers
 from dataclasses import fields
 
 from runtime.errors import InvalidOptionError
+from runtime.pipeline.limits import is_integer
 
 
 def _within(value: float, interval: str) -> bool:
@@ -30,9 +31,8 @@ def check_fields(obj: object, ranges: dict[str, tuple[type, str]]) -> None:
             continue
         kind, interval = ranges[field.name]
         value = getattr(obj, field.name)
-        integral = isinstance(value, numbers.Integral)      # compared exactly: float() overflows past 1e308
-        ok_kind = integral if kind is int else isinstance(value, numbers.Real)
-        if isinstance(value, bool) or not ok_kind or not (integral or math.isfinite(value)) \
-                or not _within(value, interval):
+        integral = is_integer(value)                       # compared exactly: float() overflows past 1e308
+        ok_kind = integral if kind is int else isinstance(value, numbers.Real) and not isinstance(value, bool)
+        if not ok_kind or not (integral or math.isfinite(value)) or not _within(value, interval):
             what = "an integer" if kind is int else "a finite number"
             raise InvalidOptionError(f"{name}.{field.name} must be {what} in {interval}, got {value!r}.")

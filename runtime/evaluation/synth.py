@@ -745,14 +745,10 @@ def write_dataset(out: str | Path, n: int, seed: int = 0, width: int = 640, heig
     elapsed = time.perf_counter() - start
     meta = {"n": n, "seed": seed, "size": [width, height], "scene": scene, "ranges": asdict(ranges),
             "lines_backend": backend if n else None, "few_segments": bare, "images": extras}
-    _write_atomically(root / META_NAME, json.dumps(meta, indent=1))
-    _write_atomically(root / CSV_NAME, "\n".join(rows) + ("\n" if rows else ""))   # last: the run is complete
+    replace_file(root / META_NAME, json.dumps(meta, indent=1).encode())
+    replace_file(root / CSV_NAME, ("\n".join(rows) + ("\n" if rows else "")).encode())   # last: the run is complete
     return {"n": n, "seconds": elapsed, "images_per_s": n / elapsed if elapsed > 0 else float("inf"),
             "render_and_lsd_s": render_s, "csv": str(root / CSV_NAME), "few_segments": bare}
-
-
-def _write_atomically(path: Path, text: str) -> None:
-    replace_file(path, text.encode())
 
 
 MAX_VFOV_DEG = 170.0       # beyond it the renders' near geometry no longer fills the view (holes of background)

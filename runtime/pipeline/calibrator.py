@@ -5,7 +5,6 @@
 """
 from __future__ import annotations
 
-import numbers
 import os
 from pathlib import Path
 
@@ -20,7 +19,7 @@ from runtime.pipeline.image import MAX_PIXELS, PROTOCOLS, load_bgr, network_inpu
 from runtime.pipeline.lines import detect_segments, filter_segments, resolve_backend
 from runtime.pipeline.queries import MAX_SEED, SELECTIONS, LineQueries, build_queries, stack_queries
 from runtime.pipeline.engines import Engine, open_engine
-from runtime.pipeline.limits import check_max_pixels, check_threads
+from runtime.pipeline.limits import check_max_pixels, check_threads, is_integer
 
 
 class Calibrator:
@@ -49,8 +48,7 @@ class Calibrator:
             raise InvalidOptionError(f"unknown image protocol {protocol!r}; choose one of {PROTOCOLS}.")
         if selection not in SELECTIONS:
             raise InvalidOptionError(f"unknown segment selection {selection!r}; choose one of {SELECTIONS}.")
-        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, numbers.Integral)
-                                 or not 0 <= seed <= MAX_SEED):
+        if seed is not None and not (is_integer(seed) and 0 <= seed <= MAX_SEED):
             raise InvalidOptionError(f"seed must be None or an integer from 0 to 2^32 - 1 (numpy's RandomState, "
                                      f"as the official loaders draw), got {seed!r}.")
         self.max_pixels = check_max_pixels(max_pixels)

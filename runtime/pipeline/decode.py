@@ -29,7 +29,6 @@ A predicted ``fovy`` outside (0, π) (SOFI's raw head can give one) is clipped t
 from __future__ import annotations
 
 import math
-import numbers
 
 import numpy as np
 
@@ -39,6 +38,7 @@ from runtime.errors import InvalidOptionError, ModelOutputError, OutputValueErro
 from runtime.geometry import focal_from_fov, fov_from_focal, intrinsics, pixel_points
 from runtime.pipeline.calibration import Calibration
 from runtime.pipeline.image import PROTOCOLS
+from runtime.pipeline.limits import is_integer
 
 MAX_IMAGE_SIDE = 2**31 - 1           # px: OpenCV's int32 dimensions; a size is a count, not an array or NaN
 
@@ -152,7 +152,7 @@ def decode_outputs(arch: str, outputs: dict, width: int, height: int, *, protoco
     ``semantics`` overrides ``OUTPUT_SEMANTICS[arch]`` (the model's metadata).
     """
     for name, size in (("width", width), ("height", height)):
-        if isinstance(size, bool) or not isinstance(size, numbers.Integral) or not 1 <= size <= MAX_IMAGE_SIDE:
+        if not (is_integer(size) and 1 <= size <= MAX_IMAGE_SIDE):
             raise InvalidOptionError(f"{name} must be the image's size in pixels, an integer from 1 to "
                                      f"{MAX_IMAGE_SIDE}, got {size!r}.")
     if arch not in OUTPUT_SEMANTICS and semantics is None:

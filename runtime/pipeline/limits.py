@@ -29,7 +29,7 @@ def check_threads(threads: int | None) -> int | None:
     """``threads`` if it is None/0 (onnxruntime's default) or in [1, max_threads()]."""
     if threads is None:
         return None
-    if isinstance(threads, bool) or not isinstance(threads, numbers.Integral):
+    if not is_integer(threads):
         raise InvalidOptionError(f"threads must be an integer, got {threads!r}")
     limit = max_threads()
     if not 0 <= threads <= limit:
@@ -47,6 +47,11 @@ def check_max_pixels(max_pixels: int | float | None) -> int | None:
         raise InvalidOptionError(f"max_pixels must be a pixel count between {MIN_PIXELS} and 2^62 (0 or None: no "
                             f"limit), got {max_pixels!r}")
     return int(max_pixels)
+
+
+def is_integer(value: object) -> bool:
+    """Whether ``value`` is an integer (numpy's too), and not a bool (which Python counts as one)."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
 
 
 def finite_float(value) -> float | None:
