@@ -41,18 +41,20 @@ def add_engine_flag(p: argparse.ArgumentParser, help: str | None = None) -> None
                                 "faster; see docs/engines.md), onnxruntime, or openvino (the openvino extra)")
 
 
-MAX_SEED = 2**32 - 32         # numpy's RandomState takes 0 … 2^32 - 1, and the ensemble adds up to 31
-
-
 def seed_type(text: str) -> int:
     """``--seed``: an integer numpy's generators take, refused at the command line (exit 2) rather than by
-    numpy on each input."""
+    numpy on each input. The top is the network's (RandomState's) less what the classical ensemble adds."""
+    from runtime.classical.calibrator import MAX_ENSEMBLE
+    from runtime.pipeline.queries import MAX_SEED
+
+    top = MAX_SEED - (MAX_ENSEMBLE - 1)
     try:
         seed = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if not 0 <= seed <= MAX_SEED:
-        raise argparse.ArgumentTypeError(f"must be 0 to 2^32 - 32 (the ensemble adds up to 31), got {seed}")
+    if not 0 <= seed <= top:
+        raise argparse.ArgumentTypeError(f"must be 0 to {top} (2^32 - 1 less the {MAX_ENSEMBLE - 1} seeds the "
+                                         f"ensemble adds), got {seed}")
     return seed
 
 
@@ -181,20 +183,22 @@ def check_engine(args: argparse.Namespace) -> str | None:
     return None
 
 
-# Left out on the command line (Calibrator's own defaults, spelled out for the collection run's record):
-NETWORK_SELECTION = "longest"         # --selection: deterministic
-CALIBRATE_PROTOCOL = "crop"           # calibrate's --protocol: the official HLW protocol (eval's follows each
-                                      # dataset's official one, evaluation.evaluate.DEFAULT_PROTOCOL)
+# Left out on the command line: Calibrator's own defaults, spelled out for the collection run's record
+# (eval's --protocol follows each dataset's official one, evaluation.evaluate.DEFAULT_PROTOCOL).
 
 
 def selection(args: argparse.Namespace) -> str:
     """The network's segment selection: ``--selection``, else the deterministic default."""
-    return args.selection or NETWORK_SELECTION
+    from runtime.pipeline.queries import DEFAULT_SELECTION
+
+    return args.selection or DEFAULT_SELECTION
 
 
 def protocol(args: argparse.Namespace) -> str:
     """calibrate's network input protocol: ``--protocol``, else centre crop."""
-    return args.protocol or CALIBRATE_PROTOCOL
+    from runtime.pipeline.image import DEFAULT_IMAGE_PROTOCOL
+
+    return args.protocol or DEFAULT_IMAGE_PROTOCOL
 
 
 def check_unread(args: argparse.Namespace) -> str | None:

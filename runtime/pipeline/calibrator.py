@@ -15,9 +15,9 @@ from runtime.pipeline.calibration import Calibration, per_image
 from runtime.pipeline.decode import decode_outputs
 from runtime.errors import (InvalidOptionError, ModelRunError, NoSegmentsError, OutputValueError,
                             SofiEdgeError)
-from runtime.pipeline.image import MAX_PIXELS, PROTOCOLS, load_bgr, network_input, out_of_memory_is_this_inputs
+from runtime.pipeline.image import DEFAULT_IMAGE_PROTOCOL, MAX_PIXELS, PROTOCOLS, load_bgr, network_input, out_of_memory_is_this_inputs
 from runtime.pipeline.lines import detect_segments, filter_segments, resolve_backend
-from runtime.pipeline.queries import MAX_SEED, SELECTIONS, LineQueries, build_queries, stack_queries
+from runtime.pipeline.queries import DEFAULT_SELECTION, MAX_SEED, SELECTIONS, LineQueries, build_queries, stack_queries
 from runtime.pipeline.engines import Engine, open_engine
 from runtime.pipeline.limits import check_max_pixels, check_threads, is_integer
 
@@ -40,7 +40,8 @@ class Calibrator:
     """
 
     def __init__(self, model_path: str | Path, providers: str | list[str] | None = None,
-                 threads: int | None = None, *, protocol: str = "crop", selection: str = "longest",
+                 threads: int | None = None, *, protocol: str = DEFAULT_IMAGE_PROTOCOL,
+                 selection: str = DEFAULT_SELECTION,
                  seed: int | None = 0, lines: str = "auto", custom_ops: str | Path | None = "auto",
                  engine: str = "auto", precision: str = "f32",
                  max_pixels: int | None = MAX_PIXELS) -> None:

@@ -37,7 +37,7 @@ from runtime.archs import (FOVY, HL, OUTPUT_SEMANTICS, SCORE_CLASS_LINES, SEMANT
 from runtime.errors import InvalidOptionError, ModelOutputError, OutputValueError, UnknownArchError
 from runtime.geometry import focal_from_fov, fov_from_focal, intrinsics, pixel_points
 from runtime.pipeline.calibration import Calibration
-from runtime.pipeline.image import PROTOCOLS
+from runtime.pipeline.image import DEFAULT_IMAGE_PROTOCOL, PROTOCOLS
 from runtime.pipeline.limits import is_integer
 
 MAX_IMAGE_SIDE = 2**31 - 1           # px: OpenCV's int32 dimensions; a size is a count, not an array or NaN
@@ -63,7 +63,7 @@ def _pick(outputs: dict, key: str, index: int, tail: tuple[int, ...]) -> np.ndar
     return arr.reshape(tail)
 
 
-def fov_reference_height(width: int, height: int, protocol: str = "crop") -> float:
+def fov_reference_height(width: int, height: int, protocol: str = DEFAULT_IMAGE_PROTOCOL) -> float:
     """Pixel height spanned by the predicted ``fovy``: ``min(W, H)`` for ``crop``, ``H`` for ``resize``."""
     if protocol not in PROTOCOLS:
         raise InvalidOptionError(f"unknown image protocol {protocol!r}; choose one of {PROTOCOLS}.")
@@ -141,7 +141,7 @@ def classify_lines(outputs: dict, kind: str, count: int, index: int = 0, suffix:
     return cls.astype(np.int8), score.astype(np.float32)
 
 
-def decode_outputs(arch: str, outputs: dict, width: int, height: int, *, protocol: str = "crop",
+def decode_outputs(arch: str, outputs: dict, width: int, height: int, *, protocol: str = DEFAULT_IMAGE_PROTOCOL,
                    segments: np.ndarray | None = None, index: int = 0, layer: int | None = None,
                    semantics: dict[str, str] | None = None, model_file: str | None = None,
                    lines_backend: str | None = None) -> Calibration:

@@ -35,6 +35,7 @@ from runtime.errors import ImageReadError, InputTooLargeError, InvalidOptionErro
 from runtime.pipeline.image_header import MAX_JPEG_SCANS, JpegMarkersError, declared_size, jpeg_scans_over, late_size
 
 PROTOCOLS: tuple[str, ...] = ("crop", "resize")
+DEFAULT_IMAGE_PROTOCOL = "crop"      # the official HLW loader's; Calibrator's and the CLI's default
 MAX_PIXELS: int = C.MAX_IMAGE_PIXELS
 OPENCV_PIXELS_ENV: str = "OPENCV_IO_MAX_IMAGE_PIXELS"
 HEADER_BYTES: int = 65536        # the head the size probes read first; a TIFF's IFD or a JPEG's frame header
@@ -263,7 +264,7 @@ def center_crop(image: np.ndarray) -> np.ndarray:
 
 
 def network_input(bgr: np.ndarray, size: int = C.INPUT_SIZE, mean=C.IMAGENET_MEAN, std=C.IMAGENET_STD,
-                  protocol: str = "crop") -> np.ndarray:
+                  protocol: str = DEFAULT_IMAGE_PROTOCOL) -> np.ndarray:
     """``[3, size, size]`` float32: RGB, /255, (x - mean)/std, after the protocol's crop and resize."""
     if protocol not in PROTOCOLS:
         raise InvalidOptionError(f"unknown image protocol {protocol!r}; choose one of {PROTOCOLS}.")

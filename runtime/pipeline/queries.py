@@ -16,6 +16,7 @@ from runtime.archs import LINE_MASK, LINES, SEGS
 from runtime.errors import InvalidOptionError
 
 SELECTIONS: tuple[str, ...] = ("longest", "official")
+DEFAULT_SELECTION = "longest"         # deterministic; Calibrator's and the CLI's default
 MAX_SEED = 2**32 - 1                # numpy's RandomState takes 0 … 2^32 − 1
 
 
@@ -35,7 +36,7 @@ def segment_lengths(segments: np.ndarray) -> np.ndarray:
     return np.hypot(s[:, 2] - s[:, 0], s[:, 3] - s[:, 1])
 
 
-def select_segments(segments: np.ndarray, num_lines: int = C.NUM_LINES, selection: str = "longest",
+def select_segments(segments: np.ndarray, num_lines: int = C.NUM_LINES, selection: str = DEFAULT_SELECTION,
                     seed: int | None = 0) -> np.ndarray:
     """Indices ``[K]`` of the segments that fill the ``num_lines`` slots, in slot order.
 
@@ -75,7 +76,7 @@ def homogeneous_lines(segs: np.ndarray) -> np.ndarray:
 
 
 def build_queries(segments_px: np.ndarray, width: int, height: int, num_lines: int = C.NUM_LINES,
-                  selection: str = "longest", seed: int | None = 0) -> LineQueries:
+                  selection: str = DEFAULT_SELECTION, seed: int | None = 0) -> LineQueries:
     """The padded ``segs``/``lines``/``line_mask`` inputs for one image's pixel segments ``[N, 4]``."""
     segments_px = np.asarray(segments_px, dtype=np.float32).reshape(-1, 4)
     index = select_segments(segments_px, num_lines, selection, seed)

@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 import cv2
+import pytest
 
 from tests.support import REPO
 from tests.support.photos import photo, write_clip
@@ -71,6 +72,16 @@ def test_options_numpy_would_refuse_per_input_are_refused_at_once(tmp_path):
     for seed in ("-1", str(2**32), "x"):
         res = calibrate([photo("rocket"), "--seed", seed])
         assert res.returncode == 2 and "argument --seed:" in res.stderr and res.stdout == "", res.stderr
+
+
+def test_the_seed_limit_leaves_room_for_the_ensemble_under_numpys_top():
+    import argparse
+
+    from runtime.cli.common import seed_type
+
+    assert seed_type("0") == 0 and seed_type(str(2**32 - 32)) == 2**32 - 32      # + 31 ensemble seeds ≤ 2^32 - 1
+    with pytest.raises(argparse.ArgumentTypeError, match=r"0 to 4294967264 \(2\^32 - 1 less the 31 seeds"):
+        seed_type(str(2**32 - 31))
 
 
 def test_stdout_that_cannot_take_the_results_stops_the_run_with_one_line(tmp_path):
