@@ -7,17 +7,16 @@ import sys
 from runtime.cli.common import Progress, StdoutError, add_progress_flag, error_exit, nonnegative_int, print_out
 from runtime.errors import SofiEdgeError
 
-MAX_SIDE = 8192          # a render holds ~60 bytes a pixel while drawn: 8192² is ~4 GB (JPEG's own limit: 65500)
-
-
 def parse_size(text: str) -> tuple[int, int]:
     """``"WxH"`` → ``(W, H)``."""
+    from runtime.evaluation.synth import MAX_SIDE, MIN_SIDE
+
     try:
         w, h = (int(v) for v in text.lower().split("x"))
     except ValueError:
         raise argparse.ArgumentTypeError(f"size {text!r} is not WxH (e.g. 640x640)") from None
-    if w < 16 or h < 16:
-        raise argparse.ArgumentTypeError(f"size {text!r} is too small: both sides must be >= 16 px")
+    if w < MIN_SIDE or h < MIN_SIDE:
+        raise argparse.ArgumentTypeError(f"size {text!r} is too small: both sides must be >= {MIN_SIDE} px")
     if w > MAX_SIDE or h > MAX_SIDE:
         raise argparse.ArgumentTypeError(f"size {text!r} is too large: both sides must be <= {MAX_SIDE} px")
     return w, h

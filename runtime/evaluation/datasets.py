@@ -328,7 +328,7 @@ def read_ecd(root: Path, split: Path) -> list[Item]:
         for n, row in enumerate(reader, 2):
             vals = list(row.values())
             try:
-                line = tuple(number(row[k]) for k in ("hor_a", "hor_b", "hor_c"))
+                given = line = tuple(number(row[k]) for k in ("hor_a", "hor_b", "hor_c"))
             except (TypeError, ValueError):
                 raise DatasetError(f"{split}:{n}: hor_a/hor_b/hor_c are not numbers ({vals!r}).") from None
             norm = math.hypot(line[0], line[1])
@@ -339,6 +339,9 @@ def read_ecd(root: Path, split: Path) -> list[Item]:
             if not (row.get("file") or "").strip():
                 raise DatasetError(f"{split}:{n}: no image in the file column ({vals!r}).")
             problem = _outside(root, row["file"], f"{split}:{n}")
+            if abs(line[2]) > MAX_COORDINATE_PX:      # as HLW's: scored, it made the mean error ~1e297
+                problem = problem or (f"{split}:{n}: the horizon {given} passes {abs(line[2]):g} px from the "
+                                      f"image's corner, beyond {MAX_COORDINATE_PX:g} px; it is not an image's.")
             items.append(Item(row["file"], root / row["file"], None,
                               GroundTruth() if problem else GroundTruth(horizon_px=line),
                               subset=(row.get("lezama_split") or "").strip(), problem=problem))
@@ -372,6 +375,9 @@ def _yud_subsets(root: Path, count: int) -> list[str]:
             if bad.size:
                 raise DatasetError(f"{path}: {key!r} holds {bad[0]:g}, not an image number from 1 to {count}.")
             for i in index.astype(int):
+                if subsets[i - 1] not in ("", label):     # the last list would win silently
+                    raise DatasetError(f"{path}: image {i} is in both {keys[0]!r} and {keys[1]!r}; the ECCV "
+                                       "split puts each image in one.")
                 subsets[i - 1] = label
     return subsets
 

@@ -39,6 +39,7 @@ import numpy as np
 
 from runtime.errors import InvalidOptionError
 from runtime.pipeline.files import replace_file
+from runtime.pipeline.limits import is_integer
 from runtime.geometry import focal_from_fov, fov_from_focal
 
 SUPERSAMPLE = 4          # rasterisation resolution factor
@@ -645,6 +646,17 @@ def random_camera(rng: np.random.Generator, width: int, height: int, ranges: Syn
 SCENES = ("street", "room")
 
 
+MIN_SIDE = 16            # px: smaller renders hold too few segments to calibrate
+MAX_SIDE = 8192          # a render holds ~60 bytes a pixel while drawn: 8192² is ~4 GB (JPEG's own limit: 65500)
+
+
+def _check_size(width: int, height: int) -> None:
+    for name, side in (("width", width), ("height", height)):
+        if not (is_integer(side) and MIN_SIDE <= side <= MAX_SIDE):
+            raise InvalidOptionError(f"the renders' {name} must be an integer from {MIN_SIDE} to {MAX_SIDE} px, "
+                                     f"got {side!r}")
+
+
 def _check_scene(scene: str) -> None:
     if scene not in SCENES:
         raise InvalidOptionError(f"scene {scene!r} is not one of {', '.join(SCENES)}")
@@ -654,6 +666,7 @@ def sample(seed: int, index: int, width: int = 640, height: int = 640, ranges: S
            noise: bool = True, scene: str = "street") -> SynthSample:
     """Image ``index`` of the ``scene`` set drawn from ``seed`` (independent of how many are drawn):
     a street, or a room or corridor seen from inside."""
+    _check_size(width, height)
     _check_scene(scene)
     rng = np.random.default_rng([seed, index])
     if scene == "street":
@@ -697,6 +710,12 @@ def write_dataset(out: str | Path, n: int, seed: int = 0, width: int = 640, heig
     """
     from runtime.pipeline.lines import detect_segments
 
+    for name, value in (("n", n), ("seed", seed)):      # before anything in ``out`` is touched
+        if not (is_integer(value) and value >= 0):
+            raise InvalidOptionError(f"{name} must be an integer >= 0, got {value!r}")
+    if not isinstance(ranges, SynthRanges):
+        raise InvalidOptionError(f"ranges must be a SynthRanges, got {type(ranges).__name__}")
+    _check_size(width, height)
     _check_scene(scene)
     _check_view(ranges, width, height)
     if not str(out).strip():

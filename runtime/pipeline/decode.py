@@ -84,6 +84,9 @@ def _check_values(zvp: np.ndarray, fovy: float, hl: np.ndarray, suffix: str) -> 
 def up_from_zvp(zvp: np.ndarray, f_n: float) -> np.ndarray:
     """Unit up vector ``[3]`` (camera frame) from a normalised homogeneous zenith VP and normalised focal."""
     up = np.array([zvp[0], zvp[1], f_n * zvp[2]], dtype=np.float64)
+    top = float(np.abs(up).max())
+    if top > 1e150 or 0 < top < 1e-150:               # a homogeneous point's scale is free, but its norm would
+        up = up / top                                  # overflow to inf (up 0, NaN zenith) or underflow to 0
     sign = -np.sign(up[1]) if up[1] != 0 else (1.0 if up[2] >= 0 else -1.0)
     return sign * up / max(np.linalg.norm(up), 1e-300)
 

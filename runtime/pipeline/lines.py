@@ -87,6 +87,7 @@ def resolve_backend(backend: str = "auto") -> str:
 # image (an exception, not an exit). The native LSD takes any non-empty image.
 MIN_SCALED_SIDE: dict[str, int] = {"pylsd": 3, "opencv": 1, "native": 0}
 _C_INT_MAX = 2**31 - 1        # pylsd's library takes its sizes as C ints
+PYLSD_MAX_VALUE = 1e6         # float gray values pylsd takes (uint16 range and more): it segfaulted at 1e100
 
 
 def check_lsd_input(gray: np.ndarray, scale: float, backend: str) -> None:
@@ -120,6 +121,12 @@ def lsd_pylsd(gray: np.ndarray, scale: float = C.LSD_SCALE) -> np.ndarray:
         raise LineDetectorError("pylsd-nova's library does not load here; use the opencv or native backend.")
     img = np.ascontiguousarray(gray, dtype=np.float64)
     check_lsd_input(img, scale, "pylsd")
+    floats = np.asarray(gray).dtype.kind not in "biu"
+    if floats and not (np.isfinite(img).all() and np.abs(img).max() <= PYLSD_MAX_VALUE):
+        # pylsd's library segfaulted on NaN, inf and random values of ±1e100 (1e6 … 1e20 ran clean)
+        raise LineDetectorError(f"pylsd's library needs finite gray values of magnitude at most "
+                                f"{PYLSD_MAX_VALUE:g}; this image has others. Use the native backend, which "
+                                "treats them as undefined.")
     rows, cols = img.shape
     # The C library writes its result to a named text file ("count dim values..."), as pylsd does.
     fd, name = tempfile.mkstemp(prefix="sofi-edge-lsd-", suffix=".txt")

@@ -19,6 +19,13 @@ from runtime.errors import ModelLoadError, ModelMetadataError, ModelRunError
 from runtime.pipeline.model_props import read_metadata_props
 from runtime.pipeline.metadata_schema import PREFIX, SCHEMA_VERSION, parse_props  # noqa: F401 - PREFIX, SCHEMA_VERSION: read from here
 
+# Element types that numpy holds exactly (numpy's names), which the engines hand out as arrays; and the
+# head types the decoder reads (an export writes float32 heads; float16 where a graph was converted).
+NUMPY_EXACT = frozenset({"float16", "float32", "float64", "int8", "int16", "int32", "int64", "uint8", "uint16",
+                         "uint32", "uint64", "bool"})
+HEAD_TYPES = ("float32", "float16")
+
+
 @dataclass(frozen=True)
 class ModelSpec:
     """Everything the runtime needs to know about an exported model."""
@@ -91,6 +98,27 @@ class ModelSpec:
                                  f"lacks (graph outputs: {outputs[:8]}); metadata and graph do not match: "
                                  "re-export the model.")
 
+    def check_output_types(self, types: dict[str, str], source: str = "model") -> None:
+        """Raise ModelLoadError unless every graph output (``types``: name → element type, numpy's name
+        where numpy has the type) is one numpy holds exactly, and every head the decoder reads is float32
+        or float16, as an export writes them.
+
+        onnxruntime cannot hand out bfloat16, float8 or int4 outputs at all (a RuntimeError per image), and
+        OpenVINO hands out their raw bits as uint8 or float16, which the decoder read as a wrong camera; a
+        float64 head runs at float32 on OpenVINO's CPU, so the two engines would disagree on it.
+        """
+        odd = {n: t for n, t in types.items() if t not in NUMPY_EXACT}
+        if odd:
+            shown = ", ".join(f"{n!r} is {t}" for n, t in list(odd.items())[:4])
+            raise ModelLoadError(f"{source}: graph output(s) {shown}, a type the runtime cannot read; the file is "
+                                 "malformed or was not written by `sofi-edge export`: re-export it.")
+        heads = (*(t.name for t in CAMERA_OUTPUTS), *self.line_outputs())
+        heads += tuple(aux_name(h, i) for i in range(self.aux_layers) for h in heads)
+        wrong = {n: types[n] for n in heads if n in types and types[n] not in HEAD_TYPES}
+        if wrong:
+            shown = ", ".join(f"{n!r} is {t}" for n, t in list(wrong.items())[:4])
+            raise ModelLoadError(f"{source}: head output(s) {shown}; the decoder reads {' or '.join(HEAD_TYPES)} "
+                                 "heads, as `sofi-edge export` writes them: re-export the model.")
 
     def feed_shape(self, name: str) -> tuple[int, ...]:
         """The shape, after the batch axis, of what the runtime feeds input ``name``."""

@@ -210,7 +210,7 @@ def open_model(model_path: str | Path, providers: str | list[str] | None = None,
         raise ProviderError(f"CUDA was requested but onnxruntime could not use a GPU for {path} "
                             "(no device or CUDA/cuDNN libraries missing); use --provider cpu.")
     try:                                                # names and types are decoded as they are read
-        inputs = [(i.name, _ORT_TYPES.get(i.type, i.type), _ort_shape(i.shape)) for i in session.get_inputs()]
+        inputs = [(i.name, _ort_element(i.type), _ort_shape(i.shape)) for i in session.get_inputs()]
         outputs = [(o.name, o.type) for o in session.get_outputs()]
     except UnicodeDecodeError as exc:
         raise not_utf8_names_error(path, exc) from None
@@ -220,10 +220,15 @@ def open_model(model_path: str | Path, providers: str | list[str] | None = None,
         if not kind.startswith("tensor("):          # a sequence or map: np.asarray of it raised ValueError per image
             raise ModelLoadError(f"{path}: graph output {name!r} is {kind}, not a tensor; the file is malformed "
                                  "or was not written by `sofi-edge export`: re-export it.")
+    spec.check_output_types({name: _ort_element(kind) for name, kind in outputs}, str(path))
     return LoadedModel(path=path, session=session, spec=spec, providers=used)
 
 
-_ORT_TYPES = {"tensor(float)": "float32", "tensor(double)": "float64", "tensor(float16)": "float16"}
+def _ort_element(kind: str) -> str:
+    """onnxruntime's ``tensor(float)`` as numpy names its element type ("float32"); ONNX's own name where
+    numpy has no such type (``bfloat16``, ``float8e4m3fn``, ``int4``)."""
+    inner = kind[len("tensor("):-1] if kind.startswith("tensor(") and kind.endswith(")") else kind
+    return {"float": "float32", "double": "float64"}.get(inner, inner)
 
 
 def _ort_shape(shape) -> tuple | None:

@@ -180,6 +180,12 @@ def test_ecd_reader_rejects_other_files(tmp_path):
     (tmp_path / "gt.csv").write_text("hor_a,hor_b,hor_c,file\n0,1,-100\n")      # the row's file is missing
     with pytest.raises(DatasetError, match=r"gt.csv:2: no image in the file column"):
         read_dataset("ecd", tmp_path)
+    # A line farther from the image than any horizon is that image's problem, as HLW's (scored, ~1e297).
+    (tmp_path / "gt.csv").write_text("file,hor_a,hor_b,hor_c\nimages/001.jpg,0,1,-1e300\nimages/002.jpg,0,1,-100\n")
+    items, _ = read_dataset("ecd", tmp_path)
+    assert items[0].problem == ("%s:2: the horizon (0.0, 1.0, -1e+300) passes 1e+300 px from the image's corner, "
+                                "beyond 1e+07 px; it is not an image's." % (tmp_path / "gt.csv"))
+    assert items[1].problem == "" and items[1].gt.horizon_px == (0.0, 1.0, -100.0)
     # A split file beyond 16 MiB is refused before csv reads it (50 MB of commas took 478 MB).
     with open(tmp_path / "gt.csv", "wb") as fh:
         fh.write(b"file,hor_a,hor_b,hor_c\n")
@@ -417,6 +423,9 @@ def test_yud_mat_files_outside_an_annotation_structure_are_refused_before_scipy_
         with pytest.raises(DatasetError, match=f"'trainingSetIndex' holds {re.escape(shown)}, not an image number "
                                                "from 1 to 1"):
             read_dataset("yud", root)
+    savemat(lists, {"trainingSetIndex": np.array([[1]]), "testSetIndex": np.array([[1]])})   # the last won
+    with pytest.raises(DatasetError, match="image 1 is in both 'trainingSetIndex' and 'testSetIndex'"):
+        read_dataset("yud", root)
 
 
 def test_yud_reader_names_what_is_wrong(tmp_path):

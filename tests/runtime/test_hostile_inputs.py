@@ -792,6 +792,53 @@ def test_graph_output_of_the_wrong_shape_is_a_model_error(head, keep, axis, shap
     assert res.returncode == 2 and len(stderr_lines(res)) == 1 and f"output '{head}'" in res.stderr
 
 
+
+def model_with_output_cast(path: Path, output: str, elem_type: int) -> Path:
+    """The toy CTRL-C model with graph output ``output`` cast to ``elem_type`` (ONNX's TensorProto enum); an
+    output that is not already one gets added."""
+    model = onnx.load(str(toy_model(path, "ctrlc")))
+    graph = model.graph
+    source = output if any(o.name == output for o in graph.output) else "pred_zvp"
+    for node in graph.node:
+        node.output[:] = [f"{o}_raw" if o == output else o for o in node.output]
+    renamed = f"{source}_raw" if source == output else source
+    graph.node.append(helper.make_node("Cast", [renamed], [output], to=elem_type))
+    if source == output:
+        next(o for o in graph.output if o.name == output).type.tensor_type.elem_type = elem_type
+    else:
+        graph.output.append(helper.make_tensor_value_info(output, elem_type, None))
+    onnx.save(model, str(path))
+    return path
+
+
+@pytest.mark.parametrize("engine", ["onnxruntime", "openvino"])
+@pytest.mark.parametrize("output, elem_type, why", [
+    # onnxruntime raised a RuntimeError per image ("No corresponding Numpy type"); OpenVINO handed out the
+    # raw bits (float8 as uint8, bfloat16 as float16) and the decoder read them as a camera.
+    ("pred_zvp", onnx.TensorProto.BFLOAT16, r"graph output\(s\) 'pred_zvp' is (bfloat16|bf16), a type the runtime"),
+    ("pred_fovy", onnx.TensorProto.FLOAT8E4M3FN, r"'pred_fovy' is (float8e4m3fn|f8e4m3), a type the runtime"),
+    ("extra_int4", onnx.TensorProto.INT4, r"'extra_int4' is (int4|i4), a type the runtime cannot read"),
+    # A float64 head runs at float32 on OpenVINO's CPU: the engines would give two cameras.
+    ("pred_hl", onnx.TensorProto.DOUBLE, r"head output\(s\) 'pred_hl' is float64; the decoder reads float32 or"),
+])
+def test_outputs_of_types_the_runtime_cannot_read_are_refused_at_load(engine, output, elem_type, why, files,
+                                                                      tmp_path):
+    path = model_with_output_cast(tmp_path / "m.onnx", output, elem_type)
+    with pytest.raises(ModelLoadError, match=why):
+        Calibrator(path, threads=1, engine=engine)
+    res = cli(["calibrate", files["rocket"], "--model", path, "--engine", engine])
+    assert res.returncode == 2 and len(stderr_lines(res)) == 1 and repr(output) in res.stderr, res.stderr
+
+
+def test_a_float16_head_and_a_float64_extra_output_still_run(files, tmp_path):
+    cal = Calibrator(model_with_output_cast(tmp_path / "h.onnx", "pred_fovy", onnx.TensorProto.FLOAT16), threads=1)
+    want = Calibrator(files["model"], threads=1).calibrate(files["rocket"])
+    got = cal.calibrate(files["rocket"])
+    # float16 keeps about 3 decimal digits: the field of view to ~0.03°, the pitch (decoded with it) to ~0.001°
+    assert abs(got.vfov - want.vfov) < 0.03 and abs(got.pitch - want.pitch) < 0.002 and got.vfov != want.vfov
+    extra = Calibrator(model_with_output_cast(tmp_path / "x.onnx", "extra_f64", onnx.TensorProto.DOUBLE), threads=1)
+    assert extra.calibrate(files["rocket"]).pitch == pytest.approx(want.pitch, abs=1e-9)
+
 def _msda_node_changed(path: Path, case: str) -> Path:
     model = onnx.load(str(crafted_msda_model(path, [(4, 4)], [0], 16)))
     node = next(n for n in model.graph.node if n.op_type == C.MSDA_OP)

@@ -81,6 +81,17 @@ def test_sign_conventions():
     assert up_from_zvp(z, 1.5)[1] < 0
 
 
+
+def test_the_zenith_vps_scale_is_free_to_the_ends_of_float64():
+    # Its norm overflowed at 1e200 (up 0, zenith NaN in the JSON) and underflowed at 1e-200 (pitch 90°).
+    w, h = 640, 480
+    out = perfect_outputs("ctrlc", 7.0, -4.0, 500.0, w, h)
+    want = decode_outputs("ctrlc", out, w, h)
+    for scale in (1e200, 1e-200, 1e300, 1e-300):
+        got = decode_outputs("ctrlc", {**out, "pred_zvp": out["pred_zvp"].astype(np.float64) * scale}, w, h)
+        assert got.pitch == pytest.approx(want.pitch, abs=1e-9) and got.roll == pytest.approx(want.roll, abs=1e-9)
+        np.testing.assert_allclose(got.zenith_vp, want.zenith_vp, rtol=1e-9)
+
 def test_vanishing_point_at_infinity_and_vertical_horizon():
     out = {"pred_zvp": np.array([[0.0, -1.0, 0.0]]), "pred_fovy": np.array([[1.0]]),
            "pred_hl": np.array([[0.0, 1.0, 0.0]])}

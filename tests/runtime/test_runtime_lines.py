@@ -153,3 +153,36 @@ def test_smallest_accepted_pylsd_image_equals_pylsd_nova():
         img = np.random.default_rng(h).integers(0, 256, (h, w)).astype(np.uint8)
         want = np.asarray(lsd(img.astype(np.float64), scale=0.5), np.float64).reshape(-1, 5)
         np.testing.assert_array_equal(lsd_pylsd(img), want)
+
+
+_FLOATS = """
+import numpy as np
+from runtime.errors import LineDetectorError
+from runtime.pipeline.lines import lsd_pylsd
+for value in ("nan", "inf", "-inf", "1e300", "1e100", "2e6"):
+    img = np.full((40, 40), 100.0)
+    img[:, 20:] = float(value)
+    try:
+        lsd_pylsd(img)
+        print(value, "ran")
+    except LineDetectorError as exc:
+        print(value, "refused", "finite gray values of magnitude at most 1e+06" in str(exc))
+img = np.zeros((64, 64))
+img[:, 32:] = 1e6                              # the largest value taken still runs, and finds the edge
+print("1e6", len(lsd_pylsd(img)))
+print("alive")
+"""
+
+
+def test_pylsd_refuses_float_images_its_library_would_crash_on():
+    # pylsd's C code segfaulted on NaN, inf and huge values (a direct lsd_pylsd call; detect_segments feeds uint8).
+    import subprocess
+    import sys
+
+    from tests.support import REPO
+
+    res = subprocess.run([sys.executable, "-c", _FLOATS], capture_output=True, text=True, cwd=REPO, timeout=120)
+    assert res.returncode == 0, res.stdout + res.stderr
+    lines = res.stdout.splitlines()
+    assert lines[:6] == [f"{v} refused True" for v in ("nan", "inf", "-inf", "1e300", "1e100", "2e6")]
+    assert lines[6].startswith("1e6 ") and int(lines[6].split()[1]) >= 1 and lines[7] == "alive"

@@ -232,6 +232,30 @@ def test_unknown_scene_is_refused(tmp_path):
     assert not (tmp_path / "set").exists()                 # refused before anything is written
 
 
+
+@pytest.mark.parametrize("kwargs, why", [
+    ({"n": -1}, r"n must be an integer >= 0, got -1"),                       # was UnboundLocalError
+    ({"n": 2.0}, r"n must be an integer >= 0, got 2\.0"),
+    ({"seed": -3}, r"seed must be an integer >= 0, got -3"),
+    ({"width": 0}, r"width must be an integer from 16 to 8192 px, got 0"),   # was ZeroDivisionError
+    ({"height": 0}, r"height must be an integer from 16 to 8192 px, got 0"),  # was OpenCV's "Bad argument"
+    ({"width": 320.5}, r"width must be an integer"),
+    ({"height": 9000}, r"height must be an integer from 16 to 8192 px, got 9000"),
+    ({"ranges": (45, 100)}, r"ranges must be a SynthRanges, got tuple"),
+])
+def test_write_dataset_refuses_bad_arguments_before_touching_the_folder(kwargs, why, tmp_path):
+    from runtime.errors import InvalidOptionError
+
+    root = tmp_path / "set"
+    root.mkdir()
+    (root / synth.CSV_NAME).write_text("an earlier run's ground truth\n")
+    with pytest.raises(InvalidOptionError, match=why):
+        synth.write_dataset(root, **{"n": 1, **kwargs})
+    assert (root / synth.CSV_NAME).read_text() == "an earlier run's ground truth\n"
+    assert sorted(p.name for p in root.iterdir()) == [synth.CSV_NAME]
+    with pytest.raises(InvalidOptionError, match="width must be an integer from 16"):
+        synth.sample(0, 0, 8, 48)
+
 def test_tall_wide_room_views_are_closed():
     """A surface 0.6 m away seen far off the axis (a 1:3 portrait frame at 100° across): still drawn."""
     ranges = synth.SynthRanges(hfov=(100.0, 100.0))

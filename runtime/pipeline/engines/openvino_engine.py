@@ -127,12 +127,15 @@ def _static_batch(model) -> int | None:
     return dim.get_length() if dim.is_static else None
 
 
+_NUMPY_NAMES = {"f16": "float16", "f32": "float32", "f64": "float64", "i8": "int8", "i16": "int16", "i32": "int32",
+                "i64": "int64", "u8": "uint8", "u16": "uint16", "u32": "uint32", "u64": "uint64", "boolean": "bool"}
+
+
 def _numpy_type(port) -> str:
-    """A port's element type as numpy names it ("float32" for OpenVINO's f32)."""
-    try:
-        return np.dtype(port.get_element_type().to_dtype()).name
-    except Exception:                  # noqa: BLE001 — a type numpy has no name for (e.g. u4, string)
-        return port.get_element_type().get_type_name()
+    """A port's element type as numpy names it ("float32" for OpenVINO's f32); OpenVINO's own name where
+    numpy has no such type ("bf16", "f8e4m3", "u4": ``to_dtype`` maps them to float16, uint8, int8)."""
+    name = port.get_element_type().get_type_name()
+    return _NUMPY_NAMES.get(name, name)
 
 
 def _ov_shape(port) -> tuple | None:
@@ -305,6 +308,7 @@ class OpenVINOEngine:
                              str(path))
             spec.check_input_shapes({_port_name(p, spec.inputs): (_numpy_type(p), _ov_shape(p))
                                      for p in model.inputs}, str(path))
+            spec.check_output_types({n: _numpy_type(p) for p in model.outputs for n in p.get_names()}, str(path))
             # A dynamic batch axis is compiled for batch 1 first (what a photo at a time runs); other batch
             # sizes are compiled when first fed (_for_batch).
             engine = cls(path, model, core, config, spec, threads)
