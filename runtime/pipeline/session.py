@@ -90,7 +90,30 @@ def resolve_providers(providers: str | list[str] | tuple[str, ...] | None = None
         return [CUDA, CPU]
     if isinstance(providers, str):
         raise ProviderError(f"unknown provider {providers!r}; choose one of {PROVIDER_CHOICES} or pass ORT names.")
+    names = provider_names(providers)
+    unknown = [n for n in names if n not in ort.get_all_providers()]
+    if unknown:                                      # onnxruntime's own error blamed the model file
+        raise ProviderError(f"unknown onnxruntime provider(s) {unknown}; onnxruntime's names end in "
+                            f"ExecutionProvider (this one has: {', '.join(available)}).")
+    missing = [n for n in names if n not in available]
+    if missing:                                      # onnxruntime would warn and run on the CPU instead
+        raise ProviderError(f"provider(s) {missing} were requested but this onnxruntime ({ort.__version__}) "
+                            f"lacks them (available: {', '.join(available)}).")
     return list(providers)
+
+
+def provider_names(providers: list | tuple) -> list[str]:
+    """The names in an explicit provider list (each a name, or ``(name, options)`` as onnxruntime takes)."""
+    if not isinstance(providers, (list, tuple)):
+        raise ProviderError(f"providers must be 'auto', 'cpu', 'cuda' or a list of onnxruntime names, got "
+                            f"{type(providers).__name__}.")
+    names = []
+    for entry in providers:
+        name = entry[0] if isinstance(entry, (list, tuple)) and len(entry) == 2 else entry
+        if not isinstance(name, str):
+            raise ProviderError(f"a provider is a name or (name, options), got {entry!r}.")
+        names.append(name)
+    return names
 
 
 def graph_level(optimize: bool | str) -> ort.GraphOptimizationLevel:
@@ -157,7 +180,9 @@ def open_session(model: str | Path | bytes, *, providers: str | list | None = No
     name = "the model" if isinstance(source, bytes) else str(source)
     if isinstance(source, Path) and (why := model_file_problem(source)):
         raise ModelLoadError(why)
-    library = custom_op_library() if custom_ops == "auto" else (Path(custom_ops) if custom_ops else None)
+    # absolute: onnxruntime dlopen()s the name, and a bare "lib.so" (Path drops "./") is looked up on the
+    # system's library path instead of in the current folder
+    library = custom_op_library() if custom_ops == "auto" else (Path(custom_ops).absolute() if custom_ops else None)
     wanted = resolve_providers(providers)
     level = graph_level(optimize)
     try:
@@ -209,6 +234,10 @@ def open_model(model_path: str | Path, providers: str | list[str] | None = None,
     if providers == "cuda" and CUDA not in used:
         raise ProviderError(f"CUDA was requested but onnxruntime could not use a GPU for {path} "
                             "(no device or CUDA/cuDNN libraries missing); use --provider cpu.")
+    unused = [n for n in provider_names(providers) if n not in used] if isinstance(providers, (list, tuple)) else []
+    if unused:                                       # the session fell back to the CPU
+        raise ProviderError(f"provider(s) {unused} were requested but onnxruntime could not use them for {path} "
+                            f"(it runs on {used}); check the device and its libraries, or ask for the CPU.")
     try:                                                # names and types are decoded as they are read
         inputs = [(i.name, _ort_element(i.type), _ort_shape(i.shape)) for i in session.get_inputs()]
         outputs = [(o.name, o.type) for o in session.get_outputs()]

@@ -70,6 +70,40 @@ def test_providers():
         resolve_providers("tpu")
 
 
+
+def test_explicit_provider_lists_are_checked_and_never_silently_run_elsewhere(tmp_path):
+    from runtime import Calibrator
+
+    path = toy_model(tmp_path / "m.onnx", "ctrlc")
+    # A typo was onnxruntime's "Unknown Provider Type", reported as a broken model file.
+    with pytest.raises(ProviderError, match=r"unknown onnxruntime provider\(s\) \['CUDAExecutinProvider'\]"):
+        open_model(path, providers=["CUDAExecutinProvider"])
+    # A provider this build lacks (DirectML exists on Windows only) ran on the CPU after a UserWarning.
+    with pytest.raises(ProviderError, match=r"\['DmlExecutionProvider'\] were requested but this onnxruntime"):
+        open_model(path, providers=[("DmlExecutionProvider", {}), CPU])
+    with pytest.raises(ProviderError, match="a provider is a name or"):
+        resolve_providers([3])
+    assert open_model(path, providers=[(CPU, {})]).providers == [CPU]
+    # A CPU-only list is what the OpenVINO engine runs too ("auto" chose onnxruntime, saying OpenVINO refused it).
+    for providers in ([CPU], ((CPU, {}),)):
+        cal = Calibrator(path, providers=providers, threads=1)
+        assert cal.engine == "openvino", cal.engine_reason
+        assert Calibrator(path, providers=providers, threads=1, engine="openvino").engine == "openvino"
+
+
+def test_a_relative_custom_op_library_path_is_the_file_in_the_current_folder(tmp_path, monkeypatch, msda_library):
+    # Path("./lib.so") is "lib.so", which dlopen looked up on the system's library path instead.
+    import shutil
+
+    path = toy_model(tmp_path / "m.onnx", "sofi")
+    (tmp_path / "libs").mkdir()
+    shutil.copy(msda_library, tmp_path / "libs" / "libsofi_edge_msda.so")
+    monkeypatch.chdir(tmp_path / "libs")
+    assert open_model(path, custom_ops="./libsofi_edge_msda.so", threads=1).spec.arch == "sofi"   # registered
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(CustomOpLibraryError, match=str(tmp_path / "libsofi_edge_msda.so")):
+        open_model(path, custom_ops="./libsofi_edge_msda.so")
+
 def test_read_spec_of_a_custom_node_model_without_library(tmp_path, monkeypatch):
     # Metadata needs no kernels: without the library, read_spec reads the file's protobuf itself.
     path = toy_model(tmp_path / "custom.onnx", "sofi", custom_node=True)
