@@ -247,3 +247,36 @@ def test_build_without_openvino_skips_with_a_message(monkeypatch, capsys):
     assert "skipped msda_openvino: openvino is not installed" in capsys.readouterr().err
     with pytest.raises(build.CustomOpBuildError, match="openvino is not installed"):
         build.build_all(cuda=False, names=[build.OPENVINO_LIB])
+
+
+def test_an_openvino_install_that_does_not_load_is_an_engine_error(tmp_path):
+    # A package whose shared library is missing raises OSError on import: that was a traceback (exit 1).
+    import os
+    import subprocess
+
+    import cv2
+
+    from tests.support import REPO
+
+    fake = tmp_path / "site" / "openvino"
+    fake.mkdir(parents=True)
+    (fake / "__init__.py").write_text("raise OSError('libopenvino.so.2550: cannot open shared object file')\n")
+    model = toy_model(tmp_path / "ctrlc.onnx", "ctrlc", camera=CAMERA)
+    image = tmp_path / "photo.png"
+    assert cv2.imwrite(str(image), photo("rocket"))
+    env = {**os.environ, "PYTHONPATH": f"{tmp_path / 'site'}{os.pathsep}{REPO}"}
+
+    def calibrate(engine: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-m", "runtime.cli", "calibrate", str(image), "--model", str(model),
+                               "--engine", engine, "--json"], capture_output=True, text=True, cwd=REPO, env=env,
+                              timeout=300)
+
+    res = calibrate("openvino")
+    assert res.returncode == 2 and res.stdout == "", res.stderr
+    assert res.stderr.strip().splitlines() == [
+        "sofi-edge calibrate: error: the openvino package is installed but does not load (libopenvino.so.2550: "
+        "cannot open shared object file); reinstall it with `pip install 'sofi-edge[openvino]'`, or use --engine "
+        "onnxruntime."]
+    res = calibrate("auto")                              # auto goes on with onnxruntime, and says why
+    assert res.returncode == 0, res.stderr
+    assert json.loads(res.stdout)["model"]["engine"] == "onnxruntime"

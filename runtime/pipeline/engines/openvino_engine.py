@@ -50,6 +50,9 @@ def openvino_module():
     except ImportError as exc:
         raise EngineError(f"the OpenVINO engine needs the openvino package, which is not installed ({exc}); "
                           f"install the extra with `{EXTRA}`, or use --engine onnxruntime.") from None
+    except OSError as exc:             # installed, but a shared library of it does not load
+        raise EngineError(f"the openvino package is installed but does not load ({exc}); reinstall it with "
+                          f"`{EXTRA}`, or use --engine onnxruntime.") from None
     return openvino
 
 
