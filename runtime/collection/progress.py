@@ -29,10 +29,16 @@ class Summary:
         return self.computed / self.seconds if self.seconds > 0 else 0.0
 
     def line(self) -> str:
-        return (f"{self.computed} row(s) calibrated in {self.seconds:.1f} s ({self.rows_per_s:.2f} rows/s), "
+        text = (f"{self.computed} row(s) calibrated in {self.seconds:.1f} s ({self.rows_per_s:.2f} rows/s), "
                 f"{self.failed} failed, {self.skipped} already done (skipped), {len(self.parts)} part file(s) "
-                f"written to {self.out}" + (f"; {len(self.pending)} input(s) left without a row" if self.pending else "") + (f", {self.attempts - 1} restart(s) after worker failures"
-                                            if self.attempts > 1 else ""))
+                f"written to {self.out}")
+        if self.pending:
+            text += f"; {len(self.pending)} input(s) left without a row"
+        elif not self.complete:             # a Dataset's inputs are not listed: say that some may be missing
+            text += "; the run stopped before every input had a row (rerun the same command to finish it)"
+        if self.attempts > 1:
+            text += f", {self.attempts - 1} restart(s) after worker failures"
+        return text
 
     def table(self):
         """The whole output folder as a ``pyarrow.Table`` (see ``results.read_table``)."""

@@ -55,7 +55,7 @@ from runtime.collection.rows import KEY, error_row, rows_to_table
 from runtime.collection.worker import CalibratorWorker, make_calibrator
 from runtime.pipeline.image import MAX_PIXELS
 from runtime.pipeline.limits import check_max_pixels
-from runtime.errors import CollectionError, MissingExtraError, ModelRunError
+from runtime.errors import CollectionError, MissingExtraError, ModelRunError, SofiEdgeError
 from runtime.pipeline.sources import is_utf8, printable
 
 RAY_EXTRA = "pip install 'sofi-edge[ray]'"
@@ -97,6 +97,8 @@ def connect(address: str | None = None) -> bool:
         kwargs["runtime_env"] = env
     if address in (None, "", "default"):
         kwargs["include_dashboard"] = False
+        if os.environ.get("RAY_ADDRESS"):          # Ray's discovery reads it first, and waited on it as long
+            _check_reachable(os.environ["RAY_ADDRESS"], source="RAY_ADDRESS")
     elif address == "local":
         kwargs.update(address="local", include_dashboard=False)
     else:
@@ -110,9 +112,9 @@ def connect(address: str | None = None) -> bool:
     return True
 
 
-def _check_reachable(address: str, timeout: float = 5.0) -> None:
+def _check_reachable(address: str, timeout: float = 5.0, source: str | None = None) -> None:
     """Refuse a ``host:port`` (or ``ray://host:port``) that takes no connection: ``ray.init`` waited on one
-    for minutes before saying so."""
+    for minutes before saying so. ``source``: where the address came from, when not the caller."""
     host, sep, port = address.removeprefix("ray://").rpartition(":")
     if not sep or not port.isdigit() or not host:
         return                                   # "auto", a name Ray resolves itself: Ray's own message
@@ -120,7 +122,8 @@ def _check_reachable(address: str, timeout: float = 5.0) -> None:
         with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout):
             pass
     except (OSError, ValueError) as exc:
-        raise CollectionError(f"cannot join the Ray cluster at {address!r}: nothing answers there "
+        given = f" ({source})" if source else ""
+        raise CollectionError(f"cannot join the Ray cluster at {address!r}{given}: nothing answers there "
                               f"({getattr(exc, 'strerror', None) or exc}). Start one with `ray start --head`, "
                               "or use --ray local for a one-machine run.") from None
 
@@ -194,15 +197,46 @@ class _Model:
                 # The ref must stay alive for the whole run: restarted actors fetch it again.
                 self.ref = (ray.put(Path(model).read_bytes()), self.digest)
 
-    def identity(self, options: dict[str, Any], include_lines: bool) -> dict[str, Any]:
-        """What decides the rows' values (checked when a run resumes into the same folder)."""
+    def check_on_worker(self, ray, threads: int, gpus: float, options: dict[str, Any],
+                        max_pixels: int | None) -> None:
+        """Construct one worker as the pool will (on a worker, with its resources and the real providers)
+        and raise what it raises: the probe above opens the model on the driver's CPU, so a provider the
+        workers lack (``cuda`` without a GPU) killed every actor in its constructor, which Ray retried as a
+        crash (hundreds of lines of tracebacks, exit 1) where the single-process CLI gives one line, exit 2."""
+        if self.name is None:
+            return                         # the classical calibrator was built above with these options
+        probe = ray.remote(_construct_worker).options(num_cpus=threads, num_gpus=gpus or None, max_retries=0)
+        try:
+            ray.get(probe.remote({"model": self.name, "model_ref": self.ref, "threads": threads, "options": options,
+                                  "include_lines": False, "max_pixels": max_pixels}))
+        except ray.exceptions.RayError as exc:        # the task's own error, or its worker died
+            cause = getattr(exc, "cause", None)
+            if isinstance(cause, SofiEdgeError):
+                raise type(cause)(f"on a Ray worker: {cause}") from None
+            raise CollectionError(f"a Ray worker cannot open the model {self.name}: "
+                                  f"{str(exc).strip().splitlines()[-1][:600]}") from None
+
+    def identity(self, options: dict[str, Any], include_lines: bool,
+                 max_pixels: int | None = MAX_PIXELS) -> dict[str, Any]:
+        """What decides the rows' values (checked when a run resumes into the same folder). The engine and the
+        pixel limit only where not the defaults, so that folders written before they were recorded resume."""
         chosen = {k: _as_json(k, v) for k, v in sorted(options.items()) if k in RESULT_OPTIONS}
+        if options.get("engine") not in (None, "auto"):     # another engine's rows differ in their last digits
+            chosen["engine"] = options["engine"]
         if self.name is None:
             # Always recorded for the classical calibrator: a folder written before it read EXIF (no key) or
             # without it must not be resumed with it, and exif=True is the default spelled out.
             chosen["exif"] = True if options.get("exif") is None else bool(options["exif"])
-        return {"version": 1, "calibrator": "classical" if self.name is None else "model",
-                "model_sha256": self.digest, "options": chosen, "include_lines": bool(include_lines)}
+        record = {"version": 1, "calibrator": "classical" if self.name is None else "model",
+                  "model_sha256": self.digest, "options": chosen, "include_lines": bool(include_lines)}
+        if max_pixels != MAX_PIXELS:                       # a lower limit turns inputs into error rows
+            record["max_pixels"] = max_pixels
+        return record
+
+
+def _construct_worker(kwargs: dict[str, Any]) -> None:
+    """A Ray task: build the actors' calibrator once (``_Model.check_on_worker``)."""
+    CalibratorWorker(**kwargs)
 
 
 def comparable_identity(identity: dict[str, Any]) -> dict[str, Any]:
@@ -234,19 +268,25 @@ def _is_count(value) -> bool:
         return False
 
 
-def _cluster_check(ray, actors: int | None, threads: int, gpus: float) -> int:
+def _cluster_check(ray, actors: int | None, threads: int, gpus: float, dataset: bool = False) -> int:
+    """The pool's size (default: every CPU, less one for a Dataset's own tasks), checked against the cluster's
+    CPUs and GPUs."""
     cpus = int(ray.cluster_resources().get("CPU", 0))
     if threads < 1:
         raise CollectionError(f"threads per actor ({threads}) must be >= 1.")
     if not (isinstance(gpus, (int, float)) and math.isfinite(gpus) and gpus >= 0):
         raise CollectionError(f"GPUs per actor ({gpus}) must be a number >= 0.")
+    # A Dataset's reads (and the step that drops its inputs already done) are tasks that need a CPU each:
+    # with every CPU held by an actor they never ran, and the run waited for ever.
+    spare = 1 if dataset else 0
     if actors is None:
-        actors = max(1, cpus // threads)
+        actors = max(1, (cpus - spare) // threads)
     if actors < 1:
         raise CollectionError(f"actors ({actors}) and threads per actor ({threads}) must be >= 1.")
-    if actors * threads > cpus:
-        raise CollectionError(f"{actors} actor(s) × {threads} thread(s) need {actors * threads} CPUs but the Ray "
-                              f"cluster has {cpus}; lower --actors or --threads-per-actor, or add nodes.")
+    if actors * threads > cpus - spare:
+        beside = " and the Dataset's read tasks 1 more" if spare else ""
+        raise CollectionError(f"{actors} actor(s) × {threads} thread(s) need {actors * threads} CPUs{beside}, but the "
+                              f"Ray cluster has {cpus}; lower --actors or --threads-per-actor, or add nodes.")
     have = ray.cluster_resources().get("GPU", 0)
     if gpus and actors * gpus > have:
         raise CollectionError(f"{actors} actor(s) × {gpus} GPU(s) need more than the cluster's {have:g} GPU(s).")
@@ -294,10 +334,10 @@ def _map(ds, model: _Model, *, actors: int, threads: int, batch_size: int, optio
 
 
 def run_is_relative(work, failed_rows: list[dict]) -> bool:
-    """Whether a path list's inputs (its work items and error rows; not a Dataset's) include a path relative
-    to the working directory."""
+    """Whether a path list's inputs (its work items and error rows) include a path relative to the working
+    directory; True for a Dataset, whose paths are known only as it runs."""
     if not isinstance(work, list):
-        return False
+        return True
     return any(not Path(key).is_absolute() for key in [w.key for w in work] + [r[KEY] for r in failed_rows])
 
 
@@ -345,7 +385,7 @@ def calibration_dataset(inputs, model: str | Path | None = None, *, actors: int 
     m = _Model(ray, model, options, ship_model)
     size = _batch_size(batch_size, m)
     ds, _ = _source(ray, work, set(), size)
-    ds = _map(ds, m, actors=_cluster_check(ray, actors, threads_per_actor, gpus_per_actor),
+    ds = _map(ds, m, actors=_cluster_check(ray, actors, threads_per_actor, gpus_per_actor, not isinstance(work, list)),
               threads=threads_per_actor, batch_size=size, options=options, include_lines=include_lines,
               gpus=gpus_per_actor, max_pixels=check_max_pixels(max_pixels))
     return ds.union(ray.data.from_arrow(rows_to_table(failed))) if failed else ds
@@ -383,12 +423,14 @@ def calibrate_dataset(inputs, model: str | Path | None = None, *, out: str | Pat
     max_pixels = check_max_pixels(max_pixels)
     if not _is_count(part_rows):
         raise CollectionError(f"rows per part ({part_rows!r}) must be an integer >= 1.")
-    n_actors = _cluster_check(ray, actors, threads_per_actor, gpus_per_actor)
+    n_actors = _cluster_check(ray, actors, threads_per_actor, gpus_per_actor, not isinstance(work, list))
+    m.check_on_worker(ray, threads_per_actor, gpus_per_actor, options, max_pixels)
     folder = ResultsFolder(out)
-    identity = m.identity(options, include_lines)
+    identity = m.identity(options, include_lines, max_pixels)
     if run_is_relative(work, failed_rows):
         # A row is found again by its input's path as given: from another folder, photos/x.jpg is another
-        # file, and its row (the first folder's photo) was taken as done.
+        # file, and its row (the first folder's photo) was taken as done. A Dataset's paths are not known
+        # before it runs (read_binary_files("photos") gives relative ones), so they count as relative.
         identity["cwd"] = os.getcwd()
     folder.open(identity, comparable_identity)
     run = None

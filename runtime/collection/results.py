@@ -80,27 +80,39 @@ class ResultsFolder:
         self._take_lock()
         meta = self.path / META_NAME
         if meta.exists() or meta.is_symlink():
-            held, identity = comparable(self._read_meta(meta)), comparable(identity)
-            if "cwd" not in held and {k: v for k, v in identity.items() if k != "cwd"} == held:
-                pass                    # written before the working directory was recorded: the same run
-            elif held != identity:
-                diff = sorted(k for k in set(held) | set(identity) if held.get(k) != identity.get(k))
-                where = (f"; its inputs were given relative to {held['cwd']}: run from there"
-                         if "cwd" in diff and isinstance(held.get("cwd"), str) else "")
+            record = self._read_meta(meta)
+            held, given = dict(comparable(record)), dict(comparable(identity))
+            held_cwd, cwd = held.pop("cwd", None), given.pop("cwd", None)
+            if held != given and not self.part_files():
+                self._write_meta(meta, identity)          # no row yet (its first run stopped on a broken model)
+            elif held != given:
+                diff = sorted(k for k in set(held) | set(given) if held.get(k) != given.get(k))
                 raise CollectionError(
-                    f"{self.path} holds results of another run configuration (differs in {', '.join(diff)}{where}); "
+                    f"{self.path} holds results of another run configuration (differs in {', '.join(diff)}); "
                     "resume with the same model and options, or write to another --out.")
+            elif cwd is not None and held_cwd is None:
+                # The first run with relative inputs (the folder held absolute ones, or was written before the
+                # working directory was recorded): from now on its rows' relative keys are relative to here.
+                self._write_meta(meta, {**record, "cwd": cwd})
+            elif cwd is not None and held_cwd != cwd:
+                raise CollectionError(
+                    f"{self.path} holds results of inputs given relative to {held_cwd}, and this run's are relative "
+                    f"to {cwd} (paths given so, or a Dataset's): the same names would be other files. Run from "
+                    f"{held_cwd}, give absolute paths, or write to another --out.")
         elif self.part_files():
             raise CollectionError(f"{self.path} has part files but no {META_NAME}; it was not written by "
                                   "sofi-edge: choose another --out.")
         else:
-            try:
-                self._atomic_write(meta, json.dumps(identity, indent=1, sort_keys=True).encode())
-            except OSError as exc:
-                raise CollectionError(f"cannot write {meta} ({exc.strerror or exc}); choose another --out.") from None
+            self._write_meta(meta, identity)
         for stale in self.path.glob(TMP_PREFIX + "*"):
             if stale.is_file() or stale.is_symlink():
                 stale.unlink(missing_ok=True)     # a part whose writer died before the rename
+
+    def _write_meta(self, meta: Path, identity: dict[str, Any]) -> None:
+        try:
+            self._atomic_write(meta, json.dumps(identity, indent=1, sort_keys=True).encode())
+        except OSError as exc:
+            raise CollectionError(f"cannot write {meta} ({exc.strerror or exc}); choose another --out.") from None
 
     @staticmethod
     def _open_regular(path: Path, flags: int) -> int:

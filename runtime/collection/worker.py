@@ -18,7 +18,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from runtime.collection.rows import error_row, result_row, rows_to_table
+from runtime.collection.rows import KEY, error_row, result_row, rows_to_table
 from runtime.errors import CollectionError
 from runtime.pipeline.exif import ExifError, exif_reading
 from runtime.pipeline.image import MAX_PIXELS, decode_image, load_bgr
@@ -132,4 +132,29 @@ class CalibratorWorker:
                     results[j] = self.calibrator.calibrate_batch([images[j]], errors="return", **one)[0]
                 except Exception as exc:        # noqa: BLE001 — one row per input, whatever went wrong
                     results[j] = exc
-        return rows_to_table([self._row(k, i, r) for k, i, r in zip(keys, indices, results)])
+        return self._table([self._safe_row(k, i, r) for k, i, r in zip(keys, indices, results)])
+
+    def _safe_row(self, key: str, index: int | None, result) -> dict[str, Any]:
+        """``_row``, or an error row naming what went wrong in it: an exception here failed the whole task,
+        which Ray retried and the run then recorded as a worker that died (a native crash)."""
+        try:
+            return self._row(key, index, result)
+        except Exception as exc:        # noqa: BLE001 — one row per input, and the cause in it
+            return error_row(key, index, f"{key}: its row could not be made ({type(exc).__name__}: {exc})",
+                             type(exc).__name__)
+
+    @staticmethod
+    def _table(rows: list[dict[str, Any]]):
+        """The batch's table; a row that the schema refuses becomes its input's error row, the others stay."""
+        try:
+            return rows_to_table(rows)
+        except Exception:               # noqa: BLE001 — find the row, keep the rest
+            kept = []
+            for row in rows:
+                try:
+                    rows_to_table([row])
+                    kept.append(row)
+                except Exception as exc:        # noqa: BLE001
+                    kept.append(error_row(row[KEY], row.get("index"), f"{row[KEY]}: its row could not be "
+                                          f"stored ({type(exc).__name__}: {exc})", type(exc).__name__))
+            return rows_to_table(kept)

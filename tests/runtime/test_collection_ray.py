@@ -6,6 +6,7 @@ One Ray session serves the whole module (starting one costs seconds). The refere
 from __future__ import annotations
 
 import gc
+import hashlib
 import json
 import os
 import signal
@@ -395,6 +396,13 @@ def test_a_model_that_cannot_run_stops_the_run_and_writes_no_row(ray_session, co
     assert not list(out.glob("part-*"))
     res = cli([*images, "--model", broken, "--ray", ray_session, "--out", tmp_path / "cli.jsonl"])
     assert res.returncode == 2 and "output 'pred_zvp' is float32[1, 2]" in res.stderr, res.stderr[-2000:]
+    # The mended model computes them, as the docs promise (the folder's record of the broken one held no row,
+    # yet it was refused as "another run configuration").
+    toy_model(broken, "ctrlc", camera=CAMERA)
+    summary = calibrate_dataset(images, broken, out=out, actors=1, batch_size=1, progress=False)
+    assert summary.computed == 3 and summary.failed == 0
+    assert json.loads((out / "_sofi_edge_run.json").read_text())["model_sha256"] == hashlib.sha256(
+        broken.read_bytes()).hexdigest()
 
 
 def test_numpy_integers_are_counts_too(ray_session, collection, tmp_path):
@@ -566,6 +574,12 @@ def test_a_cluster_address_where_nothing_answers_is_refused_at_once(tmp_path):
     res = cli([tmp_path, "--ray", "127.0.0.1:1", "--out", tmp_path / "o.parquet"], timeout=120)
     assert res.returncode == 2 and "cannot join the Ray cluster at '127.0.0.1:1': nothing answers there" in res.stderr
     assert time.monotonic() - start < 60
+    # The same address in RAY_ADDRESS, with a bare --ray (Ray's discovery reads it): that waited for ever.
+    start = time.monotonic()
+    res = cli([tmp_path, "--ray", "--out", tmp_path / "e.parquet"], timeout=120, env={"RAY_ADDRESS": "127.0.0.1:1"})
+    assert res.returncode == 2 and res.stderr.strip().splitlines()[-1].startswith(
+        "sofi-edge calibrate: error: cannot join the Ray cluster at '127.0.0.1:1' (RAY_ADDRESS): nothing answers")
+    assert time.monotonic() - start < 60
 
 
 def test_relative_inputs_resume_only_from_the_folder_they_were_given_in(ray_session, tmp_path, monkeypatch):
@@ -574,21 +588,39 @@ def test_relative_inputs_resume_only_from_the_folder_they_were_given_in(ray_sess
     for name in ("A", "B"):
         (tmp_path / name / "photos").mkdir(parents=True)
         (tmp_path / name / "photos" / "x.jpg").write_bytes(b"not an image")
+        (tmp_path / name / "photos" / "y.jpg").write_bytes(b"not an image either")
     out = tmp_path / "o.parquet"
+    record = out / "_sofi_edge_run.json"
     monkeypatch.chdir(tmp_path / "A")
-    calibrate_dataset(["photos"], out=out, actors=1, progress=False)
-    assert json.loads((out / "_sofi_edge_run.json").read_text())["cwd"] == str(tmp_path / "A")
+    calibrate_dataset(["photos/x.jpg"], out=out, actors=1, progress=False)
+    assert json.loads(record.read_text())["cwd"] == str(tmp_path / "A")
     monkeypatch.chdir(tmp_path / "B")
-    with pytest.raises(CollectionError, match=r"differs in cwd; its inputs were given relative to .*A: run from there"):
+    with pytest.raises(CollectionError, match=r"holds results of inputs given relative to .*A, and this run's are "
+                                              r"relative to .*B .* Run from .*A, give absolute paths"):
         calibrate_dataset(["photos"], out=out, actors=1, progress=False)
-    # A folder written before the working directory was recorded resumes as the same run.
-    record = json.loads((out / "_sofi_edge_run.json").read_text())
-    del record["cwd"]
-    (out / "_sofi_edge_run.json").write_text(json.dumps(record))
-    assert calibrate_dataset(["photos"], out=out, actors=1, progress=False).skipped == 1
-    summary = calibrate_dataset([str(tmp_path / "B" / "photos")], out=tmp_path / "abs.parquet", actors=1,
-                                progress=False)
-    assert summary.computed == 1 and "cwd" not in json.loads((tmp_path / "abs.parquet" / "_sofi_edge_run.json").read_text())
+    # Absolute inputs mean the same files from anywhere (refused before: "differs in cwd" in the folder itself).
+    summary = calibrate_dataset([str(tmp_path / "A" / "photos")], out=out, actors=1, progress=False)
+    assert summary.computed == 2 and summary.skipped == 0            # photos/x.jpg is not /…/A/photos/x.jpg
+    # A folder that held absolute inputs only (no cwd): its first relative run records where it ran, so a
+    # later relative run from elsewhere is refused (both were taken, and B's photos got A's rows).
+    monkeypatch.chdir(tmp_path)
+    out2 = tmp_path / "abs.parquet"
+    calibrate_dataset([str(tmp_path / "A" / "photos" / "x.jpg")], out=out2, actors=1, progress=False)
+    assert "cwd" not in json.loads((out2 / "_sofi_edge_run.json").read_text())
+    monkeypatch.chdir(tmp_path / "A")
+    assert calibrate_dataset(["photos"], out=out2, actors=1, progress=False).computed == 2
+    assert json.loads((out2 / "_sofi_edge_run.json").read_text())["cwd"] == str(tmp_path / "A")
+    monkeypatch.chdir(tmp_path / "B")
+    with pytest.raises(CollectionError, match="holds results of inputs given relative to"):
+        calibrate_dataset(["photos"], out=out2, actors=1, progress=False)
+    # A folder written before the working directory was recorded resumes as the same run, and records it.
+    monkeypatch.chdir(tmp_path / "A")
+    held = json.loads(record.read_text())
+    del held["cwd"]
+    record.write_text(json.dumps(held))
+    summary = calibrate_dataset(["photos"], out=out, actors=1, progress=False)
+    assert (summary.skipped, summary.computed) == (1, 1)              # x.jpg from the first run, y.jpg now
+    assert json.loads(record.read_text())["cwd"] == str(tmp_path / "A")
 
 
 def test_a_folder_written_with_a_seed_the_deterministic_selection_ignored_resumes_without_it(tmp_path):
@@ -615,3 +647,86 @@ def test_a_folder_written_with_a_seed_the_deterministic_selection_ignored_resume
             with pytest.raises(CollectionError, match=r"another run configuration \(differs in options\)"):
                 again.open(identity(selection, 0), comparable_identity)
         assert json.loads((out / "_sofi_edge_run.json").read_text())["options"]["seed"] == 7   # the record is kept
+
+
+def test_a_dataset_leaves_a_cpu_for_its_own_tasks(ray_session, collection, tmp_path):
+    # With every CPU held by an actor (the default), the Dataset's read tasks never ran: the run hung.
+    (tmp_path / "in").mkdir()
+    for i in range(3):
+        os.link(collection / f"synth_{i:06d}.jpg", tmp_path / "in" / f"a{i}.jpg")
+    ds = ray.data.read_binary_files(str(tmp_path / "in"), include_paths=True)
+    summary = calibrate_dataset(ds, out=tmp_path / "d.parquet", progress=False)
+    assert summary.computed == 3 and summary.complete
+    with pytest.raises(CollectionError, match=r"2 actor\(s\) × 1 thread\(s\) need 2 CPUs and the Dataset's read "
+                                              r"tasks 1 more, but the Ray cluster has 2"):
+        calibrate_dataset(ds, out=tmp_path / "d2.parquet", actors=2, progress=False)
+
+
+def test_the_engine_and_the_pixel_limit_are_part_of_what_a_folder_resumes_with(ray_session, collection, tmp_path):
+    # Both were left out: a folder took rows of two engines, or of two pixel limits (some inputs refused).
+    model = toy_model(tmp_path / "toy.onnx", "ctrlc", camera=CAMERA)
+    images = [collection / f"synth_{i:06d}.jpg" for i in range(2)]
+    out = tmp_path / "e.parquet"
+    calibrate_dataset(images[:1], model, out=out, actors=1, options={"engine": "onnxruntime"}, progress=False)
+    assert json.loads((out / "_sofi_edge_run.json").read_text())["options"]["engine"] == "onnxruntime"
+    with pytest.raises(CollectionError, match=r"differs in options"):
+        calibrate_dataset(images, model, out=out, actors=1, options={"engine": "openvino"}, progress=False)
+    assert calibrate_dataset(images, model, out=out, actors=1, options={"engine": "onnxruntime"},
+                             progress=False).computed == 1
+    out = tmp_path / "p.parquet"
+    calibrate_dataset(images[:1], out=out, actors=1, max_pixels=100_000, progress=False)
+    with pytest.raises(CollectionError, match=r"differs in max_pixels"):
+        calibrate_dataset(images, out=out, actors=1, progress=False)
+    # The defaults are not recorded: folders written before resume as they did.
+    calibrate_dataset(images[:1], model, out=tmp_path / "d.parquet", actors=1, progress=False)
+    record = json.loads((tmp_path / "d.parquet" / "_sofi_edge_run.json").read_text())
+    assert "engine" not in record["options"] and "max_pixels" not in record
+
+
+def test_a_provider_the_workers_lack_is_one_line_and_exit_2(ray_session, collection, tmp_path):
+    # The model was probed on the driver's CPU only: each actor died in its constructor, Ray retried it as a
+    # crash, and the run printed hundreds of lines of tracebacks, then exit 1 and "rerun to retry".
+    import onnxruntime as ort
+
+    model = toy_model(tmp_path / "toy.onnx", "ctrlc", camera=CAMERA)
+    providers = ["DmlExecutionProvider"]                   # known to onnxruntime, never built on Linux
+    with pytest.raises(SofiEdgeError, match=r"^on a Ray worker: provider\(s\) \['DmlExecutionProvider'\] were "
+                                            r"requested but this onnxruntime"):
+        calibrate_dataset([collection / "synth_000000.jpg"], model, out=tmp_path / "o.parquet", actors=1,
+                          options={"providers": providers}, progress=False)
+    assert not list((tmp_path / "o.parquet").glob("part-*"))
+    if "CUDAExecutionProvider" not in ort.get_available_providers():
+        res = cli([collection / "synth_000000.jpg", "--model", model, "--provider", "cuda", "--ray", ray_session,
+                   "--out", tmp_path / "c.parquet"])
+        assert res.returncode == 2, res.stderr[-3000:]
+        assert res.stderr.strip().splitlines()[-1].startswith("sofi-edge calibrate: error: on a Ray worker: CUDA was "
+                                                              "requested but this onnxruntime"), res.stderr[-3000:]
+        assert "Traceback" not in res.stderr
+
+
+def test_the_summary_says_when_a_run_stopped_before_every_input_had_a_row(tmp_path):
+    from runtime.collection.progress import Summary
+
+    stopped = Summary(out=tmp_path, total=1, skipped=0, computed=1, complete=False, attempts=3)
+    assert stopped.line().endswith("; the run stopped before every input had a row (rerun the same command to "
+                                   "finish it), 2 restart(s) after worker failures")
+    assert "stopped" not in Summary(out=tmp_path, total=1, skipped=0, computed=1, complete=True).line()
+
+
+def test_an_error_while_making_a_row_is_that_inputs_row_not_a_crash(collection, tmp_path):
+    # An exception in making a row failed the whole task: Ray retried it and the run recorded a worker that
+    # died ("a crash in a native library") for every input of the batch, the cause only in Ray's logs.
+    from runtime.collection.worker import CalibratorWorker
+
+    class Faulty(CalibratorWorker):
+        def _row(self, key, index, result):
+            if key.endswith("1.jpg"):
+                raise KeyError("horizon_points")
+            return super()._row(key, index, result)
+
+    worker = Faulty(None, None, 1, {}, False)
+    paths = np.array([str(collection / f"synth_00000{i}.jpg") for i in range(3)], dtype=object)
+    rows = worker({"input": paths, "index": np.arange(3), "path": paths}).to_pylist()
+    assert [r["ok"] for r in rows] == [True, False, True]
+    assert rows[1]["error_type"] == "KeyError" and rows[1]["error"] == (
+        f"{paths[1]}: its row could not be made (KeyError: 'horizon_points')")
