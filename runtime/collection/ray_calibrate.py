@@ -52,7 +52,7 @@ from runtime.collection.inputs import WorkItem, list_work
 from runtime.collection.progress import Progress, Summary
 from runtime.collection.results import PartWriter, ResultsFolder
 from runtime.collection.rows import KEY, error_row, rows_to_table
-from runtime.collection.worker import CalibratorWorker, make_calibrator
+from runtime.collection.worker import CalibratorWorker, make_calibrator, shipped_path
 from runtime.pipeline.image import MAX_PIXELS
 from runtime.pipeline.limits import check_max_pixels
 from runtime.errors import CollectionError, MissingExtraError, ModelRunError, SofiEdgeError
@@ -97,13 +97,13 @@ def connect(address: str | None = None) -> bool:
         kwargs["runtime_env"] = env
     if address in (None, "", "default"):
         kwargs["include_dashboard"] = False
-        if os.environ.get("RAY_ADDRESS"):          # Ray's discovery reads it first, and waited on it as long
-            _check_reachable(os.environ["RAY_ADDRESS"], source="RAY_ADDRESS")
     elif address == "local":
         kwargs.update(address="local", include_dashboard=False)
     else:
         kwargs["address"] = address
         _check_reachable(address)
+    if address in (None, "", "default", "auto") and os.environ.get("RAY_ADDRESS"):
+        _check_reachable(os.environ["RAY_ADDRESS"], source="RAY_ADDRESS")   # Ray reads it first, and waited on it
     try:
         ray.init(**kwargs)
     except (ConnectionError, RuntimeError, ValueError) as exc:
@@ -115,6 +115,8 @@ def connect(address: str | None = None) -> bool:
 def _check_reachable(address: str, timeout: float = 5.0, source: str | None = None) -> None:
     """Refuse a ``host:port`` (or ``ray://host:port``) that takes no connection: ``ray.init`` waited on one
     for minutes before saying so. ``source``: where the address came from, when not the caller."""
+    if "://" in address and not address.startswith("ray://"):
+        return                                   # e.g. a jobs API's http:// address: Ray's own message
     host, sep, port = address.removeprefix("ray://").rpartition(":")
     if not sep or not port.isdigit() or not host:
         return                                   # "auto", a name Ray resolves itself: Ray's own message
@@ -221,22 +223,43 @@ class _Model:
         """What decides the rows' values (checked when a run resumes into the same folder). The engine and the
         pixel limit only where not the defaults, so that folders written before they were recorded resume."""
         chosen = {k: _as_json(k, v) for k, v in sorted(options.items()) if k in RESULT_OPTIONS}
-        if options.get("engine") not in (None, "auto"):     # another engine's rows differ in their last digits
-            chosen["engine"] = options["engine"]
+        # Recorded since version 2, where not the defaults: another engine's rows differ in their last digits,
+        # bf16 in more, and a lower pixel limit turns inputs into error rows.
+        for key, default in (("engine", "auto"), ("precision", "f32")):
+            if options.get(key) not in (None, default):
+                chosen[key] = options[key]
         if self.name is None:
             # Always recorded for the classical calibrator: a folder written before it read EXIF (no key) or
             # without it must not be resumed with it, and exif=True is the default spelled out.
             chosen["exif"] = True if options.get("exif") is None else bool(options["exif"])
-        record = {"version": 1, "calibrator": "classical" if self.name is None else "model",
+        record = {"version": RECORD_VERSION, "calibrator": "classical" if self.name is None else "model",
                   "model_sha256": self.digest, "options": chosen, "include_lines": bool(include_lines)}
-        if max_pixels != MAX_PIXELS:                       # a lower limit turns inputs into error rows
+        if max_pixels != MAX_PIXELS:
             record["max_pixels"] = max_pixels
         return record
 
 
 def _construct_worker(kwargs: dict[str, Any]) -> None:
-    """A Ray task: build the actors' calibrator once (``_Model.check_on_worker``)."""
-    CalibratorWorker(**kwargs)
+    """A Ray task: build the actors' calibrator once (``_Model.check_on_worker``); an error names the model
+    by the user's path, not by the node's shipped copy."""
+    try:
+        CalibratorWorker(**kwargs)
+    except SofiEdgeError as exc:
+        if kwargs["model_ref"] is None:
+            raise
+        raise type(exc)(str(exc).replace(str(shipped_path(kwargs["model_ref"][1])), kwargs["model"])) from None
+
+
+RECORD_VERSION = 2                 # 2: the engine, precision and pixel limit recorded where not the defaults
+
+
+def as_older_record(record: dict[str, Any], identity: dict[str, Any]) -> dict[str, Any]:
+    """``identity`` as a folder's older ``record`` would hold it: version 1 recorded no engine, precision or
+    pixel limit, so a folder it wrote with them resumes (as it did), and then records them."""
+    if record.get("version") != 1:
+        return identity
+    options = {k: v for k, v in identity.get("options", {}).items() if k not in ("engine", "precision")}
+    return {**{k: v for k, v in identity.items() if k != "max_pixels"}, "version": 1, "options": options}
 
 
 def comparable_identity(identity: dict[str, Any]) -> dict[str, Any]:
@@ -293,23 +316,25 @@ def _cluster_check(ray, actors: int | None, threads: int, gpus: float, dataset: 
     return actors
 
 
-def _keyed(batch: dict[str, np.ndarray], done: frozenset) -> dict[str, np.ndarray]:
+def _keyed(batch: dict[str, np.ndarray], done: frozenset, base: str | None = None) -> dict[str, np.ndarray]:
     """A user Dataset's batch (its ``path`` column checked by ``_resolve``) → the worker's columns,
-    without the inputs already done."""
+    without the inputs already done (``done``: keys as ``PartWriter.canonical`` makes them with ``base``)."""
     paths = np.array([str(p) for p in batch["path"]], dtype=object)
-    keep = np.array([p not in done for p in paths], dtype=bool)
+    keep = np.array([(p if base is None or os.path.isabs(p) else os.path.join(base, p)) not in done
+                     for p in paths], dtype=bool)
     out = {"index": np.full(int(keep.sum()), -1, np.int64), "input": paths[keep], "path": paths[keep]}
     if "bytes" in batch:
         out["bytes"] = batch["bytes"][keep]
     return out
 
 
-def _source(ray, inputs, done: set[str], batch_size: int):
-    """(dataset of pending inputs, their count or None for a user Dataset)."""
+def _source(ray, inputs, written: PartWriter | None, batch_size: int):
+    """(dataset of the inputs ``written`` has no row of, their count or None for a user Dataset)."""
     if isinstance(inputs, ray.data.Dataset):
-        return inputs.map_batches(_keyed, fn_kwargs={"done": frozenset(done)}, batch_format="numpy",
-                                  batch_size=None), None
-    pending: list[WorkItem] = [w for w in inputs if w.key not in done]
+        done = frozenset(written.keys) if written is not None else frozenset()
+        return inputs.map_batches(_keyed, fn_kwargs={"done": done, "base": getattr(written, "base", None)},
+                                  batch_format="numpy", batch_size=None), None
+    pending: list[WorkItem] = [w for w in inputs if written is None or not written.has(w.key)]
     blocks = min(MAX_BLOCKS, max(1, math.ceil(len(pending) / batch_size)))
     items = [{"index": w.index, "input": w.key, "path": w.path} for w in pending]
     return ray.data.from_items(items, override_num_blocks=blocks), len(pending)
@@ -333,11 +358,11 @@ def _map(ds, model: _Model, *, actors: int, threads: int, batch_size: int, optio
             max_restarts=-1, max_task_retries=TASK_RETRIES)
 
 
-def run_is_relative(work, failed_rows: list[dict]) -> bool:
+def run_is_relative(work, failed_rows: list[dict]) -> bool | None:
     """Whether a path list's inputs (its work items and error rows) include a path relative to the working
-    directory; True for a Dataset, whose paths are known only as it runs."""
+    directory; None for a Dataset, whose paths are known only as it runs."""
     if not isinstance(work, list):
-        return True
+        return None
     return any(not Path(key).is_absolute() for key in [w.key for w in work] + [r[KEY] for r in failed_rows])
 
 
@@ -384,7 +409,7 @@ def calibration_dataset(inputs, model: str | Path | None = None, *, actors: int 
     work, failed = _resolve(inputs, ray)
     m = _Model(ray, model, options, ship_model)
     size = _batch_size(batch_size, m)
-    ds, _ = _source(ray, work, set(), size)
+    ds, _ = _source(ray, work, None, size)
     ds = _map(ds, m, actors=_cluster_check(ray, actors, threads_per_actor, gpus_per_actor, not isinstance(work, list)),
               threads=threads_per_actor, batch_size=size, options=options, include_lines=include_lines,
               gpus=gpus_per_actor, max_pixels=check_max_pixels(max_pixels))
@@ -427,30 +452,27 @@ def calibrate_dataset(inputs, model: str | Path | None = None, *, out: str | Pat
     m.check_on_worker(ray, threads_per_actor, gpus_per_actor, options, max_pixels)
     folder = ResultsFolder(out)
     identity = m.identity(options, include_lines, max_pixels)
-    if run_is_relative(work, failed_rows):
-        # A row is found again by its input's path as given: from another folder, photos/x.jpg is another
-        # file, and its row (the first folder's photo) was taken as done. A Dataset's paths are not known
-        # before it runs (read_binary_files("photos") gives relative ones), so they count as relative.
-        identity["cwd"] = os.getcwd()
-    folder.open(identity, comparable_identity)
+    # A row is found again by its input's path as given: from another folder, photos/x.jpg is another file,
+    # and its row (the first folder's photo) was taken as done. A Dataset's paths are known only as it runs.
+    base = folder.open(identity, comparable_identity, run_is_relative(work, failed_rows), as_older_record)
     run = None
     try:
-        run = _Run(folder, work, failed_rows, part_rows, part_seconds, progress, on_batch)
+        run = _Run(folder, work, failed_rows, part_rows, part_seconds, progress, on_batch, base)
 
         def mapped(batch: int, isolate: bool):
-            return _map(_source(ray, work, run.writer.keys, batch)[0], m, actors=n_actors, threads=threads_per_actor,
+            return _map(_source(ray, work, run.writer, batch)[0], m, actors=n_actors, threads=threads_per_actor,
                         batch_size=batch, options=options, include_lines=include_lines, gpus=gpus_per_actor,
                         max_pixels=max_pixels, isolate=isolate)
 
         for attempt in range(1, max_attempts + 1):
-            if run.is_list and not _missing(work, run.writer.keys):
+            if run.is_list and not _missing(work, run.writer):
                 run.summary.complete = True
                 break
             run.summary.attempts = attempt
             # After a failed execution, every input alone (a block and a batch of one, one task at a time per
             # actor, a failed block skipped rather than fatal): an input that crashes its worker on each of
             # Ray's retries holds back only itself, and gets the row that says so.
-            isolate = attempt > 1 and run.is_list and len(_missing(work, run.writer.keys)) <= MAX_BLOCKS
+            isolate = attempt > 1 and run.is_list and len(_missing(work, run.writer)) <= MAX_BLOCKS
             try:
                 with _errored_blocks_skipped(ray, isolate):
                     run.execute(mapped(size if attempt == 1 else 1, isolate))
@@ -459,7 +481,7 @@ def calibrate_dataset(inputs, model: str | Path | None = None, *, out: str | Pat
                 break
             except ray.exceptions.RayError as exc:
                 run.writer.flush()
-                left = f"; {len(_missing(work, run.writer.keys))} input(s) not yet written" if run.is_list else ""
+                left = f"; {len(_missing(work, run.writer))} input(s) not yet written" if run.is_list else ""
                 again = "starting again" if attempt < max_attempts else f"giving up after {max_attempts} executions"
                 log.warning("a Ray worker failed (%s: %s)%s; %s", type(exc).__name__,
                             str(exc).splitlines()[0][:200], left, again)
@@ -474,14 +496,17 @@ class _Run:
     """The driver side of one ``calibrate_dataset`` call: the writer, the counts, the progress line."""
 
     def __init__(self, folder: ResultsFolder, work, failed_rows: list[dict], part_rows: int, part_seconds: float,
-                 progress: bool, on_batch: Callable[[Summary], None] | None) -> None:
-        self.work, self.on_batch, self.start = work, on_batch, time.monotonic()
+                 progress: bool, on_batch: Callable[[Summary], None] | None, base: str | None = None) -> None:
+        self.folder, self.work, self.on_batch, self.start = folder, work, on_batch, time.monotonic()
         self.is_list = isinstance(work, list)
+        self.relative_noted = False
         written, failed_before = folder.scan()
-        self.writer = PartWriter(folder, written, part_rows, part_seconds)
+        self.writer = PartWriter(folder, written, part_rows, part_seconds, base)
         if self.is_list:
-            listed = {w.key for w in work} | {r[KEY] for r in failed_rows}
-            written, failed_before = written & listed, failed_before & listed
+            canonical = self.writer.canonical
+            listed = {canonical(w.key) for w in work} | {canonical(r[KEY]) for r in failed_rows}
+            written = {canonical(k) for k in written} & listed
+            failed_before = {canonical(k) for k in failed_before} & listed
         total = len(work) + len(failed_rows) if self.is_list else None
         self.summary = Summary(out=folder.path, total=total or 0, skipped=len(written))
         self.failed_before = len(failed_before)
@@ -507,6 +532,9 @@ class _Run:
                     # rows it spoiled are not written, so a rerun with a mended model computes them.
                     self.writer.add([r for r in rows if r["error_type"] != ModelRunError.__name__])
                     raise ModelRunError(broken["error"])
+                if not self.is_list and not self.relative_noted and any(not os.path.isabs(r[KEY]) for r in rows):
+                    self.folder.note_relative(os.getcwd())     # a Dataset's relative paths: from now on, here
+                    self.relative_noted = True
                 self.writer.add(rows)
                 self._count()
                 self.bar.update(self.summary.skipped + self.writer.rows, self.summary.failed_total)
@@ -524,7 +552,7 @@ class _Run:
         rows = [error_row(w.key, w.index, f"{w.key}: its task failed each of the {tries} times it was tried, alone "
                           "(the worker died on it — a crash in a native library, or the memory ran out — or the "
                           "cluster lost it); the input is skipped: delete its row's part to retry it", WORKER_CRASHED)
-                for w in self.work if w.key not in self.writer.keys]
+                for w in self.work if not self.writer.has(w.key)]
         if rows:
             log.warning("%d input(s) failed their task every time (%s); each gets an error row", len(rows),
                         ", ".join(printable(r[KEY]) for r in rows[:5]) + (" …" if len(rows) > 5 else ""))
@@ -536,14 +564,16 @@ class _Run:
         self._count()
         self.bar.close()
         s = self.summary
-        s.pending = _missing(self.work, self.writer.keys)
-        if not self.is_list:
+        s.pending = _missing(self.work, self.writer)
+        if self.is_list:
+            s.complete = not s.pending          # every input has a row, whatever the last execution did
+        else:
             s.total = s.skipped + s.computed
         return s
 
 
-def _missing(work, keys: set[str]) -> list[str]:
-    return [w.key for w in work if w.key not in keys] if isinstance(work, list) else []
+def _missing(work, writer: PartWriter) -> list[str]:
+    return [w.key for w in work if not writer.has(w.key)] if isinstance(work, list) else []
 
 
 def read_results(out: str | Path):

@@ -63,13 +63,22 @@ class ResultsFolder:
         self.path = Path(out)
         self.format = output_format(out)
         self.ext = "." + self.format
+        self._meta = self.path / META_NAME
         self._lock = None
 
     # ---------------------------------------------------------------- opening
     def open(self, identity: dict[str, Any],
-             comparable: Callable[[dict[str, Any]], dict[str, Any]] = lambda d: d) -> None:
-        """Create/lock the folder, refuse results of another calibrator, remove crash leftovers; the record
-        held and ``identity`` are compared as ``comparable`` makes them (what decides the rows)."""
+             comparable: Callable[[dict[str, Any]], dict[str, Any]] = lambda d: d, relative: bool | None = False,
+             upgrade: Callable[[dict[str, Any], dict[str, Any]], dict[str, Any]] | None = None) -> str:
+        """Create/lock the folder, refuse results of another calibrator, remove crash leftovers; return the
+        folder that the rows' relative keys are relative to.
+
+        The record held and ``identity`` are compared as ``comparable`` makes them (what decides the rows),
+        after ``upgrade(record, identity)`` where given (``identity`` as an older record would have held it).
+        ``relative``: this run's keys include paths relative to the working directory (True), cannot
+        (False), or may (None: a Dataset's, known only as they arrive; see ``note_relative``). A row is
+        found again by its key: a relative one from another working directory names another file.
+        """
         if self.path.exists() and not self.path.is_dir():
             raise CollectionError(f"output {self.path} exists and is not a folder; choose another --out.")
         try:
@@ -78,35 +87,54 @@ class ResultsFolder:
             raise CollectionError(f"cannot create the output folder {self.path} ({exc.strerror or exc}); choose "
                                   "another --out.") from None
         self._take_lock()
-        meta = self.path / META_NAME
+        cwd = os.getcwd()
+        here = {"cwd": cwd} if relative else {}
+        meta = self._meta
         if meta.exists() or meta.is_symlink():
             record = self._read_meta(meta)
-            held, given = dict(comparable(record)), dict(comparable(identity))
-            held_cwd, cwd = held.pop("cwd", None), given.pop("cwd", None)
-            if held != given and not self.part_files():
-                self._write_meta(meta, identity)          # no row yet (its first run stopped on a broken model)
-            elif held != given:
-                diff = sorted(k for k in set(held) | set(given) if held.get(k) != given.get(k))
+            if not self.part_files():       # no row yet (its first run stopped on a broken model): start afresh
+                self._write_meta(meta, {**identity, **here})
+                return self._clean(cwd)
+            given = upgrade(record, identity) if upgrade is not None else identity
+            held, want = dict(comparable(record)), dict(comparable(given))
+            held_cwd = held.pop("cwd", None)
+            want.pop("cwd", None)
+            if held != want:
+                diff = sorted(k for k in set(held) | set(want) if held.get(k) != want.get(k))
                 raise CollectionError(
                     f"{self.path} holds results of another run configuration (differs in {', '.join(diff)}); "
                     "resume with the same model and options, or write to another --out.")
-            elif cwd is not None and held_cwd is None:
-                # The first run with relative inputs (the folder held absolute ones, or was written before the
-                # working directory was recorded): from now on its rows' relative keys are relative to here.
-                self._write_meta(meta, {**record, "cwd": cwd})
-            elif cwd is not None and held_cwd != cwd:
+            if relative is not False and held_cwd is not None and held_cwd != cwd:
                 raise CollectionError(
                     f"{self.path} holds results of inputs given relative to {held_cwd}, and this run's are relative "
                     f"to {cwd} (paths given so, or a Dataset's): the same names would be other files. Run from "
                     f"{held_cwd}, give absolute paths, or write to another --out.")
-        elif self.part_files():
+            # Kept up to date: an older record takes this run's fields; the first run with relative inputs (the
+            # folder held absolute ones, or was written before the working directory was recorded) says where.
+            updated = dict(identity if given is not identity else record)
+            if held_cwd is not None or relative:
+                updated["cwd"] = held_cwd if held_cwd is not None else cwd
+            if updated != record:
+                self._write_meta(meta, updated)
+            return self._clean(held_cwd or cwd)
+        if self.part_files():
             raise CollectionError(f"{self.path} has part files but no {META_NAME}; it was not written by "
                                   "sofi-edge: choose another --out.")
-        else:
-            self._write_meta(meta, identity)
+        self._write_meta(meta, {**identity, **here})
+        return self._clean(cwd)
+
+    def note_relative(self, cwd: str) -> None:
+        """Record ``cwd`` as where the rows' relative keys are relative to, unless the record already says
+        (a Dataset's first relative key)."""
+        record = self._read_meta(self._meta)
+        if "cwd" not in record:
+            self._write_meta(self._meta, {**record, "cwd": cwd})
+
+    def _clean(self, base: str) -> str:
         for stale in self.path.glob(TMP_PREFIX + "*"):
             if stale.is_file() or stale.is_symlink():
                 stale.unlink(missing_ok=True)     # a part whose writer died before the rename
+        return base
 
     def _write_meta(self, meta: Path, identity: dict[str, Any]) -> None:
         try:
@@ -261,8 +289,9 @@ class PartWriter:
     """
 
     def __init__(self, folder: ResultsFolder, written: set[str], part_rows: int = 256,
-                 part_seconds: float = 30.0) -> None:
-        self.folder, self.keys = folder, set(written)
+                 part_seconds: float = 30.0, base: str | None = None) -> None:
+        self.folder, self.base = folder, base
+        self.keys = {self.canonical(k) for k in written}
         self.part_rows, self.part_seconds = max(1, int(part_rows)), float(part_seconds)
         self.run = time.strftime("%Y%m%dT%H%M%S", time.gmtime()) + "-" + uuid.uuid4().hex[:8]
         self.buffer: list[dict[str, Any]] = []
@@ -271,14 +300,25 @@ class PartWriter:
         self.broken = False
         self._last = time.monotonic()
 
+    def canonical(self, key: str) -> str:
+        """``key`` as the writer compares it: a relative path joined to ``base`` (the folder the run's and
+        the folder's relative keys are relative to), so that ``photos/x.jpg`` and ``/base/photos/x.jpg`` are
+        one input, written once."""
+        return key if self.base is None or os.path.isabs(key) else os.path.join(self.base, key)
+
+    def has(self, key: str) -> bool:
+        """Whether ``key``'s input has a row (in the folder, or written or buffered by this run)."""
+        return self.canonical(key) in self.keys
+
     def add(self, rows: Iterable[dict[str, Any]]) -> int:
         """Buffer the new rows among ``rows`` (flushing when due); returns how many were new."""
         new = 0
         for row in rows:
-            if row[KEY] in self.keys:
+            key = self.canonical(row[KEY])
+            if key in self.keys:
                 self.duplicates += 1
                 continue
-            self.keys.add(row[KEY])
+            self.keys.add(key)
             self.buffer.append(row)
             self.failed += not row["ok"]
             new += 1

@@ -31,11 +31,16 @@ def decode_bytes(key: str, data: bytes | None, max_pixels: int | None = MAX_PIXE
     return decode_image(np.frombuffer(data or b"", dtype=np.uint8), key, max_pixels)
 
 
+def shipped_path(digest: str) -> Path:
+    """Where this node keeps a shipped model's copy."""
+    return Path(tempfile.gettempdir()) / MODEL_CACHE / f"{digest}.onnx"
+
+
 def materialise_model(data: bytes, digest: str) -> Path:
     """The shipped model's bytes as a file in this node's temp folder, named by digest (written once)."""
-    folder = Path(tempfile.gettempdir()) / MODEL_CACHE
+    final = shipped_path(digest)
+    folder = final.parent
     folder.mkdir(parents=True, exist_ok=True)
-    final = folder / f"{digest}.onnx"
     if not final.is_file() or final.stat().st_size != len(data):
         if hashlib.sha256(data).hexdigest() != digest:
             raise CollectionError("the shipped model bytes do not match their digest; rerun the job.")

@@ -7,6 +7,7 @@ model's metadata read from that same session.
 from __future__ import annotations
 
 import contextlib
+import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -108,12 +109,20 @@ def provider_names(providers: list | tuple) -> list[str]:
         raise ProviderError(f"providers must be 'auto', 'cpu', 'cuda' or a list of onnxruntime names, got "
                             f"{type(providers).__name__}.")
     names = []
-    for entry in providers:
-        name = entry[0] if isinstance(entry, (list, tuple)) and len(entry) == 2 else entry
+    for entry in providers:                          # onnxruntime takes tuples only, not lists, for the pairs
+        name = entry[0] if isinstance(entry, tuple) and len(entry) == 2 and isinstance(entry[1], dict) else entry
         if not isinstance(name, str):
-            raise ProviderError(f"a provider is a name or (name, options), got {entry!r}.")
+            raise ProviderError(f"a provider is a name or a (name, options dict) tuple, got {entry!r}.")
         names.append(name)
     return names
+
+
+def library_path(custom_ops: str | Path) -> Path:
+    """A custom-op library as given: a path with a folder in it is taken from the current folder (``Path``
+    drops a leading ``./``, and dlopen looked a bare name up on the system's library path instead); a bare
+    file name is left to that search."""
+    text = str(custom_ops)
+    return Path(custom_ops).absolute() if os.sep in text or (os.altsep and os.altsep in text) else Path(custom_ops)
 
 
 def graph_level(optimize: bool | str) -> ort.GraphOptimizationLevel:
@@ -180,9 +189,7 @@ def open_session(model: str | Path | bytes, *, providers: str | list | None = No
     name = "the model" if isinstance(source, bytes) else str(source)
     if isinstance(source, Path) and (why := model_file_problem(source)):
         raise ModelLoadError(why)
-    # absolute: onnxruntime dlopen()s the name, and a bare "lib.so" (Path drops "./") is looked up on the
-    # system's library path instead of in the current folder
-    library = custom_op_library() if custom_ops == "auto" else (Path(custom_ops).absolute() if custom_ops else None)
+    library = custom_op_library() if custom_ops == "auto" else (library_path(custom_ops) if custom_ops else None)
     wanted = resolve_providers(providers)
     level = graph_level(optimize)
     try:

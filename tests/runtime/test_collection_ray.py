@@ -591,36 +591,93 @@ def test_relative_inputs_resume_only_from_the_folder_they_were_given_in(ray_sess
         (tmp_path / name / "photos" / "y.jpg").write_bytes(b"not an image either")
     out = tmp_path / "o.parquet"
     record = out / "_sofi_edge_run.json"
+
+    def run(inputs, folder=out):
+        summary = calibrate_dataset(inputs, out=folder, actors=1, progress=False)
+        return summary.skipped, summary.computed
+
     monkeypatch.chdir(tmp_path / "A")
-    calibrate_dataset(["photos/x.jpg"], out=out, actors=1, progress=False)
+    assert run(["photos/x.jpg"]) == (0, 1)
     assert json.loads(record.read_text())["cwd"] == str(tmp_path / "A")
     monkeypatch.chdir(tmp_path / "B")
     with pytest.raises(CollectionError, match=r"holds results of inputs given relative to .*A, and this run's are "
                                               r"relative to .*B .* Run from .*A, give absolute paths"):
-        calibrate_dataset(["photos"], out=out, actors=1, progress=False)
-    # Absolute inputs mean the same files from anywhere (refused before: "differs in cwd" in the folder itself).
-    summary = calibrate_dataset([str(tmp_path / "A" / "photos")], out=out, actors=1, progress=False)
-    assert summary.computed == 2 and summary.skipped == 0            # photos/x.jpg is not /…/A/photos/x.jpg
+        run(["photos"])
+    # Absolute inputs mean the same files from anywhere (refused before: "differs in cwd", even in A itself),
+    # and /…/A/photos/x.jpg is the photos/x.jpg the folder holds: not calibrated, nor written, twice.
+    assert run([str(tmp_path / "A" / "photos")]) == (1, 1)
+    assert sorted(r["input"] for r in read_table(out).to_pylist()) == sorted(
+        ["photos/x.jpg", str(tmp_path / "A" / "photos" / "y.jpg")])
     # A folder that held absolute inputs only (no cwd): its first relative run records where it ran, so a
     # later relative run from elsewhere is refused (both were taken, and B's photos got A's rows).
     monkeypatch.chdir(tmp_path)
     out2 = tmp_path / "abs.parquet"
-    calibrate_dataset([str(tmp_path / "A" / "photos" / "x.jpg")], out=out2, actors=1, progress=False)
+    assert run([str(tmp_path / "A" / "photos" / "x.jpg")], out2) == (0, 1)
     assert "cwd" not in json.loads((out2 / "_sofi_edge_run.json").read_text())
     monkeypatch.chdir(tmp_path / "A")
-    assert calibrate_dataset(["photos"], out=out2, actors=1, progress=False).computed == 2
+    assert run(["photos"], out2) == (1, 1)
     assert json.loads((out2 / "_sofi_edge_run.json").read_text())["cwd"] == str(tmp_path / "A")
     monkeypatch.chdir(tmp_path / "B")
     with pytest.raises(CollectionError, match="holds results of inputs given relative to"):
-        calibrate_dataset(["photos"], out=out2, actors=1, progress=False)
+        run(["photos"], out2)
     # A folder written before the working directory was recorded resumes as the same run, and records it.
     monkeypatch.chdir(tmp_path / "A")
     held = json.loads(record.read_text())
     del held["cwd"]
     record.write_text(json.dumps(held))
-    summary = calibrate_dataset(["photos"], out=out, actors=1, progress=False)
-    assert (summary.skipped, summary.computed) == (1, 1)              # x.jpg from the first run, y.jpg now
+    assert run(["photos"]) == (2, 0)
     assert json.loads(record.read_text())["cwd"] == str(tmp_path / "A")
+    # A folder that holds no row yet (its run stopped on a broken model) takes the next run's record, cwd too.
+    monkeypatch.chdir(tmp_path / "B")
+    empty = tmp_path / "empty.parquet"
+    empty.mkdir()
+    (empty / "_sofi_edge_run.json").write_text(json.dumps({**held, "cwd": str(tmp_path / "A")}))
+    assert run(["photos"], empty) == (0, 2)
+    assert json.loads((empty / "_sofi_edge_run.json").read_text())["cwd"] == str(tmp_path / "B")
+
+
+def test_a_datasets_relative_paths_tie_the_folder_to_where_they_ran(ray_session, tmp_path, monkeypatch):
+    # A Dataset's paths are known only as it runs: absolute ones resume from anywhere; the first relative one
+    # records the working directory, and a later Dataset from elsewhere is refused.
+    for name in ("A", "B"):
+        (tmp_path / name / "photos").mkdir(parents=True)
+        (tmp_path / name / "photos" / "x.jpg").write_bytes(b"not an image")
+    out = tmp_path / "d.parquet"
+    items = [{"path": str(tmp_path / "A" / "photos" / "x.jpg")}]
+    monkeypatch.chdir(tmp_path / "A")
+    assert calibrate_dataset(ray.data.from_items(items), out=out, actors=1, progress=False).computed == 1
+    monkeypatch.chdir(tmp_path / "B")
+    assert calibrate_dataset(ray.data.from_items(items), out=out, actors=1, progress=False).skipped == 1
+    assert "cwd" not in json.loads((out / "_sofi_edge_run.json").read_text())
+    assert calibrate_dataset(ray.data.from_items([{"path": "photos/x.jpg"}]), out=out, actors=1,
+                             progress=False).computed == 1
+    assert json.loads((out / "_sofi_edge_run.json").read_text())["cwd"] == str(tmp_path / "B")
+    monkeypatch.chdir(tmp_path / "A")
+    with pytest.raises(CollectionError, match="holds results of inputs given relative to"):
+        calibrate_dataset(ray.data.from_items(items), out=out, actors=1, progress=False)
+
+
+def test_a_folder_of_the_previous_record_version_resumes_with_what_it_did_not_record(tmp_path):
+    # Version 1 recorded no engine, precision or pixel limit: its folders resume with them (and record them).
+    from runtime.collection.ray_calibrate import RECORD_VERSION, as_older_record, comparable_identity
+    from runtime.collection.results import ResultsFolder
+
+    out = tmp_path / "o.jsonl"
+    old = {"version": 1, "calibrator": "model", "model_sha256": "ab", "options": {"protocol": "crop"},
+           "include_lines": False}
+    out.mkdir()
+    (out / "_sofi_edge_run.json").write_text(json.dumps(old))
+    (out / "part-x-000000.jsonl").write_text("")
+    now = {**old, "version": RECORD_VERSION, "options": {"protocol": "crop", "engine": "openvino"},
+           "max_pixels": 100_000}
+    folder = ResultsFolder(out)
+    folder.open(now, comparable_identity, False, as_older_record)
+    folder.close()
+    assert json.loads((out / "_sofi_edge_run.json").read_text()) == now
+    folder = ResultsFolder(out)
+    with pytest.raises(CollectionError, match=r"differs in options"):   # recorded now: another engine is refused
+        folder.open({**now, "options": {"protocol": "crop"}}, comparable_identity, False, as_older_record)
+    folder.close()
 
 
 def test_a_folder_written_with_a_seed_the_deterministic_selection_ignored_resumes_without_it(tmp_path):
@@ -639,6 +696,7 @@ def test_a_folder_written_with_a_seed_the_deterministic_selection_ignored_resume
         first = ResultsFolder(out)
         first.open(identity(selection, 7), comparable_identity)
         first.close()
+        (out / "part-x-000000.jsonl").write_text("")         # it holds rows (a folder without any starts afresh)
         again = ResultsFolder(out)
         if resumes:
             again.open(identity(selection, 0), comparable_identity)

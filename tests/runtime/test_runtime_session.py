@@ -81,14 +81,19 @@ def test_explicit_provider_lists_are_checked_and_never_silently_run_elsewhere(tm
     # A provider this build lacks (DirectML exists on Windows only) ran on the CPU after a UserWarning.
     with pytest.raises(ProviderError, match=r"\['DmlExecutionProvider'\] were requested but this onnxruntime"):
         open_model(path, providers=[("DmlExecutionProvider", {}), CPU])
-    with pytest.raises(ProviderError, match="a provider is a name or"):
-        resolve_providers([3])
+    for entry in (3, [CPU, {}]):                     # onnxruntime takes (name, options) as a tuple only
+        with pytest.raises(ProviderError, match=r"a provider is a name or a \(name, options dict\) tuple"):
+            resolve_providers([entry])
     assert open_model(path, providers=[(CPU, {})]).providers == [CPU]
-    # A CPU-only list is what the OpenVINO engine runs too ("auto" chose onnxruntime, saying OpenVINO refused it).
+    # A CPU-only list of names is what the OpenVINO engine runs too ("auto" chose onnxruntime, saying OpenVINO
+    # refused it); one that gives onnxruntime options names onnxruntime, and auto keeps it there.
     for providers in ([CPU], ((CPU, {}),)):
         cal = Calibrator(path, providers=providers, threads=1)
         assert cal.engine == "openvino", cal.engine_reason
         assert Calibrator(path, providers=providers, threads=1, engine="openvino").engine == "openvino"
+    options = [(CPU, {"arena_extend_strategy": "kSameAsRequested"})]
+    cal = Calibrator(path, providers=options, threads=1)
+    assert cal.engine == "onnxruntime" and "without onnxruntime's provider options" in cal.engine_reason
 
 
 def test_a_relative_custom_op_library_path_is_the_file_in_the_current_folder(tmp_path, monkeypatch, msda_library):
@@ -103,6 +108,10 @@ def test_a_relative_custom_op_library_path_is_the_file_in_the_current_folder(tmp
     monkeypatch.chdir(tmp_path)
     with pytest.raises(CustomOpLibraryError, match=str(tmp_path / "libsofi_edge_msda.so")):
         open_model(path, custom_ops="./libsofi_edge_msda.so")
+    # A bare file name is still left to the system's library search (not taken from the current folder).
+    monkeypatch.chdir(tmp_path / "libs")
+    with pytest.raises(CustomOpLibraryError, match=r"library libsofi_edge_msda\.so: .*cannot open shared object"):
+        open_model(path, custom_ops="libsofi_edge_msda.so")
 
 def test_read_spec_of_a_custom_node_model_without_library(tmp_path, monkeypatch):
     # Metadata needs no kernels: without the library, read_spec reads the file's protobuf itself.

@@ -19,7 +19,7 @@ from runtime import constants as C
 from runtime.errors import (CustomOpLibraryError, EngineError, ModelLoadError, ModelRunError,
                             PrecisionError, ProviderError, SofiEdgeError)
 from runtime.pipeline.metadata import ModelSpec, check_unique_keys, not_utf8_error, not_utf8_names_error
-from runtime.pipeline.session import CPU, model_file_problem, provider_names
+from runtime.pipeline.session import CPU, library_path, model_file_problem, provider_names
 
 NAME = "openvino"
 EXTRA = "pip install 'sofi-edge[openvino]'"
@@ -273,17 +273,19 @@ class OpenVINOEngine:
         path = Path(model_path)
         if why := model_file_problem(path):
             raise ModelLoadError(why)
-        cpu_list = isinstance(providers, (list, tuple)) and providers and set(provider_names(providers)) == {CPU}
+        # A CPU-only list of names; one that gives onnxruntime options names onnxruntime (auto keeps it there).
+        cpu_list = (isinstance(providers, (list, tuple)) and providers and set(provider_names(providers)) == {CPU}
+                    and not any(isinstance(p, tuple) and p[1] for p in providers))
         if providers not in (None, "auto", "cpu") and not cpu_list:
-            raise ProviderError(f"the OpenVINO engine runs on the CPU only, not provider {providers!r}; use "
-                                "--engine onnxruntime for CUDA.")
+            raise ProviderError(f"the OpenVINO engine runs on the CPU only, without onnxruntime's provider options, "
+                                f"not provider {providers!r}; use --engine onnxruntime for those (and for CUDA).")
         if precision not in PRECISIONS:
             raise PrecisionError(f"unknown precision {precision!r} for OpenVINO; choose one of {PRECISIONS}.")
         openvino_module()
         if precision not in cpu_precisions():
             raise PrecisionError(f"this CPU has no native {precision} support in OpenVINO (it lacks AVX512_BF16/AMX; "
                                  f"OpenVINO reports {', '.join(cpu_precisions())}); use precision 'f32'.")
-        extension = extension_path() if custom_ops == "auto" else (Path(custom_ops).absolute() if custom_ops else None)
+        extension = extension_path() if custom_ops == "auto" else (library_path(custom_ops) if custom_ops else None)
         core = _core(None if extension is None else str(extension))
         if not is_onnx(path):
             raise ModelLoadError(f"OpenVINO cannot read {path}: it is not an ONNX model (this engine reads only ONNX "
