@@ -87,6 +87,16 @@ class ResultsFolder:
             raise CollectionError(f"cannot create the output folder {self.path} ({exc.strerror or exc}); choose "
                                   "another --out.") from None
         self._take_lock()
+        try:
+            return self._check_record(identity, comparable, relative, upgrade)
+        except BaseException:
+            self.close()                # a refused run leaves the folder free (its caller may hold the error)
+            raise
+
+    def _check_record(self, identity: dict[str, Any], comparable: Callable[[dict[str, Any]], dict[str, Any]],
+                      relative: bool | None,
+                      upgrade: Callable[[dict[str, Any], dict[str, Any]], dict[str, Any]] | None) -> str:
+        """``open``'s comparison of the folder's record with this run's (the lock held)."""
         cwd = os.getcwd()
         here = {"cwd": cwd} if relative else {}
         meta = self._meta

@@ -675,9 +675,13 @@ def test_a_folder_of_the_previous_record_version_resumes_with_what_it_did_not_re
     folder.close()
     assert json.loads((out / "_sofi_edge_run.json").read_text()) == now
     folder = ResultsFolder(out)
-    with pytest.raises(CollectionError, match=r"differs in options"):   # recorded now: another engine is refused
+    with pytest.raises(CollectionError, match=r"differs in options") as refused:   # recorded now: refused
         folder.open({**now, "options": {"protocol": "crop"}}, comparable_identity, False, as_older_record)
-    folder.close()
+    # The refused folder is not left locked, though the error (and its frames) are still held here.
+    again = ResultsFolder(out)
+    again.open(now, comparable_identity, False, as_older_record)
+    again.close()
+    assert refused.value is not None
 
 
 def test_a_folder_written_with_a_seed_the_deterministic_selection_ignored_resumes_without_it(tmp_path):
