@@ -67,8 +67,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-
-
 def _refused(args: argparse.Namespace) -> str | None:
     """Why the options cannot run as given (checked before any export or timing), or None: contradicting
     ones are refused rather than one of them silently winning."""

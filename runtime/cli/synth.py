@@ -7,6 +7,7 @@ import sys
 from runtime.cli.common import Progress, StdoutError, add_progress_flag, error_exit, nonnegative_int, print_out
 from runtime.errors import SofiEdgeError
 
+
 def parse_size(text: str) -> tuple[int, int]:
     """``"WxH"`` → ``(W, H)``."""
     from runtime.evaluation.synth import MAX_SIDE, MIN_SIDE

@@ -50,11 +50,11 @@ import numpy as np
 
 from runtime.collection.inputs import WorkItem, list_work
 from runtime.collection.progress import Progress, Summary
-from runtime.collection.results import PartWriter, ResultsFolder
+from runtime.collection.results import PartWriter, ResultsFolder, canonical_key
 from runtime.collection.rows import KEY, error_row, rows_to_table
 from runtime.collection.worker import CalibratorWorker, make_calibrator, shipped_path
 from runtime.pipeline.image import MAX_PIXELS
-from runtime.pipeline.limits import check_max_pixels
+from runtime.pipeline.limits import check_max_pixels, is_integer
 from runtime.errors import CollectionError, MissingExtraError, ModelRunError, SofiEdgeError
 from runtime.pipeline.sources import is_utf8, printable
 
@@ -64,6 +64,7 @@ SHIP_MAX_BYTES = 1 << 30          # "auto" ships models up to 1 GiB through the 
 MAX_BLOCKS = 10_000               # input blocks of the path list (a block is about one batch)
 TASK_RETRIES = 2                  # Ray reruns of a batch whose actor died (then our own restart)
 WORKER_CRASHED = "WorkerCrashed"   # the error_type of an input that killed its worker each time
+RECORD_VERSION = 2                 # 2: the engine, precision and pixel limit recorded where not the defaults
 log = logging.getLogger("sofi_edge.collection")
 RESULT_OPTIONS = ("protocol", "selection", "seed", "lines", "on_unreliable", "params", "ensemble", "focal_px",
                   "principal_point", "focal_sigma", "exif")
@@ -220,8 +221,8 @@ class _Model:
 
     def identity(self, options: dict[str, Any], include_lines: bool,
                  max_pixels: int | None = MAX_PIXELS) -> dict[str, Any]:
-        """What decides the rows' values (checked when a run resumes into the same folder). The engine and the
-        pixel limit only where not the defaults, so that folders written before they were recorded resume."""
+        """What decides the rows' values (checked when a run resumes into the same folder). The engine, the
+        precision and the pixel limit only where not the defaults (``as_older_record`` for version-1 folders)."""
         chosen = {k: _as_json(k, v) for k, v in sorted(options.items()) if k in RESULT_OPTIONS}
         # Recorded since version 2, where not the defaults: another engine's rows differ in their last digits,
         # bf16 in more, and a lower pixel limit turns inputs into error rows.
@@ -248,9 +249,6 @@ def _construct_worker(kwargs: dict[str, Any]) -> None:
         if kwargs["model_ref"] is None:
             raise
         raise type(exc)(str(exc).replace(str(shipped_path(kwargs["model_ref"][1])), kwargs["model"])) from None
-
-
-RECORD_VERSION = 2                 # 2: the engine, precision and pixel limit recorded where not the defaults
 
 
 def as_older_record(record: dict[str, Any], identity: dict[str, Any]) -> dict[str, Any]:
@@ -283,12 +281,7 @@ def _batch_size(batch_size: int | None, model: "_Model") -> int:
 
 def _is_count(value) -> bool:
     """Whether ``value`` is an integer (numpy's too, not a bool) >= 1."""
-    if isinstance(value, (bool, np.bool_)):
-        return False
-    try:
-        return operator.index(value) >= 1
-    except TypeError:
-        return False
+    return is_integer(value) and value >= 1
 
 
 def _cluster_check(ray, actors: int | None, threads: int, gpus: float, dataset: bool = False) -> int:
@@ -318,10 +311,9 @@ def _cluster_check(ray, actors: int | None, threads: int, gpus: float, dataset: 
 
 def _keyed(batch: dict[str, np.ndarray], done: frozenset, base: str | None = None) -> dict[str, np.ndarray]:
     """A user Dataset's batch (its ``path`` column checked by ``_resolve``) → the worker's columns,
-    without the inputs already done (``done``: keys as ``PartWriter.canonical`` makes them with ``base``)."""
+    without the inputs already done (``done``: keys as ``canonical_key`` makes them with ``base``)."""
     paths = np.array([str(p) for p in batch["path"]], dtype=object)
-    keep = np.array([(p if base is None or os.path.isabs(p) else os.path.join(base, p)) not in done
-                     for p in paths], dtype=bool)
+    keep = np.array([canonical_key(p, base) not in done for p in paths], dtype=bool)
     out = {"index": np.full(int(keep.sum()), -1, np.int64), "input": paths[keep], "path": paths[keep]}
     if "bytes" in batch:
         out["bytes"] = batch["bytes"][keep]
@@ -466,8 +458,7 @@ def calibrate_dataset(inputs, model: str | Path | None = None, *, out: str | Pat
 
         for attempt in range(1, max_attempts + 1):
             if run.is_list and not _missing(work, run.writer):
-                run.summary.complete = True
-                break
+                break                             # complete: finish() says so for a list
             run.summary.attempts = attempt
             # After a failed execution, every input alone (a block and a batch of one, one task at a time per
             # actor, a failed block skipped rather than fatal): an input that crashes its worker on each of
@@ -505,7 +496,7 @@ class _Run:
         if self.is_list:
             canonical = self.writer.canonical
             listed = {canonical(w.key) for w in work} | {canonical(r[KEY]) for r in failed_rows}
-            written = {canonical(k) for k in written} & listed
+            written = self.writer.keys & listed
             failed_before = {canonical(k) for k in failed_before} & listed
         total = len(work) + len(failed_rows) if self.is_list else None
         self.summary = Summary(out=folder.path, total=total or 0, skipped=len(written))

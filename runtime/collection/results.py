@@ -88,10 +88,14 @@ class ResultsFolder:
                                   "another --out.") from None
         self._take_lock()
         try:
-            return self._check_record(identity, comparable, relative, upgrade)
+            base = self._check_record(identity, comparable, relative, upgrade)
         except BaseException:
             self.close()                # a refused run leaves the folder free (its caller may hold the error)
             raise
+        for stale in self.path.glob(TMP_PREFIX + "*"):
+            if stale.is_file() or stale.is_symlink():
+                stale.unlink(missing_ok=True)     # a part whose writer died before the rename
+        return base
 
     def _check_record(self, identity: dict[str, Any], comparable: Callable[[dict[str, Any]], dict[str, Any]],
                       relative: bool | None,
@@ -104,7 +108,7 @@ class ResultsFolder:
             record = self._read_meta(meta)
             if not self.part_files():       # no row yet (its first run stopped on a broken model): start afresh
                 self._write_meta(meta, {**identity, **here})
-                return self._clean(cwd)
+                return cwd
             given = upgrade(record, identity) if upgrade is not None else identity
             held, want = dict(comparable(record)), dict(comparable(given))
             held_cwd = held.pop("cwd", None)
@@ -126,12 +130,12 @@ class ResultsFolder:
                 updated["cwd"] = held_cwd if held_cwd is not None else cwd
             if updated != record:
                 self._write_meta(meta, updated)
-            return self._clean(held_cwd or cwd)
+            return held_cwd or cwd
         if self.part_files():
             raise CollectionError(f"{self.path} has part files but no {META_NAME}; it was not written by "
                                   "sofi-edge: choose another --out.")
         self._write_meta(meta, {**identity, **here})
-        return self._clean(cwd)
+        return cwd
 
     def note_relative(self, cwd: str) -> None:
         """Record ``cwd`` as where the rows' relative keys are relative to, unless the record already says
@@ -139,12 +143,6 @@ class ResultsFolder:
         record = self._read_meta(self._meta)
         if "cwd" not in record:
             self._write_meta(self._meta, {**record, "cwd": cwd})
-
-    def _clean(self, base: str) -> str:
-        for stale in self.path.glob(TMP_PREFIX + "*"):
-            if stale.is_file() or stale.is_symlink():
-                stale.unlink(missing_ok=True)     # a part whose writer died before the rename
-        return base
 
     def _write_meta(self, meta: Path, identity: dict[str, Any]) -> None:
         try:
@@ -291,6 +289,13 @@ class ResultsFolder:
         return final
 
 
+def canonical_key(key: str, base: str | None) -> str:
+    """An input's key as rows are compared: a relative path joined to ``base`` (the folder the run's and the
+    output folder's relative keys are relative to), so that ``photos/x.jpg`` and ``/base/photos/x.jpg`` are
+    one input, written once."""
+    return key if base is None or os.path.isabs(key) else os.path.join(base, key)
+
+
 class PartWriter:
     """Buffers rows and writes them as parts of ``part_rows`` rows, or every ``part_seconds``.
 
@@ -311,10 +316,8 @@ class PartWriter:
         self._last = time.monotonic()
 
     def canonical(self, key: str) -> str:
-        """``key`` as the writer compares it: a relative path joined to ``base`` (the folder the run's and
-        the folder's relative keys are relative to), so that ``photos/x.jpg`` and ``/base/photos/x.jpg`` are
-        one input, written once."""
-        return key if self.base is None or os.path.isabs(key) else os.path.join(self.base, key)
+        """``key`` as the writer compares it (``canonical_key`` with this run's ``base``)."""
+        return canonical_key(key, self.base)
 
     def has(self, key: str) -> bool:
         """Whether ``key``'s input has a row (in the folder, or written or buffered by this run)."""

@@ -89,14 +89,17 @@ class ModelSpec:
         if unknown:
             raise ModelLoadError(f"{source}: the graph has inputs {unknown} its metadata does not declare "
                                  f"({list(self.inputs)}); the file is not a consistent sofi-edge export.")
-        heads = (*(t.name for t in CAMERA_OUTPUTS), *self.line_outputs())
-        needed = list(self.outputs) + [h for h in heads if h not in self.outputs]
-        needed += [aux_name(h, i) for i in range(self.aux_layers) for h in heads]
+        needed = list(self.outputs) + [h for h in self.head_outputs() if h not in self.outputs]
         missing = [n for n in dict.fromkeys(needed) if n not in outputs]
         if missing:
             raise ModelLoadError(f"{source}: its {self.arch} metadata needs outputs {missing[:6]} that the graph "
                                  f"lacks (graph outputs: {outputs[:8]}); metadata and graph do not match: "
                                  "re-export the model.")
+
+    def head_outputs(self) -> tuple[str, ...]:
+        """Every output the decoder reads: the camera and line heads, then their ``_auxI`` copies."""
+        heads = (*(t.name for t in CAMERA_OUTPUTS), *self.line_outputs())
+        return heads + tuple(aux_name(h, i) for i in range(self.aux_layers) for h in heads)
 
     def check_output_types(self, types: dict[str, str], source: str = "model") -> None:
         """Raise ModelLoadError unless every graph output (``types``: name → element type, numpy's name
@@ -112,9 +115,7 @@ class ModelSpec:
             shown = ", ".join(f"{n!r} is {t}" for n, t in list(odd.items())[:4])
             raise ModelLoadError(f"{source}: graph output(s) {shown}, a type the runtime cannot read; the file is "
                                  "malformed or was not written by `sofi-edge export`: re-export it.")
-        heads = (*(t.name for t in CAMERA_OUTPUTS), *self.line_outputs())
-        heads += tuple(aux_name(h, i) for i in range(self.aux_layers) for h in heads)
-        wrong = {n: types[n] for n in heads if n in types and types[n] not in HEAD_TYPES}
+        wrong = {n: types[n] for n in self.head_outputs() if n in types and types[n] not in HEAD_TYPES}
         if wrong:
             shown = ", ".join(f"{n!r} is {t}" for n, t in list(wrong.items())[:4])
             raise ModelLoadError(f"{source}: head output(s) {shown}; the decoder reads {' or '.join(HEAD_TYPES)} "
